@@ -66,6 +66,7 @@ from .scene import SHOE_COLOURS, SHOE_SCALES, SceneGeometry, lace_body_names, sc
 __all__ = [
     "TaskConfig",
     "ShoeLacingSim",
+    "ACTION_STATE_PAIRS",
     "make_dm_env",
     "STAGE_NAMES",
     "FAILURE_CODES",
@@ -86,6 +87,12 @@ _BAD_WARNINGS = (
 )
 _BAD_WARNING_IDX = np.array([int(w) for w in _BAD_WARNINGS])
 ACTION_DIM = 17
+#: ``(action index, state index)``: the state entry that measures each commanded pose entry
+#: (pinch position and rotation vector of each arm, both in the base frame). Policies that
+#: predict pose targets relative to the measured pose use it.
+ACTION_STATE_PAIRS = tuple(
+    (7 * a + i, 6 + 21 * a + 14 + i) for a in range(2) for i in range(6)
+)
 POLICY_DT = 0.04
 PHYSICS_DT = 0.002
 CONTROL_EVERY = 5  # physics steps per controller tick: 100 Hz

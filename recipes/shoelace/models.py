@@ -26,11 +26,45 @@ from torchrl.modules import MLP
 from torchrl_grrl.modules import GRRLConfig, GRRLModel, Normalizer, WordTokenizer
 from torchrl_grrl.modules.mlp_chunk import MLPChunkActor, MLPChunkCritic, MLPChunkFlow
 
-__all__ = ["StateMLPModel", "build_model", "load_model", "OBS_KEYS", "CHUNK", "NORM_CHUNK"]
+__all__ = ["StateMLPModel", "build_model", "load_model", "episode_chunks", "OBS_KEYS", "CHUNK", "NORM_CHUNK"]
 
 OBS_KEYS = [("observation", "state"), ("observation", "privileged")]
 CHUNK = ("vla_action", "chunk")
 NORM_CHUNK = ("vla_action", "normalized_chunk")
+
+
+class _Offset(nn.Module):
+    """``state -> [..., 1, A]``: the measured pose under each relative action entry (zeros elsewhere).
+
+    With ``pairs`` (action index, state index), e.g. :data:`bytemini.ACTION_STATE_PAIRS`, the
+    networks work on ``chunk - offset(state)``: a pose target relative to where the gripper is,
+    whose spread (and so the regression error in raw units) is far smaller than the absolute pose's.
+    """
+
+    def __init__(self, state_dim: int, action_dim: int, pairs=()):
+        super().__init__()
+        select = torch.zeros(state_dim, action_dim)
+        for a, s in pairs:
+            if not (0 <= int(a) < action_dim and 0 <= int(s) < state_dim):
+                raise ValueError(f"relative_pairs: ({a}, {s}) is out of range for action_dim {action_dim}, "
+                                 f"state_dim {state_dim}.")
+            select[int(s), int(a)] = 1.0
+        # a 0/1 selection matrix (not index writes): works under vmap (critic ensembles)
+        self.register_buffer("select", select, persistent=False)
+
+    def forward(self, state: Tensor) -> Tensor:
+        return (state @ self.select).unsqueeze(-2)
+
+
+class _ChunkNorm(nn.Module):
+    """``(state, chunk) -> normalised relative chunk``: what the velocity operator regresses."""
+
+    def __init__(self, offset: _Offset, action_norm: Normalizer):
+        super().__init__()
+        self.offset, self.action_norm = offset, action_norm
+
+    def forward(self, state: Tensor, chunk: Tensor) -> Tensor:
+        return self.action_norm(chunk - self.offset(state))
 
 
 class _Obs(nn.Module):
@@ -45,34 +79,34 @@ class _Obs(nn.Module):
 
 
 class _Flow(nn.Module):
-    def __init__(self, obs: _Obs, flow: MLPChunkFlow, action_norm: Normalizer):
+    def __init__(self, obs: _Obs, flow: MLPChunkFlow, action_norm: Normalizer, offset: _Offset):
         super().__init__()
-        self.obs, self.flow, self.action_norm = obs, flow, action_norm
+        self.obs, self.flow, self.action_norm, self.offset = obs, flow, action_norm, offset
 
     def forward(self, state, privileged, noise):
-        return self.action_norm.denormalize(self.flow(self.obs(state, privileged), noise))
+        return self.action_norm.denormalize(self.flow(self.obs(state, privileged), noise)) + self.offset(state)
 
     def velocity(self, state, privileged, noisy_chunk, time):
         return self.flow.velocity(self.obs(state, privileged), noisy_chunk, time)
 
 
 class _Critic(nn.Module):
-    def __init__(self, obs: _Obs, critic: MLPChunkCritic, action_norm: Normalizer):
+    def __init__(self, obs: _Obs, critic: MLPChunkCritic, chunk_norm: _ChunkNorm):
         super().__init__()
-        self.obs, self.critic, self.action_norm = obs, critic, action_norm
+        self.obs, self.critic, self.chunk_norm = obs, critic, chunk_norm
 
     def forward(self, state, privileged, chunk):
-        return self.critic(self.obs(state, privileged), self.action_norm(chunk))
+        return self.critic(self.obs(state, privileged), self.chunk_norm(state, chunk))
 
 
 class _Actor(nn.Module):
-    def __init__(self, obs: _Obs, actor: MLPChunkActor, action_norm: Normalizer, scale: float):
+    def __init__(self, obs: _Obs, actor: MLPChunkActor, action_norm: Normalizer, scale: float, offset: _Offset):
         super().__init__()
-        self.obs, self.actor, self.action_norm, self.scale = obs, actor, action_norm, scale
+        self.obs, self.actor, self.action_norm, self.scale, self.offset = obs, actor, action_norm, scale, offset
 
     def forward(self, state, privileged):
         # tanh-bounded in normalised units (±scale std), then back to raw actions
-        return self.action_norm.denormalize(self.scale * self.actor(self.obs(state, privileged)))
+        return self.action_norm.denormalize(self.scale * self.actor(self.obs(state, privileged))) + self.offset(state)
 
 
 class _NoisePredictor(nn.Module):
@@ -113,6 +147,10 @@ class StateMLPModel(nn.Module):
         flow_steps (int): Euler steps of the flow.
         noise_bound (float or None): tanh bound of the predicted noise.
         actor_scale (float): the TD3+BC actor's range in normalised units.
+        relative_pairs (sequence of (int, int)): ``(action index, state index)`` of the pose
+            entries predicted relative to the measured pose (``bytemini.ACTION_STATE_PAIRS``);
+            empty: every action entry is absolute. Every network still reads and writes raw
+            (absolute) chunks; the offset is added and removed inside.
 
     Examples:
         >>> import torch
@@ -125,33 +163,40 @@ class StateMLPModel(nn.Module):
 
     def __init__(self, *, state_dim: int, privileged_dim: int, action_dim: int, chunk_len: int,
                  hidden=(256, 256), num_atoms: int = 51, num_critics: int = 2, flow_steps: int = 10,
-                 noise_bound: float | None = None, actor_scale: float = 3.0):
+                 noise_bound: float | None = None, actor_scale: float = 3.0, relative_pairs=()):
         super().__init__()
         self.kwargs = dict(state_dim=state_dim, privileged_dim=privileged_dim, action_dim=action_dim,
                            chunk_len=chunk_len, hidden=list(hidden), num_atoms=num_atoms,
                            num_critics=num_critics, flow_steps=flow_steps, noise_bound=noise_bound,
-                           actor_scale=actor_scale)
+                           actor_scale=actor_scale, relative_pairs=[list(map(int, p)) for p in relative_pairs])
         obs_dim = state_dim + privileged_dim
         H, A = chunk_len, action_dim
         self.chunk_len, self.action_dim, self.num_atoms = H, A, num_atoms
         self.obs_normalizer = Normalizer(obs_dim)
         self.action_normalizer = Normalizer(action_dim)
         obs = _Obs(self.obs_normalizer)
+        self.offset = _Offset(state_dim, A, relative_pairs)
+        self.chunk_norm = _ChunkNorm(self.offset, self.action_normalizer)
         # flow in normalised units; clip at ±6 std (never binding on real data)
         self.flow = _Flow(obs, MLPChunkFlow(obs_dim, A, H, hidden=hidden, num_steps=flow_steps, low=-6.0, high=6.0),
-                          self.action_normalizer)
+                          self.action_normalizer, self.offset)
         self.critics = nn.ModuleList(
-            _Critic(obs, MLPChunkCritic(obs_dim, A, H, num_atoms=num_atoms, hidden=hidden), self.action_normalizer)
+            _Critic(obs, MLPChunkCritic(obs_dim, A, H, num_atoms=num_atoms, hidden=hidden), self.chunk_norm)
             for _ in range(num_critics)
         )
-        self.actor = _Actor(obs, MLPChunkActor(obs_dim, A, H, hidden=hidden), self.action_normalizer, actor_scale)
+        self.actor = _Actor(obs, MLPChunkActor(obs_dim, A, H, hidden=hidden), self.action_normalizer, actor_scale,
+                            self.offset)
         self.noise_predictor = _NoisePredictor(obs, obs_dim, H, A, hidden, noise_bound)
         self.noise_critic = _NoiseCritic(obs, obs_dim, H, A, hidden, num_atoms)
 
     # -- the GRRLModel interface ------------------------------------------------------
-    def fit_normalizers(self, *, state: Tensor, privileged: Tensor, action: Tensor) -> "StateMLPModel":
+    def fit_normalizers(self, *, state: Tensor, privileged: Tensor, action: Tensor,
+                        pad: Tensor | None = None) -> "StateMLPModel":
+        """Observation stats from ``[N, *]`` rows; action stats from ``action`` ``[N, A]`` or chunks
+        ``[N, H, A]`` (``pad`` ``[N, H]`` True = padded step), relative to ``state``'s measured pose."""
         self.obs_normalizer.fit(torch.cat([state, privileged], -1))
-        self.action_normalizer.fit(action)
+        rel = action - (self.offset(state) if action.dim() == 3 else self.offset(state)[..., 0, :])
+        self.action_normalizer.fit(rel, None if pad is None else ~pad)
         return self
 
     def freeze_backbone(self, frozen: bool = True) -> "StateMLPModel":
@@ -165,7 +210,7 @@ class StateMLPModel(nn.Module):
                                 [("flow", "velocity")], method="velocity")
 
     def chunk_normalizer_module(self, in_key=CHUNK, out_key=NORM_CHUNK) -> TensorDictModule:
-        return TensorDictModule(self.action_normalizer, in_keys=[in_key], out_keys=[out_key])
+        return TensorDictModule(self.chunk_norm, in_keys=[OBS_KEYS[0], in_key], out_keys=[out_key])
 
     def qvalue_network(self, index: int = 0) -> TensorDictModule:
         return TensorDictModule(self.critics[index], [*OBS_KEYS, CHUNK], ["state_action_value_logits"])
@@ -210,7 +255,7 @@ def build_model(cfg, *, state_dim: int, privileged_dim: int, action_dim: int, ca
         return StateMLPModel(state_dim=state_dim, privileged_dim=privileged_dim, action_dim=action_dim,
                              chunk_len=cfg.chunk_len, hidden=tuple(m.hidden), num_atoms=cfg.num_atoms,
                              num_critics=2, flow_steps=m.flow_steps, noise_bound=m.noise_bound,
-                             actor_scale=m.actor_scale)
+                             actor_scale=m.actor_scale, relative_pairs=_relative_pairs(m))
     config = GRRLConfig(state_dim=state_dim, action_dim=action_dim, chunk_len=cfg.chunk_len,
                         cameras=tuple(cameras), image_size=tuple(image_size), d_model=m.d_model,
                         num_heads=m.num_heads, backbone_layers=m.backbone_layers, mlp_ratio=m.mlp_ratio,
@@ -220,13 +265,40 @@ def build_model(cfg, *, state_dim: int, privileged_dim: int, action_dim: int, ca
     return GRRLModel(config, tokenizer)
 
 
-def fit_model_normalizers(model, data) -> None:
-    """Fit the normalisers on a TED TensorDict of demonstration rows."""
+def _relative_pairs(m) -> tuple:
+    """The robot's (action, state) pose pairs when ``model.relative_actions`` is on, else none."""
+    if not m.get("relative_actions", False):
+        return ()
+    from bytemini import ACTION_STATE_PAIRS
+
+    return ACTION_STATE_PAIRS
+
+
+def episode_chunks(action: Tensor, episode: Tensor, horizon: int) -> tuple[Tensor, Tensor]:
+    """``(chunks [N, H, A], pad [N, H])`` of rows stored episode by episode: ``a[t:t+H]`` cut at the
+    episode end and padded by repeating its last action (the samplers' convention)."""
+    n = action.shape[0]
+    idx = torch.arange(n).unsqueeze(-1) + torch.arange(horizon)
+    # last row of each row's episode: episodes are contiguous runs of equal ids
+    change = torch.ones(n, dtype=torch.bool)
+    change[:-1] = episode[1:] != episode[:-1]
+    last = torch.flip(torch.cummin(torch.flip(torch.where(change, torch.arange(n), n), [0]), 0).values, [0])
+    pad = idx > last.unsqueeze(-1)
+    return action[torch.minimum(idx, last.unsqueeze(-1))], pad
+
+
+def fit_model_normalizers(model, data, keep: Tensor | None = None) -> None:
+    """Fit the normalisers on a TED TensorDict of demonstration rows stored episode by episode
+    (``"episode"`` ids), using the rows where ``keep`` is True (all by default). The MLP model's
+    action statistics are those of whole chunks, relative to each row's measured pose."""
+    keep = torch.ones(data.shape[0], dtype=torch.bool) if keep is None else keep
+    state = data["observation", "state"][keep]
     if isinstance(model, StateMLPModel):
-        model.fit_normalizers(state=data["observation", "state"], privileged=data["observation", "privileged"],
-                              action=data["action"])
+        chunks, pad = episode_chunks(data["action"], data["episode"], model.chunk_len)
+        model.fit_normalizers(state=state, privileged=data["observation", "privileged"][keep],
+                              action=chunks[keep], pad=pad[keep])
     else:
-        model.fit_normalizers(state=data["observation", "state"], action=data["action"])
+        model.fit_normalizers(state=state, action=data["action"][keep])
 
 
 def save_model(model, path) -> Path:
@@ -254,12 +326,12 @@ class _ConcatRegression(nn.Module):
 
 
 class _ConcatScalarCritic(nn.Module):
-    def __init__(self, obs_norm: Normalizer, action_norm: Normalizer, net: nn.Module):
+    def __init__(self, obs_norm: Normalizer, chunk_norm: _ChunkNorm, net: nn.Module):
         super().__init__()
-        self.obs, self.action_norm, self.net = _Obs(obs_norm), action_norm, net
+        self.obs, self.chunk_norm, self.net = _Obs(obs_norm), chunk_norm, net
 
     def forward(self, state, privileged, chunk):
-        return self.net(self.obs(state, privileged), self.action_norm(chunk))
+        return self.net(self.obs(state, privileged), self.chunk_norm(state, chunk))
 
 
 def baseline_models(model: "StateMLPModel"):
@@ -272,12 +344,12 @@ def baseline_models(model: "StateMLPModel"):
     reg = TensorDictModule(_ConcatRegression(model.obs_normalizer, RegressionProgressModel(obs_dim, hidden=hidden)),
                            OBS_KEYS, ["progress_regression"])
     scalar = TensorDictModule(
-        _ConcatScalarCritic(model.obs_normalizer, model.action_normalizer,
+        _ConcatScalarCritic(model.obs_normalizer, model.chunk_norm,
                             ScalarChunkCritic(obs_dim, k["action_dim"], k["chunk_len"], hidden=hidden)),
         [*OBS_KEYS, CHUNK], ["state_action_value"])
     actor = TensorDictModule(
         _Actor(_Obs(model.obs_normalizer), MLPChunkActor(obs_dim, k["action_dim"], k["chunk_len"], hidden=hidden),
-               model.action_normalizer, k["actor_scale"]), OBS_KEYS, [CHUNK])
+               model.action_normalizer, k["actor_scale"], model.offset), OBS_KEYS, [CHUNK])
     return reg, scalar, actor
 
 

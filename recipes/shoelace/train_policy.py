@@ -50,14 +50,16 @@ def train_variant(cfg, ds, facts, variant: str, logger) -> dict:
     rb, keep = make_bc_buffer(cfg, ds, variant)
     model = build_model(cfg, **{k: facts[k] for k in ("state_dim", "privileged_dim", "action_dim", "cameras",
                                                       "image_size", "instructions")})
-    rows = ds.data.select("observation", "action", ("next", "observation"))[keep.nonzero().flatten()]
+    rows = ds.data.select("observation", "action", "episode").to_tensordict()
     if variant == "filtered_mirror":  # normalise for the data the policy will see: both mirror images
         from bytemini.symmetry import make_symmetry
 
         from torchrl_grrl.data import MirrorTransform
 
-        rows = torch.cat([rows, MirrorTransform(make_symmetry(), p=1.0)(rows.clone())])
-    fit_model_normalizers(model, rows)
+        mirrored = MirrorTransform(make_symmetry(), p=1.0)(rows.clone())
+        mirrored["episode"] = rows["episode"] + int(rows["episode"].max()) + 1
+        rows, keep = torch.cat([rows, mirrored]), torch.cat([keep, keep])
+    fit_model_normalizers(model, rows, keep)
     model.to(device)
     norm = model.chunk_normalizer_module()
     loss = FlowMatchingChunkLoss(model.velocity_network())

@@ -37,7 +37,7 @@ def build_fitted_model(cfg, ds, facts):
     model = build_model(cfg, **{k: facts[k] for k in ("state_dim", "privileged_dim", "action_dim", "cameras",
                                                       "image_size", "instructions")})
     rows = teleop_rows(ds)
-    fit_model_normalizers(model, ds.data.select("observation", "action")[rows.nonzero().flatten()])
+    fit_model_normalizers(model, ds.data.select("observation", "action", "episode").to_tensordict(), rows)
     return model
 
 

@@ -244,3 +244,15 @@ def test_transforms():
     td = env.rollout(10)
     assert td.shape[0] == 5 and td["next", "truncated"][-1].item()
     assert td["next", "step_count"][-1].item() == 5
+
+
+def test_action_state_pairs_name_the_measured_pose():
+    from bytemini import ACTION_STATE_PAIRS
+
+    sim = ShoeLacingSim(config=TaskConfig(), seed=3)
+    obs = sim.reset()
+    hold = sim.hold_action()
+    a_idx, s_idx = map(list, zip(*ACTION_STATE_PAIRS))
+    # the hold action commands the measured pinch pose: its pose entries are those state entries
+    np.testing.assert_allclose(hold[a_idx], obs["state"][s_idx], atol=1e-5)
+    assert len(set(a_idx)) == 12 and not set(a_idx) & {6, 13, 14, 15, 16}  # grippers and base are absolute
