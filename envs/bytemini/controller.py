@@ -19,6 +19,8 @@ new one over the policy period, which keeps servo commands smooth.
 """
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
@@ -42,9 +44,10 @@ def rotvec_to_mat(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=float)
     # |v| as np.linalg.norm computes it, without its dispatch
     th = np.sqrt(np.add.reduce(v * v, axis=-1))[..., None, None]
-    K = np.zeros(v.shape[:-1] + (9,))
-    K[..., _K_IDX] = v[..., _K_SRC] * _K_SIGN  # the skew matrix [v]x, row-major
-    K = K.reshape(v.shape[:-1] + (3, 3))
+    # the skew matrix [v]x, row-major, in one gather; its diagonal is v_0 * 0
+    # (a signed zero), which gives the same matrix bitwise as exact zeros:
+    # it only ever meets 1 + (+-0) or a sum with a non-zero term or a +0
+    K = (v[..., _K_SRC] * _K_SIGN).reshape(v.shape[:-1] + (3, 3))
     small = th < 1e-8
     if small.any():
         ths = np.where(small, 1.0, th)
@@ -56,9 +59,8 @@ def rotvec_to_mat(v: np.ndarray) -> np.ndarray:
     return _EYE3 + a * K + b * (K @ K)
 
 
-_K_IDX = np.array([1, 2, 3, 5, 6, 7])
-_K_SRC = np.array([2, 1, 2, 0, 1, 0])
-_K_SIGN = np.array([-1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
+_K_SRC = np.array([0, 2, 1, 2, 0, 0, 1, 0, 0])
+_K_SIGN = np.array([0.0, -1.0, 1.0, 1.0, 0.0, -1.0, -1.0, 1.0, 0.0])
 
 
 def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
@@ -77,14 +79,25 @@ _EYE3 = np.eye(3)
 _solve = np.linalg._umath_linalg.solve
 
 
-def mat_to_rotvec(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix ``[3, 3]`` to a rotation vector (angle in ``[0, π]``)."""
+def mat_to_rotvec(R: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Rotation matrix ``[3, 3]`` to a rotation vector (angle in ``[0, π]``).
+
+    ``out``: a C-contiguous float64 ``[3]`` array to write into (returned).
+    """
     mujoco.mju_mat2Quat(_Q, np.ascontiguousarray(R, dtype=float).reshape(9))
     if _Q[0] < 0:
-        _Q[:] = -_Q
-    out = np.empty(3)
+        np.negative(_Q, out=_Q)
+    if out is None:
+        out = np.empty(3)
     mujoco.mju_quat2Vel(out, _Q, 1.0)
     return out
+
+
+def two_rows(arr: np.ndarray, starts, width: int) -> np.ndarray:
+    """``arr[starts[0] : starts[0] + width]`` and the same at ``starts[1]`` as one ``[2, width]`` view."""
+    a0, a1 = int(starts[0]), int(starts[1])
+    step = arr.strides[0]
+    return np.lib.stride_tricks.as_strided(arr[a0:], shape=(2, width), strides=((a1 - a0) * step, step))
 
 
 class DiffIKController:
@@ -128,26 +141,54 @@ class DiffIKController:
         self.hi = model.jnt_range[[[jid(f"{s}_{j}") for j in ARM_JOINTS] for s in SIDES], 1]
         self.finger_travel = float(model.jnt_range[jid("left_finger_pos"), 1])
         self.q_home = np.zeros((2, 7))
-        # preallocated buffers of the control tick (one Jacobian buffer, rows
-        # 0:3 translational and 3:6 rotational, filled in place by mj_jacSite)
-        self._jac = np.zeros((6, model.nv))
-        self._jacp, self._jacr = self._jac[:3], self._jac[3:]
+        # preallocated buffers of the control tick (one Jacobian buffer per
+        # arm, rows 0:3 translational and 3:6 rotational, filled in place by
+        # mj_jacSite)
+        self._jac = np.zeros((2, 6, model.nv))
         self._eye6 = np.eye(6)
         self._damp_eye6 = (self.damping**2) * self._eye6
         self._J = np.empty((2, 6, 7))
         self._e = np.empty((2, 6))
-        self._q = np.empty((2, 7))
+        self._quat = np.empty((2, 4))
+        self._A = np.empty((2, 6, 6))
         self._Rb = np.eye(3)
         self._p0 = np.zeros(3)
         self._site_i = [int(i) for i in self.site]
-        # the joints of a chain are consecutive in qpos / qvel (checked here)
-        for adr in (self.qadr, self.dadr, self.base_q, self.base_dof):
+        # the joints of a chain are consecutive in qpos / qvel, and so are the
+        # two pinch sites (checked here): the tick reads and writes them as
+        # strided views instead of gathering index arrays
+        for adr in (self.qadr, self.dadr, self.base_q, self.base_dof, self.site, self.act, self.finger_act, self.base_act):
             a = np.atleast_2d(adr)
             if not np.all(np.diff(a, axis=-1) == 1):
-                raise RuntimeError(f"DiffIKController: expected consecutive joint addresses, got {adr.tolist()}.")
+                raise RuntimeError(f"DiffIKController: expected consecutive model addresses, got {adr.tolist()}.")
         self._bq0 = int(self.base_q[0])
         self._q0 = [int(a[0]) for a in self.qadr]
         self._d0 = [int(a[0]) for a in self.dadr]
+        self._site0 = int(self.site[0])
+        self._bound = None  # the MjData the views below look into
+        # flat indices of each arm's 7 Jacobian columns in the [2, 6, nv] buffer,
+        # and the row weights (rotational rows in metres per radian)
+        nv = model.nv
+        self._jac_idx = np.array(
+            [[[(a * 6 + r) * nv + d0 + j for j in range(7)] for r in range(6)] for a, d0 in enumerate(self._d0)]
+        )
+        w = self.rotation_weight
+        self._jac_w = np.repeat([1.0, 1.0, 1.0, w, w, w], 7).reshape(6, 7)
+        self._grip_key, self._grip_ctrl = None, None
+
+    def _bind(self, data: mujoco.MjData) -> None:
+        """Views into ``data``'s buffers for the tick (valid while ``data`` lives)."""
+
+        self._bound = data
+        self._v_qpos = data.qpos
+        self._v_arm_q = two_rows(data.qpos, self.qadr[:, 0], 7)
+        self._v_ctrl_arm = two_rows(data.ctrl, self.act[:, 0], 7)
+        self._v_ctrl_finger = two_rows(data.ctrl, self.finger_act[:, 0], 2)
+        b0 = int(self.base_act[0])
+        self._v_ctrl_base = data.ctrl[b0 : b0 + 3]
+        s0 = self._site0
+        self._v_site_xpos = data.site_xpos[s0 : s0 + 2]
+        self._v_site_xmat = data.site_xmat[s0 : s0 + 2].reshape(2, 3, 3)
 
     # -- frames ---------------------------------------------------------------
     @staticmethod
@@ -163,8 +204,9 @@ class DiffIKController:
         ``base``: the :meth:`base_pose` of ``data`` when the caller has it.
         """
         p0, Rb = self.base_pose(data, self.base_q) if base is None else base
-        pos = (data.site_xpos[self.site] - p0) @ Rb
-        R = np.einsum("ji,njk->nik", Rb, data.site_xmat[self.site].reshape(2, 3, 3))
+        s0 = self._site0  # the two pinch sites are consecutive
+        pos = (data.site_xpos[s0 : s0 + 2] - p0) @ Rb
+        R = np.einsum("ji,njk->nik", Rb, data.site_xmat[s0 : s0 + 2].reshape(2, 3, 3))
         return pos, R
 
     # -- control --------------------------------------------------------------
@@ -186,46 +228,57 @@ class DiffIKController:
         """
         # Hot path (4 calls per policy step): the same float operations as the
         # plain formulation, without per-call allocation and index look-ups.
+        if data is not self._bound:
+            self._bind(data)
         m = self.model
-        x, y, yaw = data.qpos[self._bq0 : self._bq0 + 3]
-        c, s = np.cos(yaw), np.sin(yaw)
+        x, y, yaw = self._v_qpos[self._bq0 : self._bq0 + 3].tolist()
+        # Python floats: math.cos/sin are the libm calls numpy's float64
+        # cos/sin make (same values), without numpy scalars
+        c, s = math.cos(yaw), math.sin(yaw)
         Rb = self._Rb
         Rb[0, 0], Rb[0, 1], Rb[1, 0], Rb[1, 1] = c, -s, s, c
         p0 = self._p0
         p0[0], p0[1] = x, y
         w = self.rotation_weight
-        J, e, jac = self._J, self._e, self._jac
+        J, e, jac, quat = self._J, self._e, self._jac, self._quat
         target_pos, target_rot = np.asarray(target_pos, dtype=float), np.asarray(target_rot, dtype=float)
         # both arms at once: the stacked products equal the per-arm ones bitwise
-        e[:, :3] = p0 + (Rb @ target_pos[:, :, None])[..., 0] - data.site_xpos[self.site]
-        Rerr = Rb @ target_rot @ data.site_xmat[self.site].reshape(2, 3, 3).transpose(0, 2, 1)
+        np.subtract(p0 + (Rb @ target_pos[:, :, None])[..., 0], self._v_site_xpos, out=e[:, :3])
+        Rerr = Rb @ target_rot @ self._v_site_xmat.transpose(0, 2, 1)
         for a in range(2):
-            sid = self._site_i[a]
-            e[a, 3:] = w * mat_to_rotvec(Rerr[a])
-            mujoco.mj_jacSite(m, data, self._jacp, self._jacr, sid)
-            d0 = self._d0[a]
-            J[a] = jac[:, d0 : d0 + 7]
-            J[a, 3:] *= w
-        qpos = data.qpos
-        q = self._q
-        q[0] = qpos[self._q0[0] : self._q0[0] + 7]
-        q[1] = qpos[self._q0[1] : self._q0[1] + 7]
+            # mat_to_rotvec(Rerr[a]) written straight into the error vector
+            qa = quat[a]
+            mujoco.mju_mat2Quat(qa, Rerr[a].reshape(9))
+            if qa[0] < 0:
+                np.negative(qa, out=qa)
+            mujoco.mju_quat2Vel(e[a, 3:], qa, 1.0)
+            mujoco.mj_jacSite(m, data, jac[a, :3], jac[a, 3:], self._site_i[a])
+        e[:, 3:] *= w
+        # each arm's 7 columns in one gather, rotational rows times w (x 1.0 is exact)
+        np.multiply(np.take(jac.reshape(-1), self._jac_idx), self._jac_w, out=J)
+        q = self._v_arm_q
         # dq = n + J^T (J J^T + λ² I)^-1 (e - J n): DLS step plus the posture
         # term n projected (with the damped inverse) onto the null space.
         n = self.nullspace_gain * (self.q_home - q)
         Jt = J.transpose(0, 2, 1)
-        A = J @ Jt + self._damp_eye6
+        A = np.matmul(J, Jt, out=self._A)
+        A += self._damp_eye6
         rhs = (e - (J @ n[..., None])[..., 0])[..., None]
         # the gufunc behind np.linalg.solve (same LAPACK call): A is SPD, so
         # the singular-matrix error state np.linalg.solve sets up is not needed
         dq = n + (Jt @ _solve(A, rhs, signature="dd->d"))[..., 0]
         # np.minimum/maximum: np.clip's dispatch costs more than the math here
         dq = np.minimum(np.maximum(dq, -self.max_joint_step), self.max_joint_step)
-        data.ctrl[self.act] = np.minimum(np.maximum(q + dq, self.lo), self.hi)
-        # gripper: 0 closed (a small negative target squeezes), 1 open
-        g = np.minimum(np.maximum(gripper, 0.0), 1.0)
-        targets = -0.004 + (self.finger_travel + 0.004) * g
-        data.ctrl[self.finger_act] = targets[:, None]
+        np.minimum(np.maximum(q + dq, self.lo), self.hi, out=self._v_ctrl_arm)
+        # gripper: 0 closed (a small negative target squeezes), 1 open; the
+        # command changes once per policy step, so its targets are kept by value
+        g_key = np.asarray(gripper, dtype=float).tolist()
+        if g_key != self._grip_key:
+            g = np.minimum(np.maximum(np.asarray(gripper, dtype=float), 0.0), 1.0)
+            self._grip_ctrl = (-0.004 + (self.finger_travel + 0.004) * g)[:, None]
+            self._grip_key = g_key
+        self._v_ctrl_finger[...] = self._grip_ctrl
         # base: body-frame velocity to world-frame joint velocity targets
-        vx, vy, wz = base_vel
-        data.ctrl[self.base_act] = (Rb[0, 0] * vx + Rb[0, 1] * vy, Rb[1, 0] * vx + Rb[1, 1] * vy, wz)
+        vx, vy, wz = base_vel.tolist()
+        cb = self._v_ctrl_base
+        cb[0], cb[1], cb[2] = c * vx - s * vy, s * vx + c * vy, wz

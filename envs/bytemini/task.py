@@ -59,7 +59,7 @@ import numpy as np
 # headless by default: dm_control picks its GL backend at import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from .controller import DiffIKController, mat_to_rotvec, rotvec_to_mat, rotvec_to_quat
+from .controller import DiffIKController, mat_to_rotvec, rotvec_to_mat, rotvec_to_quat, two_rows
 from .robot import ARM_JOINTS, SIDES
 from .scene import SHOE_COLOURS, SHOE_SCALES, SceneGeometry, lace_body_names, scene_xml
 
@@ -200,6 +200,20 @@ class _Model:
             [[m.jnt_dofadr[m.joint(f"{s}_finger_{f}").id] for f in ("pos", "neg")] for s in SIDES]
         )
         self.shoe_geoms = np.array([i for i in range(m.ngeom) if m.geom_bodyid[i] == self.shoe_body])
+        # per-step reads as views into this model's MjData (it lives as long as
+        # the model): the arms' joint blocks and finger joints as [2, k] views,
+        # the lace polyline's bodies (all but the middle one, left tip -> right
+        # tip) and the ring sign of the inward axes (-y on the left row)
+        c, d = self.ctrl, self.data
+        self.v_arm_q = two_rows(d.qpos, c.qadr[:, 0], 7)
+        self.v_arm_qd = two_rows(d.qvel, c.dadr[:, 0], 7)
+        if not np.all(self.finger_q[:, 1] == self.finger_q[:, 0] + 1):
+            raise RuntimeError(f"bytemini: expected consecutive finger joints, got {self.finger_q.tolist()}.")
+        self.v_finger_q = two_rows(d.qpos, self.finger_q[:, 0], 2)
+        n = geom.lace_segments_per_side
+        self.poly_body = np.concatenate([self.lace_body[:n], self.lace_body[n + 1 :]])
+        ne = geom.num_eyelets
+        self.ring_sign = np.concatenate([np.full(ne, -1.0), np.ones(ne)])[:, None]
         self.upper_geoms = np.array([m.geom(n).id for n in ("upper", "toe")])
         self.nb = nb
         self.q_home = self._home_posture()
@@ -266,6 +280,7 @@ class ShoeLacingSim:
         self.action_dim = ACTION_DIM
         self._episode_ready = False
         self._others, self._others_for = None, None
+        self._rv = np.empty((3, 3))  # rotation-vector scratch of the observation
 
     # -- models ----------------------------------------------------------------
     def _get_model(self, size_index: int) -> _Model:
@@ -327,6 +342,7 @@ class ShoeLacingSim:
         self.target_eyelet = int(layout["target_eyelet"])
         self.target_ring = (1 - self.target_end) * self.geom.num_eyelets + self.target_eyelet
         self.instruction = self.instruction_text(layout["target_end"], self.target_eyelet)
+        self._target_onehots()
         self.steps = 0
         self.stages = np.zeros(len(STAGE_NAMES), dtype=bool)
         self.picker = -1
@@ -347,6 +363,13 @@ class ShoeLacingSim:
         obs = self._observation()
         self._last_obs = obs
         return obs
+
+    def _target_onehots(self) -> None:
+        """The target end and ring one-hots of the privileged observation (fixed per episode)."""
+        ne2 = 2 * self.geom.num_eyelets
+        self._onehots = np.zeros(2 + ne2, dtype=np.float32)
+        self._onehots[self.target_end] = 1.0
+        self._onehots[2 + self.target_ring] = 1.0
 
     @staticmethod
     def instruction_text(end: str, eyelet: int) -> str:
@@ -498,8 +521,8 @@ class ShoeLacingSim:
         self._target_pos = a2[:, 0:3].copy()
         self._target_R = rotvec_to_mat(a2[:, 3:6])
         rel = self._target_R @ self._prev_R.transpose(0, 2, 1)  # = per-arm products, bitwise
-        for k in range(2):
-            self._rel_rotvec[k] = mat_to_rotvec(rel[k])
+        mat_to_rotvec(rel[0], out=self._rel_rotvec[0])
+        mat_to_rotvec(rel[1], out=self._rel_rotvec[1])
         self._grip_cmd = a2[:, 6].copy()
         self._base_vel = a[14:17]
         self._tick = 0
@@ -588,33 +611,29 @@ class ShoeLacingSim:
 
     # -- geometry of the lace ----------------------------------------------------
     def _polyline_world(self) -> np.ndarray:
-        """26 lace points, left tip to right tip (world frame)."""
+        """22 lace points, left tip to right tip (world frame)."""
         d, mm = self.data, self.m
-        n = self.geom.lace_segments_per_side
-        xp = d.xpos[mm.lace_body]
-        out = np.empty((2 * n + 2, 3))
+        out = np.empty((mm.nb + 1, 3))
         out[0] = d.site_xpos[mm.tip_site[0]]
-        out[1 : n + 1] = xp[:n]  # l_n .. l_1 origins
-        out[n + 1 : 2 * n + 1] = xp[n + 1 :]  # r_1 .. r_n origins
+        np.take(d.xpos, mm.poly_body, axis=0, out=out[1:-1])  # l_n .. l_1, r_1 .. r_n origins
         out[-1] = d.site_xpos[mm.tip_site[1]]
         return out
 
     def _keypoints_world(self) -> None:
         self._kp = self._polyline_world()
         d, mm = self.data, self.m
-        self._ring_c = d.site_xpos[mm.eyelet_site].copy()
-        Rs = d.xmat[mm.shoe_body].reshape(3, 3)
-        ne = self.geom.num_eyelets
-        self._ring_n = np.empty((2 * ne, 3))
-        self._ring_n[:ne] = -Rs[:, 1]  # inward axes
-        self._ring_n[ne:] = Rs[:, 1]
+        self._ring_c = d.site_xpos[mm.eyelet_site]  # a gather: a copy
+        # inward axes: -y of the shoe on the left row, +y on the right row
+        self._ring_n = mm.ring_sign * d.xmat[mm.shoe_body].reshape(3, 3)[:, 1]
 
     def _crossings(self, kp: np.ndarray) -> np.ndarray:
         """Signed crossings ``[rings, pieces]`` of the polyline (oriented left tip -> right tip)."""
         rel = kp[None] - self._ring_c[:, None]  # [R, P+1, 3]
         s = (rel @ self._ring_n[:, :, None])[..., 0]
         sa, sb = s[:, :-1], s[:, 1:]
-        sign = np.where((sa < 0) & (sb >= 0), 1.0, np.where((sa >= 0) & (sb < 0), -1.0, 0.0))
+        # +1 from the back (< 0) to the front (>= 0) of the plane, -1 the other
+        # way, else 0 (the state is finite here: no NaN sides)
+        sign = np.subtract(sb >= 0, sa >= 0, dtype=float)
         # only the few pieces that cross a ring's plane need the in-ring test
         r, p = np.nonzero(sign)
         inside = np.zeros(sign.shape, dtype=bool)
@@ -652,11 +671,11 @@ class ShoeLacingSim:
     def _after_step(self):
         d, mm, g, cfg = self.data, self.m, self.geom, self.config
         self.steps += 1
-        finite = np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
         # MuJoCo resets a state it finds non-finite and counts a warning: any of
-        # them (or a runaway velocity) ends the episode as an instability
-        bad = (d.warning.number[_BAD_WARNING_IDX] > 0).any()
-        if not finite or bad or np.abs(d.qvel).max() > 200.0:
+        # them, a non-finite state or a runaway velocity ends the episode as an
+        # instability (max |x| is NaN or inf exactly when an entry is)
+        bad = d.warning.number[_BAD_WARNING_IDX].any()
+        if bad or not (np.abs(d.qpos).max() < np.inf and np.abs(d.qvel).max() <= 200.0):
             self.failure = 3
             self._episode_ready = False
             return self._last_obs, 0.0, True, False
@@ -683,15 +702,15 @@ class ShoeLacingSim:
         if others is None or self._others_for != (ne, T):
             others = self._others = np.array([r for r in range(2 * ne) if r not in lower and r != T])
             self._others_for = (ne, T)
-        tot_others = total[others]
-        threaded = bool(
-            laced and self._end_counts[e, T] == 1 and self._end_counts[1 - e, T] == 0 and not tot_others.any()
-        )
-        wrong = bool((tot_others != 0).any() or self._end_counts[1 - e, T] != 0)
+        others_crossed = bool(total[others].any())
+        ec = self._end_counts
+        threaded = bool(laced and ec[e, T] == 1 and ec[1 - e, T] == 0 and not others_crossed)
+        wrong = bool(others_crossed or ec[1 - e, T] != 0)
         # stages
         n = g.lace_segments_per_side
         end_lo = 0 if e == 0 else 2 * n + 1 - 5  # the 5 lace bodies at the end
-        holders = [a for a in range(2) if self._held[a] >= 0 and end_lo <= self._held[a] < end_lo + 5]
+        held = self._held.tolist()
+        holders = [a for a in range(2) if end_lo <= held[a] < end_lo + 5]
         if holders and not self.stages[0]:
             self.stages[0] = True
             self.picker = holders[0]
@@ -703,13 +722,13 @@ class ShoeLacingSim:
             self.stages[3] = True
         speed = np.abs(kp - self._prev_kp).max() / POLICY_DT
         self._prev_kp = kp  # a fresh array every step, never written in place
-        kz = kp[:, 2]
-        on_table = bool((kz > g.table_top - 0.01).all())
-        resting = bool(speed < 0.05 and (self._held < 0).all())
+        kz_min = kp[:, 2].min()  # all above / any below a height
+        on_table = bool(kz_min > g.table_top - 0.01)
+        resting = bool(speed < 0.05 and held[0] < 0 and held[1] < 0)
         success = threaded and resting and on_table
         if success:
             self.stages[4] = True
-        off_table = bool((kz < g.table_top - 0.08).any())
+        off_table = bool(kz_min < g.table_top - 0.08)
         self.failure = 0
         if tunnel:
             self.tunnel_events += 1
@@ -758,55 +777,48 @@ class ShoeLacingSim:
 
     # -- observations --------------------------------------------------------------
     def _observation(self) -> OrderedDict:
+        # Written straight into float32 arrays: the same rounding of the same
+        # float64 values as casting float64 arrays at the end.
         d, mm, c = self.data, self.m, self.m.ctrl
         base = c.base_pose(d, c.base_q)
         p0, Rb = base
-        st = np.empty(STATE_DIM)
+        st = np.empty(STATE_DIM, dtype=np.float32)
         qpos, qvel = d.qpos, d.qvel
         st[0:3] = qpos[c.base_q]
         bv = qvel[c.base_dof]
         st[3:5] = Rb[:2, :2].T @ bv[:2]
         st[5] = bv[2]
         pos, R = c.pinch_pose_base(d, base)
-        fq = mm.finger_q
-        for a in range(2):
-            o = 6 + 21 * a
-            q0, d0 = c._q0[a], c._d0[a]  # consecutive arm joints (checked by the controller)
-            st[o : o + 7] = qpos[q0 : q0 + 7]
-            st[o + 7 : o + 14] = qvel[d0 : d0 + 7]
-            st[o + 14 : o + 17] = pos[a]
-            st[o + 17 : o + 20] = mat_to_rotvec(R[a])
-            st[o + 20] = (qpos[fq[a, 0]] + qpos[fq[a, 1]]) / (2 * c.finger_travel)
-        pr = np.empty(self.privileged_dim)
-        kp = (self._kp - p0) @ Rb
+        arms = st[6:].reshape(2, 21)  # per arm: q, qd, pinch position, rotation vector, jaw
+        arms[:, 0:7] = mm.v_arm_q
+        arms[:, 7:14] = mm.v_arm_qd
+        arms[:, 14:17] = pos
+        rv = self._rv
+        mat_to_rotvec(R[0], out=rv[0])
+        mat_to_rotvec(R[1], out=rv[1])
+        arms[:, 17:20] = rv[:2]
+        fq = mm.v_finger_q
+        arms[:, 20] = (fq[:, 0] + fq[:, 1]) / (2 * c.finger_travel)
+        pr = np.empty(self.privileged_dim, dtype=np.float32)
         i = 3 * self.num_keypoints
-        pr[:i] = kp.reshape(-1)
+        pr[:i] = ((self._kp - p0) @ Rb).reshape(-1)
         ne2 = 2 * self.geom.num_eyelets
         pr[i : i + 3 * ne2] = ((self._ring_c - p0) @ Rb).reshape(-1)
         i += 3 * ne2
         pr[i : i + 3] = (d.xpos[mm.shoe_body] - p0) @ Rb
-        pr[i + 3 : i + 6] = mat_to_rotvec(Rb.T @ d.xmat[mm.shoe_body].reshape(3, 3))
+        pr[i + 3 : i + 6] = mat_to_rotvec(Rb.T @ d.xmat[mm.shoe_body].reshape(3, 3), out=rv[2])
         i += 6
         nb = mm.nb
-        for a in range(2):
-            h = self._held[a]
+        for h in self._held.tolist():
             pr[i] = float(h >= 0)
             pr[i + 1] = (2.0 * h / (nb - 1) - 1.0) if h >= 0 else 0.0
             i += 2
         pr[i : i + 2 * ne2] = self._end_counts.reshape(-1)
         i += 2 * ne2
-        pr[i : i + 2] = 0.0
-        pr[i + self.target_end] = 1.0
-        i += 2
-        pr[i : i + ne2] = 0.0
-        pr[i + self.target_ring] = 1.0
-        i += ne2
+        pr[i : i + 2 + ne2] = self._onehots  # target end, target ring
+        i += 2 + ne2
         pr[i:] = self.stages
-        return OrderedDict(
-            state=st.astype(np.float32),
-            privileged=pr.astype(np.float32),
-            stage_flags=self.stages.copy(),
-        )
+        return OrderedDict(state=st, privileged=pr, stage_flags=self.stages.copy())
 
     # -- full state (for mirroring and exact replays) -------------------------------
     def get_state(self) -> dict:
@@ -867,6 +879,7 @@ class ShoeLacingSim:
         self.target_eyelet = int(self.layout["target_eyelet"])
         self.target_ring = (1 - self.target_end) * self.geom.num_eyelets + self.target_eyelet
         self.instruction = self.instruction_text(self.layout["target_end"], self.target_eyelet)
+        self._target_onehots()
         self.steps = int(state["steps"])
         self.stages = np.array(state["stages"]).copy()
         self.picker = int(state["picker"])

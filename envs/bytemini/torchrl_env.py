@@ -46,6 +46,7 @@ from typing import Sequence
 import numpy as np
 import torch
 from tensordict import NonTensorData, TensorDict, TensorDictBase
+from tensordict.base import _is_tensor_collection
 from torchrl.data import Binary, Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
@@ -55,6 +56,72 @@ __all__ = ["ShoeLacingEnv", "ShoeLacingGymEnv", "CAMERAS", "register_gymnasium",
 
 CAMERAS = ("head", "left_wrist", "right_wrist")
 _NO_BATCH = torch.Size([])
+
+
+def _place(tree: dict, src: TensorDict, dst: TensorDict) -> bool:
+    """Set ``src``'s entries named by ``tree`` (nested key dict) into ``dst``.
+
+    ``_StepMDP._grab_and_place`` for plain TensorDicts: sub-dicts are filled
+    into ``dst``'s own (already copied) sub-TensorDict or a new empty one,
+    tensor collections (non-tensor data included) are copied, tensors are
+    shared. Returns False, having possibly written part of ``dst``, when an
+    entry is missing or not a plain TensorDict where one is needed.
+    """
+    entries = src._tensordict
+    for key, sub in tree.items():
+        val = entries.get(key)
+        if val is None:
+            return False
+        if sub is not None:
+            if type(val) is not TensorDict:
+                return False
+            out = dst._tensordict.get(key)
+            if out is None or out.batch_size != val.batch_size:
+                out = val.empty(batch_size=val.batch_size)
+            elif type(out) is not TensorDict:
+                return False
+            if not _place(sub, val, out):
+                return False
+            val = out
+        elif _is_tensor_collection(type(val)):
+            val = val.copy()
+        dst._set_str(key, val, validated=True, inplace=False, non_blocking=False)
+    return True
+
+
+class _LeanStepMDP:
+    """TorchRL's ``_StepMDP`` (``keep_other=True``) for plain TensorDicts.
+
+    The same result, built from the generic object's own key trees: every root
+    entry but the excluded ones (``"next"``, reward, done flags, ``"_reset"``),
+    containers copied and tensors shared, then the observation and done entries
+    of ``"next"`` placed on top. The generic version checks the type of every
+    entry for lazy stacks and non-tensor data, which costs about as much as the
+    rest of a TorchRL step here; any input it handles differently (lazy stacks,
+    missing entries, other TensorDict types) is passed on to it.
+    """
+
+    def __init__(self, generic):
+        self.generic = generic
+        self.drop = frozenset(generic.exclude_from_root)
+        self.tree = generic.keys_from_next
+        # a nested exclusion (or keep_other=False) needs the generic tree walk
+        self.enabled = generic.keep_other and all(v is None for v in generic.exclude_from_root.values())
+
+    def __call__(self, tensordict):
+        nxt = tensordict._tensordict.get("next") if type(tensordict) is TensorDict else None
+        if not self.enabled or type(nxt) is not TensorDict:
+            return self.generic(tensordict)
+        out = tensordict.empty()
+        drop = self.drop
+        for key, val in tensordict._tensordict.items():
+            if key not in drop:
+                if _is_tensor_collection(type(val)):
+                    val = val.copy()
+                out._set_str(key, val, validated=True, inplace=False, non_blocking=False)
+        if not _place(self.tree, nxt, out):
+            return self.generic(tensordict)
+        return out
 
 
 class _CameraRenderer:
@@ -231,12 +298,15 @@ class ShoeLacingEnv(EnvBase):
             )
         # float32 -> float64 is exact: the same values as a torch-side cast
         a = action.detach().cpu().numpy().astype(np.float64)
-        if not np.isfinite(a).all():
-            raise ValueError(f"ShoeLacingEnv.step: 'action' has non-finite entries at {np.nonzero(~np.isfinite(a))[0].tolist()}.")
         if self.action_bounds == "error":
+            if not np.isfinite(a).all():
+                raise ValueError(
+                    f"ShoeLacingEnv.step: 'action' has non-finite entries at {np.nonzero(~np.isfinite(a))[0].tolist()}."
+                )
             bad = np.nonzero((a < self.sim.action_low - 1e-6) | (a > self.sim.action_high + 1e-6))[0]
             if len(bad):
                 raise ValueError(f"ShoeLacingEnv.step: 'action' entries {bad.tolist()} are outside the action spec.")
+        # ShoeLacingSim.step refuses non-finite entries and clips to the bounds
         obs, reward, terminated, truncated = self.sim.step(a)
         out = self._pack(obs)
         out._set_str("reward", torch.from_numpy(np.array([reward], dtype=np.float32)), inplace=False, validated=True)
@@ -246,6 +316,24 @@ class ShoeLacingEnv(EnvBase):
             "done", torch.from_numpy(np.array([terminated or truncated])), inplace=False, validated=True
         )
         return out
+
+    # -- TorchRL step plumbing ------------------------------------------------------
+    def _step_proc_data(self, next_tensordict_out):
+        # _step writes the reward ([1]) and all three done flags ([1]) itself:
+        # EnvBase's reshaping and completion of missing done keys would be no-ops
+        if self.run_type_checks:
+            return super()._step_proc_data(next_tensordict_out)
+        return next_tensordict_out
+
+    @property
+    def _step_mdp(self):
+        # what step_and_maybe_reset, rollout and the collectors call per step;
+        # rebuilt with EnvBase's cached generic one (specs changed -> new trees)
+        generic = super()._step_mdp
+        lean = self.__dict__.get("_lean_step_mdp")
+        if lean is None or lean.generic is not generic:
+            lean = self.__dict__["_lean_step_mdp"] = _LeanStepMDP(generic)
+        return lean
 
     def _set_seed(self, seed: int | None) -> None:
         self.sim.seed(seed)

@@ -1,0 +1,74 @@
+"""ShoeLacingEnv's TorchRL fast paths give what EnvBase's generic code gives."""
+import pytest
+import torch
+from tensordict import NonTensorData, TensorDict
+from tensordict.utils import is_non_tensor
+from torchrl.envs import EnvBase
+
+from bytemini import ShoeLacingEnv
+
+
+def _leaves(td, prefix=()):
+    """(key path, leaf) in iteration order, containers included as markers."""
+    out = []
+    for k, v in td._tensordict.items():
+        path = prefix + (k,)
+        if isinstance(v, TensorDict):
+            out.append((path, "td", v.batch_size, v.device))
+            out += _leaves(v, path)
+        else:
+            out.append((path, v))
+    return out
+
+
+def _containers(td):
+    out = [td]
+    for v in td._tensordict.values():
+        if isinstance(v, TensorDict):
+            out += _containers(v)
+        elif is_non_tensor(v):
+            out.append(v)
+    return out
+
+
+def _assert_same_step_mdp(env, td):
+    generic = env._step_mdp.generic
+    fast, ref = env._step_mdp(td.copy()), generic(td.copy())
+    fl, rl = _leaves(fast), _leaves(ref)
+    assert [x[0] for x in fl] == [x[0] for x in rl]  # same keys, same order
+    for f, r in zip(fl, rl):
+        if len(f) == 4:
+            assert f[1:] == r[1:]
+        elif isinstance(r[1], torch.Tensor):
+            assert f[1] is r[1], f[0]  # tensors are shared, never copied
+        else:
+            assert is_non_tensor(f[1]) and f[1].data == r[1].data and f[1].batch_size == r[1].batch_size
+    assert fast.batch_size == ref.batch_size and fast.device == ref.device
+    # containers and non-tensor entries are fresh copies, as in the generic version
+    sources = {id(c) for c in _containers(td)}
+    assert not any(id(c) in sources for c in _containers(fast))
+
+
+@pytest.mark.parametrize("pixels", [False, True])
+def test_lean_step_mdp_matches_torchrl(pixels):
+    env = ShoeLacingEnv(seed=0, pixels=pixels, image_size=16)
+    td = env.reset()
+    td = env.step(td.set("action", env.action_spec.rand()))
+    _assert_same_step_mdp(env, td)
+    # extra entries of a policy (tensor, nested, non-tensor) ride along
+    extra = td.copy()
+    extra["logits"] = torch.zeros(3)
+    extra["policy"] = TensorDict({"h": torch.ones(2)}, batch_size=[])
+    extra["note"] = NonTensorData("x", batch_size=[])
+    extra["observation", "extra"] = torch.ones(1)  # kept: next's entries go on top of the root copy
+    _assert_same_step_mdp(env, extra)
+    # an input the lean path does not handle (an entry missing) goes to the generic one
+    _assert_same_step_mdp(env, td.exclude(("next", "stage_flags")))
+
+
+def test_step_proc_data_is_a_no_op_on_the_step_output():
+    env = ShoeLacingEnv(seed=0)
+    env.reset()
+    out = env._step(TensorDict({"action": env.action_spec.rand()}, batch_size=[]))
+    ref = EnvBase._step_proc_data(env, out.copy())
+    assert _leaves(ref) == _leaves(out)
