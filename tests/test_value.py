@@ -108,3 +108,24 @@ def test_bad_support(kwargs, match):
 def test_bad_atom_dimension():
     with pytest.raises(ValueError, match="num_atoms=51"):
         CategoricalSupport().mean(torch.zeros(3, 7))
+
+
+def test_init_head_starts_the_distribution_at_the_value():
+    from torch import nn
+
+    from torchrl_grrl.modules.mlp_chunk import MLPChunkCritic
+
+    support = CategoricalSupport(num_atoms=51)
+    torch.manual_seed(0)
+    x = torch.randn(64, 8) * 3
+    for value in (0.0, 0.3, 1.0):
+        head = support.init_head(nn.Linear(8, 51), value)
+        means = support.mean(head(x))
+        # near the value for any input (the half-Gaussian at an edge sits ~1.6 atoms inside)
+        assert (means - value).abs().max() < 0.06
+    critic = MLPChunkCritic(5, 2, 4, num_atoms=51, hidden=(16,), init_value=0.0)
+    assert support.mean(critic(torch.randn(10, 5), torch.randn(10, 4, 2))).max() < 0.06
+    with pytest.raises(ValueError, match="outside"):
+        support.init_head(nn.Linear(8, 51), 1.5)
+    with pytest.raises(ValueError, match="51 atoms"):
+        support.init_head(nn.Linear(8, 11), 0.5)

@@ -163,3 +163,37 @@ class CategoricalSupport(nn.Module):
     def two_hot(self, target: Tensor) -> Tensor:
         """Two-hot encoding of scalar targets (saturating outside the support)."""
         return two_hot_encode(target, self.atoms)
+
+    @torch.no_grad()
+    def init_head(self, layer: nn.Linear, value: float, *, sigma_ratio: float = 2.0,
+                  weight_scale: float = 0.1) -> nn.Linear:
+        """Initialise a logits layer so that its distribution starts near ``value``.
+
+        The bias becomes the log of the HL-Gauss histogram of ``value`` and the
+        weights are scaled by ``weight_scale``. A sparse-reward critic started
+        at ``value=0`` only has to raise values toward the reward: from a default
+        init (mean ≈ the support's middle) the bias decays by only ``γ^H`` per
+        target generation, which takes about ``T / H`` generations to wash out
+        over ``T``-step episodes.
+
+        Examples:
+            >>> import torch
+            >>> from torch import nn
+            >>> support = CategoricalSupport(num_atoms=51)
+            >>> head = support.init_head(nn.Linear(8, 51), 0.0)
+            >>> bool(support.mean(head(torch.randn(4, 8))).max() < 0.1)
+            True
+        """
+        if layer.out_features != self.num_atoms:
+            raise ValueError(
+                f"CategoricalSupport.init_head: the layer has {layer.out_features} outputs, the support "
+                f"{self.num_atoms} atoms."
+            )
+        if not self.v_min <= float(value) <= self.v_max:
+            raise ValueError(f"CategoricalSupport.init_head: value {value} is outside [{self.v_min}, {self.v_max}].")
+        probs = self.hl_gauss(torch.tensor(float(value), dtype=torch.float64), sigma_ratio)
+        layer.weight.mul_(weight_scale)
+        if layer.bias is None:
+            raise ValueError("CategoricalSupport.init_head: the layer has no bias.")
+        layer.bias.copy_(probs.clamp_min(1e-4).log().to(layer.bias))
+        return layer

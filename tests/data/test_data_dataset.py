@@ -195,6 +195,19 @@ def test_storage_with_slice_sampler_and_instructions(tmp_path):
     assert s.get("language_instruction").tolist() == [[f"task {int(e)}"] * 3 for e in ep[:, 0]]
 
 
+def test_storage_of_selected_columns_in_memory(tmp_path):
+    import pytest
+
+    ds = TrajectoryDataset.create(tmp_path / "d", [make_traj(6), make_traj(5, 1)],
+                                  [TrajectoryMetadata(f"task {i}", True) for i in range(2)])
+    st = ds.storage(["action", "episode"], in_memory=True)
+    rows = st.get(torch.arange(len(st)))
+    assert set(rows.keys(True, True)) == {"action", "episode"}
+    assert (rows["action"] == ds.data["action"]).all() and not rows.is_memmap()
+    with pytest.raises(KeyError, match="no column"):
+        ds.storage(["action", "not_a_column"])
+
+
 # ---------------------------------------------------------------- kill during write
 CHILD = textwrap.dedent("""
     import os, sys, time, torch

@@ -265,6 +265,23 @@ def test_td3_mode_without_bc(slices):
     assert out["lmbd"] == 1
 
 
+def test_bc_term_is_measured_in_action_scale_units(slices):
+    base = make_loss()(slices)["bc_loss"]
+    # one scale for all dims divides the squared error by scale², a per-dim scale weighs each dim
+    torch.testing.assert_close(make_loss(action_scale=0.5)(slices)["bc_loss"], base / 0.25)
+    loss = make_loss(action_scale=torch.tensor([1.0, 2.0]))
+    with torch.no_grad():
+        pi = loss.actor_network(slices.select(*loss.actor_network.in_keys).clone())["vla_action", "chunk"]
+    diff = (pi - slices["vla_action", "chunk"]) / torch.tensor([1.0, 2.0])
+    valid = ~slices["action_is_pad"]
+    expected = ((diff.pow(2).mean(-1) * valid).sum(-1) / valid.sum(-1))[valid[..., 0]].mean()
+    torch.testing.assert_close(loss(slices)["bc_loss"], expected)
+    with pytest.raises(ValueError, match="action_scale"):
+        make_loss(action_scale=0.0)
+    with pytest.raises(ValueError, match="action_scale has 3 entries"):
+        make_loss(action_scale=torch.ones(3))(slices)
+
+
 def test_lambda_is_clamped(slices):
     assert make_loss(alpha=1e6, max_lmbd=7.0)(slices)["lmbd"] == 7.0
 

@@ -36,7 +36,7 @@ from torchrl_grrl.data.progress import (
     suboptimal_mask,
     window_max_drop,
 )
-from torchrl_grrl.data.replay import DualReplayBuffer, ON_POLICY_KEY, VERSION_KEY
+from torchrl_grrl.data.replay import DualReplayBuffer, MarkSliceEnds, ON_POLICY_KEY, VERSION_KEY
 from torchrl_grrl.data.symmetry import SignedPermutation, Symmetry
 
 __all__ = [
@@ -63,6 +63,7 @@ __all__ = [
     "suboptimal_mask",
     "window_max_drop",
     "DualReplayBuffer",
+    "MarkSliceEnds",
     "ON_POLICY_KEY",
     "VERSION_KEY",
     "SignedPermutation",

@@ -679,13 +679,29 @@ class TrajectoryDataset:
     def instructions(self) -> list[str]:
         return [m.instruction for m in self._metadata]
 
-    def storage(self) -> TensorStorage:
-        """A TorchRL :class:`~torchrl.data.TensorStorage` over the memory-mapped rows (no copy).
+    def storage(self, keys=None, *, in_memory: bool = False) -> TensorStorage:
+        """A TorchRL :class:`~torchrl.data.TensorStorage` over the rows.
 
         Use it with any TorchRL sampler, e.g. ``TensorDictReplayBuffer(
         storage=ds.storage(), sampler=SliceSampler(..., traj_key="episode"))``.
+
+        Args:
+            keys (list of NestedKey, optional): only these columns (a sample then
+                gathers nothing else; much faster with many columns). All by default.
+
+        Keyword Args:
+            in_memory (bool): copy the (selected) columns into RAM instead of
+                reading the memory-mapped files on every sample. Defaults to ``False``.
         """
-        return TensorStorage(self.data)
+        data = self.data
+        if keys is not None:
+            missing = [k for k in keys if k not in data.keys(True, True) and k not in data.keys(True)]
+            if missing:
+                raise KeyError(f"TrajectoryDataset.storage: no column(s) {missing} in {str(self.root)!r}.")
+            data = data.select(*keys)
+        if in_memory:
+            data = data.to_tensordict()
+        return TensorStorage(data)
 
     def iter_blocks(self, block_size: int, *, lookahead: int = 0) -> Iterator[tuple[int, TensorDict]]:
         """Yield ``(start, rows[start : start + block_size + lookahead])`` over the dataset.

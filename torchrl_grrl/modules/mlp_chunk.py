@@ -30,6 +30,10 @@ class MLPChunkCritic(nn.Module):
         num_atoms (int): logits per head. Defaults to 51.
         hidden (sequence of int): hidden sizes. Defaults to ``(256, 256)``.
         activation (type): activation class. Defaults to ``nn.ReLU``.
+        init_value (float, optional): start every head's distribution near this
+            value of the ``[0, 1]`` support (see
+            :meth:`~torchrl_grrl.value.CategoricalSupport.init_head`); ``0`` suits a
+            sparse success reward. Defaults to ``None`` (PyTorch's default init).
 
     Examples:
         >>> import torch
@@ -47,6 +51,7 @@ class MLPChunkCritic(nn.Module):
         num_atoms: int = 51,
         hidden: Sequence[int] = (256, 256),
         activation: type[nn.Module] = nn.ReLU,
+        init_value: float | None = None,
     ) -> None:
         super().__init__()
         self.obs_dim, self.action_dim, self.horizon = obs_dim, action_dim, horizon
@@ -56,6 +61,10 @@ class MLPChunkCritic(nn.Module):
             num_cells=list(hidden),
             activation_class=activation,
         )
+        if init_value is not None:
+            from torchrl_grrl.value import CategoricalSupport
+
+            CategoricalSupport(num_atoms=num_atoms).init_head(self.net[-1], init_value)
         causal = torch.ones(horizon, horizon).tril()  # [head j, action i]: i <= j
         self.register_buffer("causal", causal.unsqueeze(-1), persistent=False)
         self.register_buffer("head_code", torch.eye(horizon), persistent=False)

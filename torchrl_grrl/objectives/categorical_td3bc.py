@@ -101,6 +101,12 @@ class CategoricalTD3BCLoss(LossModule):
         alpha (float or None): TD3+BC's α; ``None`` gives plain TD3. Defaults to 2.5.
         bc_coef (float): weight of the BC term. Defaults to 1.0.
         max_lmbd (float): upper clamp of ``λ``. Defaults to 100.
+        action_scale (float or Tensor): per-dimension units ``[A]`` (or one float) in
+            which the BC term measures ``‖π(s) − a‖²``, i.e. ``((π(s) − a) / scale)²``.
+            TD3+BC assumes actions in ``[-1, 1]``: pass ``(high − low) / 2`` or the
+            data's action std when actions are raw (metres, radians); with raw
+            units of a few cm the BC term is ~1e-4 and ``λ Q`` dominates, driving
+            the actor (and the bootstrap) out of the data. Defaults to ``1.0``.
         action_spec (TensorSpec, optional) / bounds (tuple, optional): clamp the
             smoothed target actions (per-step ``[A]`` or per-chunk ``[H, A]``).
             Neither: no clamp.
@@ -217,6 +223,7 @@ class CategoricalTD3BCLoss(LossModule):
         alpha: float | None = 2.5,
         bc_coef: float = 1.0,
         max_lmbd: float = 100.0,
+        action_scale: float | torch.Tensor = 1.0,
         action_spec: TensorSpec | None = None,
         bounds: tuple | None = None,
         delay_actor: bool = True,
@@ -247,6 +254,13 @@ class CategoricalTD3BCLoss(LossModule):
         self.alpha = alpha
         self.bc_coef = float(bc_coef)
         self.max_lmbd = float(max_lmbd)
+        action_scale = torch.as_tensor(action_scale, dtype=torch.float32)
+        if action_scale.dim() > 1 or not torch.isfinite(action_scale).all() or not (action_scale > 0).all():
+            raise ValueError(
+                "CategoricalTD3BCLoss: action_scale must be a positive finite float or a 1-D tensor [A], "
+                f"got {action_scale.tolist()}."
+            )
+        self.register_buffer("action_scale", action_scale)
         self.num_qvalue_nets = int(num_qvalue_nets)
         self.delay_actor = delay_actor
         self.delay_qvalue = delay_qvalue
@@ -502,7 +516,12 @@ class CategoricalTD3BCLoss(LossModule):
             logits = self.qvalue_network(critic_in).get(self.tensor_keys.value_logits)
         check_trailing(logits, (chunk.shape[-2], self.support.num_atoms), type(self).__name__, "the critic logits")
         value = self.support.mean(logits[..., -1, :])  # [*B, T]
-        squared = (policy_chunk - chunk).pow(2).mean(-1)
+        if self.action_scale.dim() and self.action_scale.shape[-1] != chunk.shape[-1]:
+            raise ValueError(
+                f"{type(self).__name__}: action_scale has {self.action_scale.shape[-1]} entries, the chunk's "
+                f"actions {chunk.shape[-1]}."
+            )
+        squared = ((policy_chunk - chunk) / self.action_scale).pow(2).mean(-1)
         bc = (squared * valid).sum(-1) / valid.sum(-1).clamp_min(1)
         if self.alpha is None:
             lmbd = torch.ones((), device=value.device, dtype=value.dtype)
