@@ -255,6 +255,18 @@ class ScriptedTeleoperator:
         for _ in range(steps):
             self._emit(label)
 
+    def _settle(self, arm: int, label: int = 0, tol: float = 0.002, max_steps: int = 25) -> None:
+        """Hold still until the pinch point has caught up with the hand command.
+
+        The arm lags a fast move by up to ~1 cm; closing the jaws before it
+        has arrived grasps above a lace lying low (a missed grasp).
+        """
+        site = self.sim.m.ctrl.site[arm]
+        for _ in range(max_steps):
+            if np.linalg.norm(self.sim.data.site_xpos[site] - self.hands[arm].pos) < tol:
+                return
+            self._emit(label)
+
     # -- facts -------------------------------------------------------------------
     def _info(self):
         return self.sim.privileged_info()
@@ -326,9 +338,11 @@ class ScriptedTeleoperator:
             p, yaw = self._grasp_point(e)
             above = p + np.array([0.0, 0.0, 0.06])
             self._move({arm: (above, yaw, self.approach_open)}, 1.4, label)
+            self._settle(arm, label)
             p, yaw = self._grasp_point(e)
             z = max(p[2] + 0.003, top + 0.006)
             self._move({arm: (np.array([p[0], p[1], z]), yaw, self.approach_open)}, 0.6, label, hesitate=attempt == 0)
+            self._settle(arm, label)
             self._move({arm: (self.hands[arm].pos, yaw, 0.0)}, 0.25, label, hesitate=False)
             self._wait(6, label)
             held = self.sim.privileged_info()["held"][arm]
@@ -386,12 +400,16 @@ class ScriptedTeleoperator:
                 self._move({arm: (h.pos - 0.8 * lateral, yaw, 0.0)}, 0.25, label, hesitate=False)
             miss = self.noise.miss_prob > 0 and self.rng.uniform() < self.noise.miss_prob
             aim = np.zeros(3)
-            if miss:
-                side = np.cross(n, [0.0, 0.0, 1.0])
-                ang = self.rng.uniform(0, 2 * np.pi)
-                aim = self.noise.miss_offset * (np.cos(ang) * side + np.sin(ang) * np.array([0, 0, 1.0]))
             start = self.hands[arm].pos.copy()
             t0 = len(self._steps)
+            if miss:
+                # aimed off before the push, above or beside-and-above the ring
+                # (the tip passes over its rim, clear of the neighbouring rings
+                # and the shoe), so that the attempt really misses
+                side = np.cross(n, [0.0, 0.0, 1.0])
+                ang = self.rng.uniform(0.25 * np.pi, 0.75 * np.pi)
+                aim = self.noise.miss_offset * (np.cos(ang) * side + np.sin(ang) * np.array([0, 0, 1.0]))
+                self._move({arm: (start + aim, yaw, 0.0)}, 0.3, 3, hesitate=False)
             # the tip ends tip_past beyond the plane: short of the opposite row
             push = start + n * (0.015 + self.tip_past) + aim
             self._move({arm: (push, yaw, 0.0)}, 1.0, 3 if miss else label)
@@ -443,6 +461,7 @@ class ScriptedTeleoperator:
             for dz in (0.02, 0.002):  # descend in two stages, re-aiming at the lace
                 target = self._take_point(e, c, n)
                 self._move({rec: (target + np.array([0, 0, dz]), yaw, self.approach_open)}, 0.35, label, hesitate=False)
+            self._settle(rec, label)
             self._move({rec: (self.hands[rec].pos, yaw, 0.0)}, 0.25, label, hesitate=False)
             self._wait(4, label)
             if self._info()["held"][rec] >= 0:
