@@ -13,7 +13,10 @@ Usage::
 
 Ends with one JSON line: ``clean_success_rate``, ``noisy_success_rate``,
 ``retry_episode_fraction`` (noisy episodes with at least one retry keyframe),
-plus per-stage rates and label statistics.
+``clean_retry_episode_fraction`` (the same for the clean operator, whose
+retries are not the noise knobs' doing), plus per-stage rates, label
+statistics and the clean success on the crossed-ends and rotated-shoe
+episodes (``[episodes, rate]``).
 """
 from __future__ import annotations
 
@@ -28,7 +31,13 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from bytemini import STAGE_NAMES, ShoeLacingEnv, TaskConfig  # noqa: E402
-from bytemini.teleop import LABEL_CODES, REASON_KEY, TeleopNoise, collect_episode  # noqa: E402
+from bytemini.teleop import LABEL_CODES, REASON_KEY, ScriptedTeleoperator, TeleopNoise, collect_episode  # noqa: E402
+
+
+def _rate(metas, pick):
+    """(episodes, success rate) of the episodes whose layout ``pick`` selects."""
+    sel = [m["success"] for m in metas if pick(m["layout"])]
+    return len(sel), (float(np.mean(sel)) if sel else None)
 
 
 def run(noise: TeleopNoise, seeds, config: TaskConfig):
@@ -52,6 +61,10 @@ def run(noise: TeleopNoise, seeds, config: TaskConfig):
         "label_counts": {LABEL_CODES[int(c)]: int((reasons == c).sum()) for c in torch.unique(reasons)},
         "env_steps_per_s": steps / wall,
     }
+    # the layouts that need more than the plain approach (difficulty > 0)
+    face_tol = ScriptedTeleoperator.face_tol
+    stats["crossed_ends"] = _rate(metas, lambda lay: lay.get("crossed_ends") is not None)
+    stats["rotated"] = _rate(metas, lambda lay: abs(lay["shoe_pose"][2]) > face_tol)
     return episodes, metas, stats
 
 
@@ -92,6 +105,8 @@ def main():
               f"mean length {st['mean_steps']:.0f} steps  suboptimal steps {st['suboptimal_step_fraction']:.3f}")
         print(" " * 19 + "stages " + ", ".join(f"{k} {v:.2f}" for k, v in st["stage_rates"].items()))
         print(" " * 19 + f"failures {st['failures']}  labels {st['label_counts']}")
+        print(" " * 19 + "success on crossed ends {1} ({0} episodes), on rotated shoes {3} ({2} episodes)".format(
+            *st["crossed_ends"], *st["rotated"]))
     ratio = noisy["success_rate"] / max(clean["success_rate"], 1e-9)
     print(f"noisy / clean success ratio: {ratio:.3f}")
     if args.out:
@@ -108,6 +123,8 @@ def main():
         "clean_stage_rates": clean["stage_rates"],
         "noisy_stage_rates": noisy["stage_rates"],
         "noisy_suboptimal_step_fraction": round(noisy["suboptimal_step_fraction"], 4),
+        "clean_crossed_ends_episodes_success": list(clean["crossed_ends"]),
+        "clean_rotated_episodes_success": list(clean["rotated"]),
         "episodes": args.episodes,
         "difficulty": args.difficulty,
     }))

@@ -239,6 +239,8 @@ class PhysicsMirror:
         lay["shoe_pose"] = (x, -y, -yaw)
         lay["lace_curvature"] = tuple(lay["lace_curvature"])[::-1]
         lay["target_end"] = SIDES[1 - SIDES.index(lay["target_end"])]
+        if lay.get("crossed_ends") is not None:  # the other end lies on top
+            lay["crossed_ends"] = SIDES[1 - SIDES.index(lay["crossed_ends"])]
         out["layout"] = lay
         out["picker"] = 1 - state["picker"] if state["picker"] >= 0 else -1
         if "laced_total" in state:  # oriented counts flip sign, rows swap

@@ -104,7 +104,10 @@ class TaskConfig:
 
     Keyword Args:
         difficulty (float): in [0, 1]; scales the shoe-pose and lace-layout
-            randomisation and the chance of a far-away or rotated shoe.
+            randomisation and the chances of a far-away or rotated shoe and
+            of crossed ends (the two free ends laid crossing in front of the
+            toe, probability ``0.25 * difficulty``; never at 0, where the
+            layouts are repeatable).
         target_eyelets (tuple of int): eyelet indices an instruction may name
             (0 is the lower eyelet the lace already goes through).
         target_ends (tuple of str): lace ends an instruction may name.
@@ -266,7 +269,7 @@ class ShoeLacingSim:
         self.config = config or TaskConfig()
         self.geom = self.config.geometry
         self._models: dict[int, _Model] = {}
-        self.rng = np.random.default_rng(seed)
+        self.seed(seed)
         self._size_index = 1
         self.m = self._get_model(1)
         lo = [0.15, -0.55, 0.70, -np.pi, -np.pi, -np.pi, 0.0]
@@ -298,6 +301,9 @@ class ShoeLacingSim:
 
     def seed(self, seed: int | None) -> None:
         self.rng = np.random.default_rng(seed)
+        # a second, independent stream for the randomisations added later
+        # (crossed ends): the layouts drawn from ``rng`` stay what they were
+        self._extra_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
 
     # -- episode ---------------------------------------------------------------
     def reset(self, *, options: dict | None = None) -> OrderedDict:
@@ -321,7 +327,10 @@ class ShoeLacingSim:
         sx, sy, syaw = layout["shoe_pose"]
         d.qpos[self.m.shoe_qadr : self.m.shoe_qadr + 3] = (sx, sy, self.geom.table_top)
         d.qpos[self.m.shoe_qadr + 3 : self.m.shoe_qadr + 7] = (np.cos(syaw / 2), 0.0, 0.0, np.sin(syaw / 2))
-        self._lay_lace(np.array([sx, sy, self.geom.table_top]), _rotz(syaw), layout["lace_curvature"])
+        crossed = layout["crossed_ends"]
+        if crossed not in (None, *SIDES):
+            raise ValueError(f"ShoeLacingSim.reset: crossed_ends must be None, 'left' or 'right', got {crossed!r}.")
+        self._lay_lace(np.array([sx, sy, self.geom.table_top]), _rotz(syaw), layout["lace_curvature"], crossed)
         mujoco.mj_forward(m, d)
         self._held = np.full(2, -1)
         self._grip_cmd = np.ones(2)
@@ -386,14 +395,21 @@ class ShoeLacingSim:
             sx += r.uniform(0.06, 0.14)
         if r.uniform() < 0.3 * dif:  # rotated
             syaw += r.choice([-1.0, 1.0]) * r.uniform(0.25, 0.5)
-        return {
+        layout = {
             "size_index": int(r.integers(len(SHOE_SCALES))),
             "colour_index": int(r.integers(len(SHOE_COLOURS))),
             "shoe_pose": (float(sx), float(sy), float(syaw)),
             "lace_curvature": tuple(float(k) for k in dif * r.uniform(-3.0, 3.0, size=2)),
             "target_end": str(r.choice(self.config.target_ends)),
             "target_eyelet": int(r.choice(self.config.target_eyelets)),
+            # crossed ends: None, or the end lying on top where they cross
+            "crossed_ends": None,
         }
+        if dif > 0:  # never drawn at difficulty 0 (repeatable layouts)
+            x = self._extra_rng
+            if x.uniform() < 0.25 * dif:
+                layout["crossed_ends"] = str(x.choice(SIDES))
+        return layout
 
     def _lace_path(self, scale: float, kappa: float, sgn: float) -> np.ndarray:
         """Dense polyline (shoe frame) of one half, from the shoe midline outward."""
@@ -447,12 +463,50 @@ class ShoeLacingSim:
             cur = nxt
         return np.array(out)
 
-    def _lay_lace(self, shoe_p: np.ndarray, shoe_R: np.ndarray, kappa) -> None:
+    def _crossed_lace_path(self, scale: float, sgn: float, on_top: bool) -> np.ndarray:
+        """Dense polyline (shoe frame) of one half whose end crosses the other end.
+
+        The half leaves its lower eyelet and drops to the table as usual, then
+        curves toward the toe and across the shoe's midline in front of it at
+        60 degrees (the mirrored half crosses it there: an X). The end on top
+        is laid one lace thickness higher and settles onto the other.
+        """
+        g = self.geom
+        x0 = scale * g.eyelet_x0
+        zl = g.eyelet_height
+        r = g.lace_radius + 0.0005
+        ye = scale * g.eyelet_row_y + 0.015
+        rho = 0.02
+        pts = [np.array([x0, 0.0, zl]), np.array([x0, ye, zl])]
+        for t in np.linspace(0, np.pi / 2, 12)[1:]:  # outward -> down
+            pts.append(np.array([x0, ye + rho * np.sin(t), zl - rho + rho * np.cos(t)]))
+        yd = ye + rho
+        pts.append(np.array([x0, yd, r + rho]))
+        z_table = r + (2 * g.lace_radius + 0.001 if on_top else 0.0)
+        for t in np.linspace(0, np.pi / 2, 12)[1:]:  # down -> toward the toe on the table
+            pts.append(np.array([x0 + rho - rho * np.cos(t), yd, z_table + rho - rho * np.sin(t)]))
+        # a right turn of radius R (clear of the toe for every shoe size) down
+        # to heading -60 deg, then straight across the midline
+        R, heading, ds = 0.065, 0.0, 0.002
+        p = pts[-1].copy()
+        for _ in range(300):
+            if heading > -np.pi / 3:
+                heading = max(heading - ds / R, -np.pi / 3)
+            p = p + ds * np.array([np.cos(heading), np.sin(heading), 0.0])
+            pts.append(p.copy())
+        path = np.array(pts)
+        path[:, 1] *= sgn
+        return path
+
+    def _lay_lace(self, shoe_p: np.ndarray, shoe_R: np.ndarray, kappa, crossed: str | None = None) -> None:
         g, d, mm = self.geom, self.data, self.m
         n, L = g.lace_segments_per_side, g.lace_segment
         halves = []
         for h, sgn in enumerate((1.0, -1.0)):
-            path = self._lace_path(mm.scale, kappa[h], sgn)
+            if crossed is None:
+                path = self._lace_path(mm.scale, kappa[h], sgn)
+            else:
+                path = self._crossed_lace_path(mm.scale, sgn, on_top=SIDES[h] == crossed)
             start = path[0] + np.array([0.0, sgn * L / 2, 0.0])
             pts = np.vstack([start, self._chain_points(path, start, n)])  # n + 1 points
             halves.append(shoe_p + pts @ shoe_R.T)

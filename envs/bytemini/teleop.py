@@ -3,9 +3,13 @@
 The planner reads privileged simulator facts (lace keypoints, eyelet poses,
 grasps) and completes the task the way a teleoperator would:
 
-1. drive the base closer if the shoe is far;
-2. the arm on the end's side (the *inserter*) picks the instructed end just
-   behind its stiff tip, top-down, jaws across the lace;
+1. turn the base to face the shoe if it is rotated (more than ``face_tol``),
+   then drive the base closer if the shoe is far (closer still when crossed
+   ends lie in front of the toe, out of comfortable reach);
+2. the arm on the side where the instructed end lies (the *inserter*: the
+   end's own side, the other one with crossed ends) picks it just behind its
+   stiff tip, top-down, jaws across the lace, once the arm has arrived above
+   and at the grasp point (it lags fast moves);
 3. carries it over the shoe to the outside of the target eyelet, aligns the
    tip with the eyelet axis (closing the loop on the observed tip position),
    and pushes it through (outside -> inside); a miss backs off and retries;
@@ -137,17 +141,22 @@ class ScriptedTeleoperator:
     take_at: float = 0.027  # where the receiver takes the end, past the eyelet (m)
     approach_open: float = 0.55  # jaw opening when reaching for the lace (narrow: misses the rest of it)
     tempo: float = 0.7  # scales every motion's duration
+    reach_x: float = 0.5  # farthest comfortable grasp point ahead of the base (m)
+    face_tol: float = 0.3  # shoe yaw (rad) beyond which the operator turns the base to face it
 
     def __post_init__(self):
         self.rng = np.random.default_rng(self.seed)
 
     # -- plumbing --------------------------------------------------------------
-    def run(self, env: ShoeLacingEnv, *, seed: int | None = None) -> tuple[TensorDict, dict]:
-        """Run one episode; returns (TED TensorDict ``[T]``, metadata)."""
+    def run(self, env: ShoeLacingEnv, *, seed: int | None = None, options: dict | None = None) -> tuple[TensorDict, dict]:
+        """Run one episode; returns (TED TensorDict ``[T]``, metadata).
+
+        ``options`` fix layout fields of the episode (see ``ShoeLacingSim.reset``).
+        """
         if seed is not None:
             env.set_seed(seed)
         self.env, self.sim = env, env.sim
-        self._td = env.reset()
+        self._td = env.reset(options=options)
         self._steps: list[TensorDict] = []
         self._labels: list[int] = []
         self._retry_keyframes: list[int] = []
@@ -284,33 +293,42 @@ class ScriptedTeleoperator:
     def _script(self) -> None:
         sim, g = self.sim, self.sim.geom
         e = sim.target_end
-        ins, rec = e, 1 - e  # inserter: the arm on the end's side
+        # inserter: the arm on the side where the end lies (the end's own side,
+        # the other one when the ends are laid crossed), receiver: the other arm
+        ins = e if sim.layout.get("crossed_ends") is None else 1 - e
+        rec = 1 - ins
         T = sim.target_ring
         top = g.table_top
         info = self._info()
         c_T, n_T = info["ring_centres"][T], info["ring_normals"][T]
-        # 1. drive so that the shoe sits at a comfortable spot in front of the base
+        # 1. turn to face a rotated shoe, then drive so that it sits at a
+        # comfortable spot in front of the base
         shoe = sim.data.xpos[sim.m.shoe_body]
+        R_shoe = sim.data.xmat[sim.m.shoe_body].reshape(3, 3)
+        base_yaw = float(sim.data.qpos[sim.m.ctrl.base_q][2])
+        turn = _wrap(float(np.arctan2(R_shoe[1, 0], R_shoe[0, 0])) - base_yaw)
+        if abs(turn) > self.face_tol:
+            wz = 0.4
+            self._base_cmd = np.array([0.0, 0.0, np.sign(turn) * wz])
+            self._ride_along(int(np.ceil(abs(turn) / (wz * POLICY_DT))))
+            self._base_cmd = np.zeros(3)
+            self._ride_along(8)
         p0, Rb = sim.m.ctrl.base_pose(sim.data, sim.m.ctrl.base_q)
         rel = Rb.T @ (shoe - p0)
         goal = np.array([0.47, 0.0])
+        if sim.layout.get("crossed_ends") is not None:
+            # crossed ends lie in front of the toe: come closer, until the
+            # grasp point is within comfortable reach of the arm
+            gp = Rb.T @ (self._grasp_point(e)[0] - p0)
+            goal[0] -= max(0.0, gp[0] - (rel[0] - goal[0]) - self.reach_x)
         err = rel[:2] - goal
         if np.linalg.norm(err) > 0.02:
             v = 0.15
             steps = int(np.ceil(np.linalg.norm(err) / (v * POLICY_DT)))
             self._base_cmd = np.array([*(v * err / np.linalg.norm(err)), 0.0])
-            # hands ride along with the base, holding their pose in the base frame
-            for _ in range(steps):
-                p0, Rb = sim.m.ctrl.base_pose(sim.data, sim.m.ctrl.base_q)
-                for a in range(2):
-                    self.hands[a].pos = p0 + Rb @ self._home_base[a]
-                self._emit(0)
+            self._ride_along(steps)
             self._base_cmd = np.zeros(3)
-            for _ in range(8):
-                p0, Rb = sim.m.ctrl.base_pose(sim.data, sim.m.ctrl.base_q)
-                for a in range(2):
-                    self.hands[a].pos = p0 + Rb @ self._home_base[a]
-                self._emit(0)
+            self._ride_along(8)
         # 2. pick the end just behind its stiff tip
         self._pick(ins, e)
         # 3. carry it over the shoe to the outside of the target eyelet, push through
@@ -321,6 +339,17 @@ class ScriptedTeleoperator:
         self._receive(rec, ins, e, T)
         # 5. pull tight, put down, let go
         self._pull_and_put_down(rec, e, T)
+
+    def _ride_along(self, steps: int) -> None:
+        """Steps of the base command with the hands holding their home pose in the base frame."""
+        sim = self.sim
+        for _ in range(steps):
+            p0, Rb = sim.m.ctrl.base_pose(sim.data, sim.m.ctrl.base_q)
+            base_yaw = float(sim.data.qpos[sim.m.ctrl.base_q][2])
+            for a in range(2):
+                self.hands[a].pos = p0 + Rb @ self._home_base[a]
+                self.hands[a].yaw = base_yaw
+            self._emit(0)
 
     def _grasp_point(self, e: int):
         pts = self._end_points(e)
@@ -505,6 +534,7 @@ def collect_episode(
     *,
     seed: int,
     noise: TeleopNoise | None = None,
+    options: dict | None = None,
 ) -> tuple[TensorDict, dict]:
     """One teleoperated episode (TED TensorDict ``[T]`` + metadata).
 
@@ -516,6 +546,6 @@ def collect_episode(
         (1, True)
     """
     op = ScriptedTeleoperator(noise=noise or TeleopNoise(), seed=seed)
-    td, meta = op.run(env, seed=seed)
+    td, meta = op.run(env, seed=seed, options=options)
     meta["seed"] = seed
     return td, meta

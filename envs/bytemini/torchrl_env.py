@@ -281,8 +281,9 @@ class ShoeLacingEnv(EnvBase):
             device=dev,
         )
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        out = self._pack(self.sim.reset())
+    def _reset(self, tensordict: TensorDictBase | None = None, *, options: dict | None = None, **kwargs) -> TensorDictBase:
+        # env.reset(options={...}) fixes layout fields (ShoeLacingSim.reset)
+        out = self._pack(self.sim.reset(options=options))
         out["done"] = torch.zeros(1, dtype=torch.bool)
         out["terminated"] = torch.zeros(1, dtype=torch.bool)
         out["truncated"] = torch.zeros(1, dtype=torch.bool)

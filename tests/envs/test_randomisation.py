@@ -1,0 +1,86 @@
+"""Layout randomisations beyond the shoe pose: crossed ends and rotated shoes.
+
+Crossed ends (the two free ends laid crossing in front of the toe) are drawn
+only at ``difficulty > 0``, from a stream of their own, so that every layout
+field drawn before them, and every difficulty-0 layout, is unchanged.
+"""
+import numpy as np
+import pytest
+
+from bytemini import ShoeLacingEnv, ShoeLacingSim, TaskConfig
+from bytemini.symmetry import PhysicsMirror
+from bytemini.teleop import TeleopNoise, collect_episode
+
+
+def _crossed(sim, n):
+    return [sim.sample_layout()["crossed_ends"] for _ in range(n)]
+
+
+def test_crossed_ends_are_seeded_and_grow_with_difficulty():
+    assert _crossed(ShoeLacingSim(seed=4, config=TaskConfig(difficulty=1.0)), 50) == _crossed(
+        ShoeLacingSim(seed=4, config=TaskConfig(difficulty=1.0)), 50
+    )
+    frac = {
+        d: np.mean([c is not None for c in _crossed(ShoeLacingSim(seed=0, config=TaskConfig(difficulty=d)), 400)])
+        for d in (0.0, 0.5, 1.0)
+    }
+    assert frac[0.0] == 0.0 and 0.0 < frac[0.5] < frac[1.0]
+    both = set(_crossed(ShoeLacingSim(seed=1, config=TaskConfig(difficulty=1.0)), 200))
+    assert both == {None, "left", "right"}  # either end may lie on top
+
+
+def test_crossed_ends_leave_the_other_fields_untouched():
+    # the other layout fields come from the same draws whatever the difficulty
+    # stream of crossed ends does (here: difficulty 0 never draws it)
+    sim = ShoeLacingSim(seed=7, config=TaskConfig(difficulty=0.0))
+    state = sim._extra_rng.bit_generator.state
+    for _ in range(20):
+        assert sim.sample_layout()["crossed_ends"] is None
+    assert sim._extra_rng.bit_generator.state == state
+    a = ShoeLacingSim(seed=3, config=TaskConfig(difficulty=1.0))
+    b = ShoeLacingSim(seed=3, config=TaskConfig(difficulty=1.0))
+    b._extra_rng = np.random.default_rng(123)  # another crossed-ends stream
+    for _ in range(10):
+        la, lb = a.sample_layout(), b.sample_layout()
+        la.pop("crossed_ends"), lb.pop("crossed_ends")
+        assert la == lb
+
+
+@pytest.mark.parametrize("top", ["left", "right"])
+def test_crossed_layout_lies_crossed_and_laced(top):
+    sim = ShoeLacingSim(seed=0, config=TaskConfig(difficulty=0.5))
+    sim.reset(options={"crossed_ends": top, "shoe_pose": (0.55, 0.0, 0.0)})
+    info = sim.privileged_info()
+    ne = sim.geom.num_eyelets
+    tot = info["total_counts"]
+    assert tot[0] == 1 and tot[ne] == -1 and not np.any(np.delete(tot, [0, ne]))
+    kp = info["keypoints"]
+    shoe = sim.data.xpos[sim.m.shoe_body]
+    # each tip lies beyond the shoe's midline, in front of the toe, on the table
+    assert kp[0, 1] < shoe[1] < kp[-1, 1]
+    assert min(kp[0, 0], kp[-1, 0]) > shoe[0] + 0.15
+    assert kp[:, 2].min() > sim.geom.table_top
+    with pytest.raises(ValueError, match="crossed_ends"):
+        sim.reset(options={"crossed_ends": "both"})
+
+
+def test_mirror_swaps_the_end_on_top():
+    sim = ShoeLacingSim(seed=0, config=TaskConfig(difficulty=0.5))
+    sim.reset(options={"crossed_ends": "left"})
+    assert PhysicsMirror(sim)(sim.get_state())["layout"]["crossed_ends"] == "right"
+
+
+def test_teleop_handles_crossed_ends():
+    env = ShoeLacingEnv(config=TaskConfig(difficulty=0.5))
+    td, meta = collect_episode(env, seed=3, noise=TeleopNoise.clean(), options={"crossed_ends": "left"})
+    assert meta["layout"]["crossed_ends"] == "left"
+    assert meta["success"], meta["stage_reached"]
+
+
+@pytest.mark.parametrize("yaw", [-0.75, 0.75])
+def test_teleop_turns_to_face_a_rotated_shoe(yaw):
+    env = ShoeLacingEnv(config=TaskConfig(difficulty=1.0))
+    td, meta = collect_episode(env, seed=1, noise=TeleopNoise.clean(), options={"shoe_pose": (0.56, 0.0, yaw), "crossed_ends": None})
+    assert meta["success"], meta["stage_reached"]
+    base_yaw = td["next", "observation", "state"][:, 2]
+    assert abs(float(base_yaw[-1]) - yaw) < 0.15  # it turned the base to face the shoe
