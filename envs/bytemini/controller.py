@@ -153,6 +153,8 @@ class DiffIKController:
         self._A = np.empty((2, 6, 6))
         self._Rb = np.eye(3)
         self._p0 = np.zeros(3)
+        self._frame_R = np.eye(3)
+        self._frame_p = np.zeros(3)
         self._site_i = [int(i) for i in self.site]
         # the joints of a chain are consecutive in qpos / qvel, and so are the
         # two pinch sites (checked here): the tick reads and writes them as
@@ -197,6 +199,16 @@ class DiffIKController:
         c, s = np.cos(yaw), np.sin(yaw)
         R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         return np.array([x, y, 0.0]), R
+
+    def base_frame(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`base_pose` (same values) in two buffers of the controller that
+        the next call overwrites: for per-step code that does not keep them."""
+        x, y, yaw = data.qpos[self._bq0 : self._bq0 + 3].tolist()
+        c, s = math.cos(yaw), math.sin(yaw)  # = numpy's float64 cos/sin (libm)
+        R, p = self._frame_R, self._frame_p
+        R[0, 0], R[0, 1], R[1, 0], R[1, 1] = c, -s, s, c
+        p[0], p[1] = x, y
+        return p, R
 
     def pinch_pose_base(self, data: mujoco.MjData, base=None) -> tuple[np.ndarray, np.ndarray]:
         """Pinch positions ``[2, 3]`` and rotation matrices ``[2, 3, 3]`` in the base frame.

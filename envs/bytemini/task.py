@@ -86,6 +86,10 @@ _BAD_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQACC,
 )
 _BAD_WARNING_IDX = np.array([int(w) for w in _BAD_WARNINGS])
+# the three are consecutive in mjtWarning: one slice of the counters
+_BAD_WARNING_SLICE = slice(int(_BAD_WARNING_IDX[0]), int(_BAD_WARNING_IDX[-1]) + 1)
+if not np.array_equal(np.arange(_BAD_WARNING_SLICE.start, _BAD_WARNING_SLICE.stop), _BAD_WARNING_IDX):
+    raise RuntimeError(f"bytemini: expected consecutive MuJoCo bad-state warnings, got {_BAD_WARNING_IDX.tolist()}.")
 ACTION_DIM = 17
 #: ``(action index, state index)``: the state entry that measures each commanded pose entry
 #: (pinch position and rotation vector of each arm, both in the base frame). Policies that
@@ -728,7 +732,7 @@ class ShoeLacingSim:
         # MuJoCo resets a state it finds non-finite and counts a warning: any of
         # them, a non-finite state or a runaway velocity ends the episode as an
         # instability (max |x| is NaN or inf exactly when an entry is)
-        bad = d.warning.number[_BAD_WARNING_IDX].any()
+        bad = d.warning.number[_BAD_WARNING_SLICE].any()
         if bad or not (np.abs(d.qpos).max() < np.inf and np.abs(d.qvel).max() <= 200.0):
             self.failure = 3
             self._episode_ready = False
@@ -834,12 +838,13 @@ class ShoeLacingSim:
         # Written straight into float32 arrays: the same rounding of the same
         # float64 values as casting float64 arrays at the end.
         d, mm, c = self.data, self.m, self.m.ctrl
-        base = c.base_pose(d, c.base_q)
+        base = c.base_frame(d)
         p0, Rb = base
         st = np.empty(STATE_DIM, dtype=np.float32)
         qpos, qvel = d.qpos, d.qvel
-        st[0:3] = qpos[c.base_q]
-        bv = qvel[c.base_dof]
+        b0, bd0 = c.base_q[0], c.base_dof[0]  # consecutive (checked by the controller)
+        st[0:3] = qpos[b0 : b0 + 3]
+        bv = qvel[bd0 : bd0 + 3]
         st[3:5] = Rb[:2, :2].T @ bv[:2]
         st[5] = bv[2]
         pos, R = c.pinch_pose_base(d, base)
