@@ -12,7 +12,13 @@ task logic, observations, ``step_mdp``) over that raw cost; the goal is
 
 Usage::
 
-    python benchmarks/bench_env.py [--steps 400] [--image-size 64]
+    python benchmarks/bench_env.py [--steps 400] [--image-size 64] [--profile]
+
+``--profile`` adds a breakdown of the state-only env step (a second, timed
+rollout with wrapped methods, so its total is a little above the figures of
+the main run): TorchRL around ``_step``, the TorchRL ``_step`` wrapper, action
+latching, controller ticks (IK + grasp logic), task checks + observation, and
+the env's own ``mj_step`` calls against the raw replay.
 
 Ends with one JSON line: ``steps_per_s_state``, ``steps_per_s_pixels``,
 ``env_over_raw_mjstep_state`` (+ details).
@@ -78,12 +84,99 @@ def run_paired(env, actions):
     return np.array(t_env), np.array(t_raw)
 
 
+def profile_breakdown(env, actions):
+    """Mean microseconds per step of the parts of a state-only env step (see the module doc)."""
+    import bytemini.task as task_mod
+
+    sim = env.sim
+    acc = dict(total=0.0, env_step=0.0, sim_step=0.0, set_action=0.0, advance=0.0, ticks=0.0, task_obs=0.0, mj_step=0.0)
+    pc = time.perf_counter
+    saved = []
+
+    def wrap(obj, name, key):
+        f = getattr(obj, name)
+        saved.append((obj, name, obj.__dict__.get(name)))
+
+        def timed(*a):
+            t = pc()
+            r = f(*a)
+            acc[key] += pc() - t
+            return r
+
+        setattr(obj, name, timed)
+
+    wrap(env, "_step", "env_step")
+    wrap(sim, "step", "sim_step")
+    wrap(sim, "set_action", "set_action")
+    wrap(sim, "advance", "advance")
+    wrap(sim, "_control_tick", "ticks")
+    wrap(sim, "_after_step", "task_obs")
+
+    class _TimedMujoco:  # the module's mujoco, with mj_step timed
+        def __getattr__(self, n):
+            return getattr(mujoco, n)
+
+        @staticmethod
+        def mj_step(m, d, n=1):
+            t = pc()
+            mujoco.mj_step(m, d, n)
+            acc["mj_step"] += pc() - t
+
+    task_mod.mujoco = _TimedMujoco()
+    try:
+        r_t, scratch = [], {}
+        sig = mujoco.mjtState.mjSTATE_INTEGRATION
+        td = env.reset()
+        acc.update({k: 0.0 for k in acc})  # not the reset's settling steps
+        for a in actions:
+            before = dict(acc)
+            m, d = sim.model, sim.data
+            s = np.empty(mujoco.mj_stateSize(m, sig))
+            mujoco.mj_getState(m, d, s, sig)
+            t0 = pc()
+            out, td = env.step_and_maybe_reset(td.set("action", a))
+            t1 = pc()
+            if out["next", "done"].item():
+                acc.update(before)  # this step paid a reset: left out
+                continue
+            acc["total"] += t1 - t0
+            d2 = scratch.get(id(m))
+            if d2 is None:
+                d2 = scratch[id(m)] = mujoco.MjData(m)
+            mujoco.mj_setState(m, d2, s, sig)
+            t2 = pc()
+            mujoco.mj_step(m, d2, sim.substeps)
+            r_t.append(pc() - t2)
+    finally:
+        task_mod.mujoco = mujoco
+        for obj, name, old in saved:
+            if old is None:
+                del obj.__dict__[name]
+            else:
+                setattr(obj, name, old)
+    n = len(r_t)
+    us = {k: v / n * 1e6 for k, v in acc.items()}
+    raw = float(np.mean(r_t)) * 1e6
+    return {
+        "total": us["total"],
+        "torchrl_outside_step": us["total"] - us["env_step"],
+        "env_step_wrapper": us["env_step"] - us["sim_step"],
+        "set_action": us["set_action"],
+        "controller_ticks": us["ticks"],
+        "task_checks_and_observation": us["task_obs"],
+        "mj_step_in_env": us["mj_step"],
+        "mj_step_raw_replay": raw,
+        "other_sim": us["sim_step"] - us["set_action"] - us["advance"] - us["task_obs"] + (us["advance"] - us["ticks"] - us["mj_step"]),
+    }
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--block", type=int, default=25)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--profile", action="store_true", help="print a breakdown of the state-only step")
     args = p.parse_args()
     torch.set_num_threads(1)
 
@@ -107,6 +200,12 @@ def main():
     print(f"env state-only:      {sps_state:8.1f} steps/s  env/raw = {ratio:.3f} (per-step median {ratio_median:.3f})")
     print(f"env 3 cameras {args.image_size}px: {sps_pix:8.1f} steps/s  = {sps_pix / sps_state:.3f} x state-only, "
           f"~{per_cam_ms:.2f} ms per camera")
+    breakdown = None
+    if args.profile:
+        breakdown = profile_breakdown(env, actions)
+        print("state-only step breakdown (us per step, wrapped methods):")
+        for k, v in breakdown.items():
+            print(f"  {k:30s} {v:8.1f}")
     print(json.dumps({
         "steps_per_s_state": round(sps_state, 2),
         "steps_per_s_pixels": round(sps_pix, 2),
@@ -117,6 +216,7 @@ def main():
         "image_size": args.image_size,
         "steps": args.steps,
         "timed_steps_state": int(len(e_t)),
+        **({"breakdown_us": {k: round(v, 1) for k, v in breakdown.items()}} if breakdown else {}),
     }))
 
 

@@ -40,6 +40,7 @@ def replay_frames(
     camera: str | dict = "closeup",
     size: tuple[int, int] = (120, 160),
     every: int = 1,
+    options: dict | None = None,
 ) -> list[np.ndarray]:
     """Frames ``[H, W, 3]`` uint8 of the initial state and every ``every``-th step.
 
@@ -54,6 +55,7 @@ def replay_frames(
             ``distance``, ``azimuth``, ``elevation`` looking at the shoe.
         size ((H, W)): frame size.
         every (int): keep one frame in ``every`` steps.
+        options (dict, optional): the layout fields the episode fixed at reset.
     """
     import mujoco
 
@@ -63,7 +65,7 @@ def replay_frames(
     if every < 1:
         raise ValueError(f"replay_frames: every must be >= 1, got {every}.")
     sim = ShoeLacingSim(config=config, seed=seed)
-    sim.reset()
+    sim.reset(options=options)
     H, W = size
     renderer = mujoco.Renderer(sim.model, height=H, width=W)
     for f in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX):
