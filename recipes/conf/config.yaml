@@ -29,27 +29,27 @@ task:                   # bytemini.TaskConfig: the task-difficulty knobs (calibr
   max_steps: 500        # policy steps (25 Hz) before an episode is truncated
 
 teleop:                 # bytemini.teleop.TeleopNoise: how human the scripted operator is
-  hesitation_prob: 0.15 # chance per motion segment of a pause (calibrated down from 0.25: more consistent demos)
+  hesitation_prob: 0.05 # chance per motion segment of a pause (calibrated down from 0.25: a pause in the demos becomes a fixed point BC stalls in)
   hesitation_steps: [4, 14]  # pause length range (policy steps)
   speed_range: [0.85, 1.15]  # per-segment speed multiplier range (calibrated down from [0.75, 1.3])
   jitter: 0.0008        # hand-tremor std (m) (calibrated down from 0.0012)
   miss_prob: 0.25       # chance an insertion attempt is aimed off (then retried): the retries the filter must find
   miss_offset: 0.012    # aiming error of a missed attempt (m)
-  drop_prob: 0.05       # chance of dropping the end during transport (re-grasped)
-  fail_prob: 0.03       # chance of an unrecoverable fumble per episode
+  drop_prob: 0.02       # chance of dropping the end during transport (re-grasped; calibrated down from 0.08)
+  fail_prob: 0.02       # chance of an unrecoverable fumble per episode (calibrated down from 0.05)
 
 collect_demos:
-  num_demos: 40         # teleoperated episodes to record
+  num_demos: 60         # teleoperated episodes to record
   workers: 2            # processes that run the simulator + operator in parallel
   checkpoint_every: 4   # episodes appended to the dataset per atomic write (resume granularity)
 
 train_progress:
-  steps: 1200           # gradient steps of the categorical TD3+BC critic
+  steps: 3000           # gradient steps of the categorical TD3+BC critic (the terminal reward needs ~T/H target generations)
   batch_slices: 8       # slices per batch
   slice_len: 16         # steps per slice (every step is a chunk start)
-  lr: 0.001             # Adam learning rate (3e-4 and 1e-3 both left ρ flat in the quick budget: docs/reports/quick)
-  tau: 0.02             # target-network soft-update rate (fast targets: few steps to propagate the terminal reward)
-  alpha: 2.5            # TD3+BC alpha
+  lr: 0.001             # Adam learning rate
+  tau: 0.05             # target-network soft-update rate (fast targets: few steps to propagate the terminal reward)
+  alpha: 0.05           # TD3+BC alpha; calibrated: 2.5 let the actor leave the data and every ρ rose to ~0.7-0.8 (start of episode included), 0.05 keeps ρ near the demos' discounted success
   policy_noise: 0.01    # std of the target-policy smoothing noise (raw action units: m, rad)
   noise_clip: 0.02      # clip of that noise
   baseline_steps: 400   # gradient steps of each ablation baseline (scalar TD3+BC, regression); 0 skips them
@@ -61,7 +61,7 @@ filter:
 
 train_policy:
   variants: [all, filtered, filtered_mirror]  # the paper's three offline rows (any subset, in this order)
-  steps: 2000           # gradient steps of flow-matching BC per variant
+  steps: 4000           # gradient steps of flow-matching BC per variant (in-RAM batches: ~5 ms a step on one core)
   batch_size: 256       # chunks per batch
   lr: 0.001             # Adam learning rate
   mirror_p: 0.5         # probability that a sample is mirrored (filtered_mirror)

@@ -20,7 +20,9 @@ import multiprocessing as mp
 import torch
 
 from recipes.shoelace.common import (
+    add_last_action,
     env_kwargs,
+    last_action_transform,
     progress_bar,
     run_dir,
     stage_dir,
@@ -59,6 +61,7 @@ def to_dataset_record(td, meta):
     traj = terminal_success_reward(td.exclude("language_instruction"), meta["success"], terminated=True)
     label = td.get(LABEL_KEY) if LABEL_KEY in td.keys() else td.get(("label", "suboptimal"))
     traj.set(LABEL_KEY, label.reshape(T).bool())
+    add_last_action(traj)
     keyframes = [int(k) for k in meta["retry_keyframes"] if 1 <= int(k) < T]
     info = TrajectoryMetadata(
         meta["instruction"], bool(meta["success"]), retry_keyframes=sorted(set(keyframes)), source="teleop",
@@ -82,7 +85,9 @@ def run(cfg) -> dict:
     n = int(cfg.collect_demos.num_demos)
     ds = TrajectoryDataset(root) if root.exists() else None
     have = sum(m.source == "teleop" for m in ds.metadata) if ds is not None else 0
-    probe = make_env(**env_kwargs(cfg))
+    from torchrl.envs import TransformedEnv
+
+    probe = TransformedEnv(make_env(**env_kwargs(cfg)), last_action_transform())
     spec = probe.observation_spec
     probe.close()
     seeds = [int(cfg.seed) * 100_000 + i for i in range(have, n)]

@@ -190,6 +190,10 @@ def validate(cfg: DictConfig) -> DictConfig:
         _check(all(isinstance(h, int) and h >= 1 for h in hidden), "model.hidden", "must hold positive integers",
                hidden)
         _float(cfg, "model.actor_scale", 0.0, lo_open=True)
+        _choice(cfg, "model.relative_actions", ("command", "measured", "none"))
+        civ = cfg.model.get("critic_init_value")
+        _check(civ is None or (isinstance(civ, (int, float)) and 0.0 <= civ <= 1.0), "model.critic_init_value",
+               "must be in [0, 1] or null", civ)
         _check(not cfg.env.pixels, "model.kind",
                "is 'mlp', which reads state + privileged only; use model=grrl with env=pixels", kind)
     else:
@@ -407,13 +411,44 @@ def _make_worker_env(threads: int, **kwargs):
     return make_env(**kwargs)
 
 
+#: the previous step's action as an observation (NaN on the first step): what the robot was commanded
+LAST_ACTION_KEY = ("observation", "last_action")
+
+
+def last_action_transform():
+    """TorchRL's ``LastAction`` writing :data:`LAST_ACTION_KEY` (NaN after a reset)."""
+    from torchrl.envs.transforms import LastAction
+
+    return LastAction(out_keys=[LAST_ACTION_KEY], default="nan")
+
+
+def add_last_action(td):
+    """The :data:`LAST_ACTION_KEY` columns an env with :func:`last_action_transform` would have written,
+    for one recorded episode ``[T]`` (root: the previous action, NaN at ``t=0``; ``"next"``: the action)."""
+    action = td.get("action")
+    prev = torch.cat([torch.full_like(action[:1], float("nan")), action[:-1]])
+    return td.set(LAST_ACTION_KEY, prev).set(("next", *LAST_ACTION_KEY), action.clone())
+
+
+def robot_symmetry():
+    """The robot's published mirror symmetry plus :data:`LAST_ACTION_KEY` (mirrored like the action)."""
+    from bytemini.symmetry import make_symmetry
+
+    from torchrl_grrl.data import Symmetry
+
+    sym = make_symmetry()
+    return Symmetry(vectors={**sym.vectors, LAST_ACTION_KEY: sym.vectors["action"]},
+                    camera_pairs=sym.camera_pairs, word_pairs=sym.word_pairs)
+
+
 def make_batched_env(cfg, workers: int, seed: int):
-    """``workers`` simulator processes (``ParallelEnv``; ``SerialEnv`` for 1) with ``InitTracker``."""
-    from torchrl.envs import EnvCreator, InitTracker, ParallelEnv, SerialEnv, TransformedEnv
+    """``workers`` simulator processes (``ParallelEnv``; ``SerialEnv`` for 1) with ``InitTracker`` and the
+    last action in the observation."""
+    from torchrl.envs import Compose, EnvCreator, InitTracker, ParallelEnv, SerialEnv, TransformedEnv
 
     fn = partial(_make_worker_env, 1, **env_kwargs(cfg))
     base = ParallelEnv(workers, EnvCreator(fn), mp_start_method="spawn") if workers > 1 else SerialEnv(1, fn)
-    env = TransformedEnv(base, InitTracker())
+    env = TransformedEnv(base, Compose(InitTracker(), last_action_transform()))
     env.set_seed(seed)
     return env
 

@@ -28,21 +28,28 @@ from torchrl_grrl.modules.mlp_chunk import MLPChunkActor, MLPChunkCritic, MLPChu
 
 __all__ = ["StateMLPModel", "build_model", "load_model", "episode_chunks", "OBS_KEYS", "CHUNK", "NORM_CHUNK"]
 
-OBS_KEYS = [("observation", "state"), ("observation", "privileged")]
+OBS_KEYS = [("observation", "state"), ("observation", "privileged"), ("observation", "last_action")]
 CHUNK = ("vla_action", "chunk")
 NORM_CHUNK = ("vla_action", "normalized_chunk")
+RELATIVE_TO = ("command", "measured", "none")
 
 
 class _Offset(nn.Module):
-    """``state -> [..., 1, A]``: the measured pose under each relative action entry (zeros elsewhere).
+    """``(state, last_action) -> [..., 1, A]``: the pose each relative action entry is measured from.
 
-    With ``pairs`` (action index, state index), e.g. :data:`bytemini.ACTION_STATE_PAIRS`, the
-    networks work on ``chunk - offset(state)``: a pose target relative to where the gripper is,
-    whose spread (and so the regression error in raw units) is far smaller than the absolute pose's.
+    ``pairs`` (action index, state index), e.g. :data:`bytemini.ACTION_STATE_PAIRS`, name the
+    pose entries. ``relative_to="command"``: the previous commanded pose (the last action; the
+    measured pose after a reset, where it is NaN); ``"measured"``: the measured pose. The networks
+    work on ``chunk - offset``: a pose target relative to the current one, whose spread (and so the
+    regression error in raw units) is far smaller than the absolute pose's. Relative to the
+    *command*, holding still is exactly 0; relative to the measured pose it is the controller's
+    tracking error (several mm), which closed-loop replanning integrates into a drift.
     """
 
-    def __init__(self, state_dim: int, action_dim: int, pairs=()):
+    def __init__(self, state_dim: int, action_dim: int, pairs=(), relative_to: str = "command"):
         super().__init__()
+        if relative_to not in RELATIVE_TO:
+            raise ValueError(f"relative_to must be one of {RELATIVE_TO}, got {relative_to!r}.")
         select = torch.zeros(state_dim, action_dim)
         for a, s in pairs:
             if not (0 <= int(a) < action_dim and 0 <= int(s) < state_dim):
@@ -51,31 +58,51 @@ class _Offset(nn.Module):
             select[int(s), int(a)] = 1.0
         # a 0/1 selection matrix (not index writes): works under vmap (critic ensembles)
         self.register_buffer("select", select, persistent=False)
+        self.register_buffer("mask", select.sum(0).clamp_max(1.0), persistent=False)
+        self.relative_to = relative_to
 
-    def forward(self, state: Tensor) -> Tensor:
-        return (state @ self.select).unsqueeze(-2)
+    def measured(self, state: Tensor) -> Tensor:
+        """``[..., A]``: the measured pose on the pair entries, 0 elsewhere."""
+        return state @ self.select
+
+    def forward(self, state: Tensor, last_action: Tensor) -> Tensor:
+        measured = self.measured(state)
+        if self.relative_to == "none":
+            return torch.zeros_like(measured).unsqueeze(-2)
+        if self.relative_to == "measured":
+            return measured.unsqueeze(-2)
+        command = torch.where(torch.isnan(last_action), measured, last_action) * self.mask
+        return command.unsqueeze(-2)
 
 
 class _ChunkNorm(nn.Module):
-    """``(state, chunk) -> normalised relative chunk``: what the velocity operator regresses."""
+    """``(state, last_action, chunk) -> normalised relative chunk``: what the velocity operator regresses."""
 
     def __init__(self, offset: _Offset, action_norm: Normalizer):
         super().__init__()
         self.offset, self.action_norm = offset, action_norm
 
-    def forward(self, state: Tensor, chunk: Tensor) -> Tensor:
-        return self.action_norm(chunk - self.offset(state))
+    def forward(self, state: Tensor, last_action: Tensor, chunk: Tensor) -> Tensor:
+        return self.action_norm(chunk - self.offset(state, last_action))
 
 
 class _Obs(nn.Module):
-    """``[state, privileged]`` -> normalised observation vector."""
+    """``[state, privileged, command features]`` -> normalised observation vector.
 
-    def __init__(self, norm: Normalizer):
+    The command features are the last action minus the measured pose on the pose entries (the
+    controller's tracking error) and the last gripper / base commands; 0 after a reset (NaN)."""
+
+    def __init__(self, norm: Normalizer, offset: _Offset):
         super().__init__()
-        self.norm = norm
+        self.norm, self.offset = norm, offset
 
-    def forward(self, state: Tensor, privileged: Tensor) -> Tensor:
-        return self.norm(torch.cat([state, privileged], -1))
+    def features(self, state: Tensor, privileged: Tensor, last_action: Tensor) -> Tensor:
+        command = last_action - self.offset.measured(state)
+        command = torch.where(torch.isnan(command), torch.zeros_like(command), command)
+        return torch.cat([state, privileged, command], -1)
+
+    def forward(self, state: Tensor, privileged: Tensor, last_action: Tensor) -> Tensor:
+        return self.norm(self.features(state, privileged, last_action))
 
 
 class _Flow(nn.Module):
@@ -83,11 +110,12 @@ class _Flow(nn.Module):
         super().__init__()
         self.obs, self.flow, self.action_norm, self.offset = obs, flow, action_norm, offset
 
-    def forward(self, state, privileged, noise):
-        return self.action_norm.denormalize(self.flow(self.obs(state, privileged), noise)) + self.offset(state)
+    def forward(self, state, privileged, last_action, noise):
+        out = self.action_norm.denormalize(self.flow(self.obs(state, privileged, last_action), noise))
+        return out + self.offset(state, last_action)
 
-    def velocity(self, state, privileged, noisy_chunk, time):
-        return self.flow.velocity(self.obs(state, privileged), noisy_chunk, time)
+    def velocity(self, state, privileged, last_action, noisy_chunk, time):
+        return self.flow.velocity(self.obs(state, privileged, last_action), noisy_chunk, time)
 
 
 class _Critic(nn.Module):
@@ -95,8 +123,8 @@ class _Critic(nn.Module):
         super().__init__()
         self.obs, self.critic, self.chunk_norm = obs, critic, chunk_norm
 
-    def forward(self, state, privileged, chunk):
-        return self.critic(self.obs(state, privileged), self.chunk_norm(state, chunk))
+    def forward(self, state, privileged, last_action, chunk):
+        return self.critic(self.obs(state, privileged, last_action), self.chunk_norm(state, last_action, chunk))
 
 
 class _Actor(nn.Module):
@@ -104,9 +132,10 @@ class _Actor(nn.Module):
         super().__init__()
         self.obs, self.actor, self.action_norm, self.scale, self.offset = obs, actor, action_norm, scale, offset
 
-    def forward(self, state, privileged):
+    def forward(self, state, privileged, last_action):
         # tanh-bounded in normalised units (±scale std), then back to raw actions
-        return self.action_norm.denormalize(self.scale * self.actor(self.obs(state, privileged))) + self.offset(state)
+        out = self.action_norm.denormalize(self.scale * self.actor(self.obs(state, privileged, last_action)))
+        return out + self.offset(state, last_action)
 
 
 class _NoisePredictor(nn.Module):
@@ -119,8 +148,8 @@ class _NoisePredictor(nn.Module):
         nn.init.zeros_(last.weight)  # starts at the mean noise: the unsteered policy
         nn.init.zeros_(last.bias)
 
-    def forward(self, state, privileged):
-        out = self.net(self.obs(state, privileged)).unflatten(-1, self.shape)
+    def forward(self, state, privileged, last_action):
+        out = self.net(self.obs(state, privileged, last_action)).unflatten(-1, self.shape)
         return self.bound * torch.tanh(out / self.bound) if self.bound else out
 
 
@@ -131,8 +160,8 @@ class _NoiseCritic(nn.Module):
         self.net = MLP(in_features=obs_dim + horizon * action_dim, out_features=num_atoms,
                        num_cells=list(hidden), activation_class=nn.ReLU)
 
-    def forward(self, state, privileged, noise):
-        return self.net(torch.cat([self.obs(state, privileged), noise.flatten(-2)], -1))
+    def forward(self, state, privileged, last_action, noise):
+        return self.net(torch.cat([self.obs(state, privileged, last_action), noise.flatten(-2)], -1))
 
 
 class StateMLPModel(nn.Module):
@@ -151,37 +180,45 @@ class StateMLPModel(nn.Module):
             entries predicted relative to the measured pose (``bytemini.ACTION_STATE_PAIRS``);
             empty: every action entry is absolute. Every network still reads and writes raw
             (absolute) chunks; the offset is added and removed inside.
+        relative_to (str): ``"command"`` (the previous commanded pose, read from
+            ``("observation", "last_action")``), ``"measured"`` (the measured pose) or ``"none"``.
+        critic_init_value (float or None): initial value of the chunk critics' distributions
+            (``MLPChunkCritic(init_value=...)``); ``None``: PyTorch's default init.
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> m = StateMLPModel(state_dim=4, privileged_dim=3, action_dim=2, chunk_len=5, hidden=(16,))
-        >>> td = TensorDict({"observation": {"state": torch.randn(7, 4), "privileged": torch.randn(7, 3)}}, [7])
+        >>> td = TensorDict({"observation": {"state": torch.randn(7, 4), "privileged": torch.randn(7, 3),
+        ...                                  "last_action": torch.randn(7, 2)}}, [7])
         >>> m.policy()(td)["vla_action", "chunk"].shape
         torch.Size([7, 5, 2])
     """
 
     def __init__(self, *, state_dim: int, privileged_dim: int, action_dim: int, chunk_len: int,
                  hidden=(256, 256), num_atoms: int = 51, num_critics: int = 2, flow_steps: int = 10,
-                 noise_bound: float | None = None, actor_scale: float = 3.0, relative_pairs=()):
+                 noise_bound: float | None = None, actor_scale: float = 3.0, relative_pairs=(),
+                 relative_to: str = "command", critic_init_value: float | None = None):
         super().__init__()
         self.kwargs = dict(state_dim=state_dim, privileged_dim=privileged_dim, action_dim=action_dim,
                            chunk_len=chunk_len, hidden=list(hidden), num_atoms=num_atoms,
                            num_critics=num_critics, flow_steps=flow_steps, noise_bound=noise_bound,
-                           actor_scale=actor_scale, relative_pairs=[list(map(int, p)) for p in relative_pairs])
-        obs_dim = state_dim + privileged_dim
+                           actor_scale=actor_scale, relative_pairs=[list(map(int, p)) for p in relative_pairs],
+                           relative_to=relative_to, critic_init_value=critic_init_value)
+        obs_dim = state_dim + privileged_dim + action_dim  # + the command features
         H, A = chunk_len, action_dim
         self.chunk_len, self.action_dim, self.num_atoms = H, A, num_atoms
         self.obs_normalizer = Normalizer(obs_dim)
         self.action_normalizer = Normalizer(action_dim)
-        obs = _Obs(self.obs_normalizer)
-        self.offset = _Offset(state_dim, A, relative_pairs)
+        self.offset = _Offset(state_dim, A, relative_pairs, relative_to)
+        obs = _Obs(self.obs_normalizer, self.offset)
         self.chunk_norm = _ChunkNorm(self.offset, self.action_normalizer)
         # flow in normalised units; clip at ±6 std (never binding on real data)
         self.flow = _Flow(obs, MLPChunkFlow(obs_dim, A, H, hidden=hidden, num_steps=flow_steps, low=-6.0, high=6.0),
                           self.action_normalizer, self.offset)
         self.critics = nn.ModuleList(
-            _Critic(obs, MLPChunkCritic(obs_dim, A, H, num_atoms=num_atoms, hidden=hidden), self.chunk_norm)
+            _Critic(obs, MLPChunkCritic(obs_dim, A, H, num_atoms=num_atoms, hidden=hidden,
+                                       init_value=critic_init_value), self.chunk_norm)
             for _ in range(num_critics)
         )
         self.actor = _Actor(obs, MLPChunkActor(obs_dim, A, H, hidden=hidden), self.action_normalizer, actor_scale,
@@ -190,12 +227,13 @@ class StateMLPModel(nn.Module):
         self.noise_critic = _NoiseCritic(obs, obs_dim, H, A, hidden, num_atoms)
 
     # -- the GRRLModel interface ------------------------------------------------------
-    def fit_normalizers(self, *, state: Tensor, privileged: Tensor, action: Tensor,
+    def fit_normalizers(self, *, state: Tensor, privileged: Tensor, last_action: Tensor, action: Tensor,
                         pad: Tensor | None = None) -> "StateMLPModel":
         """Observation stats from ``[N, *]`` rows; action stats from ``action`` ``[N, A]`` or chunks
-        ``[N, H, A]`` (``pad`` ``[N, H]`` True = padded step), relative to ``state``'s measured pose."""
-        self.obs_normalizer.fit(torch.cat([state, privileged], -1))
-        rel = action - (self.offset(state) if action.dim() == 3 else self.offset(state)[..., 0, :])
+        ``[N, H, A]`` (``pad`` ``[N, H]`` True = padded step), relative to each row's offset."""
+        self.obs_normalizer.fit(self.flow.obs.features(state, privileged, last_action))
+        offset = self.offset(state, last_action)
+        rel = action - (offset if action.dim() == 3 else offset[..., 0, :])
         self.action_normalizer.fit(rel, None if pad is None else ~pad)
         return self
 
@@ -210,7 +248,7 @@ class StateMLPModel(nn.Module):
                                 [("flow", "velocity")], method="velocity")
 
     def chunk_normalizer_module(self, in_key=CHUNK, out_key=NORM_CHUNK) -> TensorDictModule:
-        return TensorDictModule(self.chunk_norm, in_keys=[OBS_KEYS[0], in_key], out_keys=[out_key])
+        return TensorDictModule(self.chunk_norm, in_keys=[OBS_KEYS[0], OBS_KEYS[2], in_key], out_keys=[out_key])
 
     def qvalue_network(self, index: int = 0) -> TensorDictModule:
         return TensorDictModule(self.critics[index], [*OBS_KEYS, CHUNK], ["state_action_value_logits"])
@@ -255,7 +293,9 @@ def build_model(cfg, *, state_dim: int, privileged_dim: int, action_dim: int, ca
         return StateMLPModel(state_dim=state_dim, privileged_dim=privileged_dim, action_dim=action_dim,
                              chunk_len=cfg.chunk_len, hidden=tuple(m.hidden), num_atoms=cfg.num_atoms,
                              num_critics=2, flow_steps=m.flow_steps, noise_bound=m.noise_bound,
-                             actor_scale=m.actor_scale, relative_pairs=_relative_pairs(m))
+                             actor_scale=m.actor_scale, relative_pairs=_relative_pairs(m),
+                             relative_to=m.relative_actions,
+                             critic_init_value=m.get("critic_init_value"))
     config = GRRLConfig(state_dim=state_dim, action_dim=action_dim, chunk_len=cfg.chunk_len,
                         cameras=tuple(cameras), image_size=tuple(image_size), d_model=m.d_model,
                         num_heads=m.num_heads, backbone_layers=m.backbone_layers, mlp_ratio=m.mlp_ratio,
@@ -266,9 +306,7 @@ def build_model(cfg, *, state_dim: int, privileged_dim: int, action_dim: int, ca
 
 
 def _relative_pairs(m) -> tuple:
-    """The robot's (action, state) pose pairs when ``model.relative_actions`` is on, else none."""
-    if not m.get("relative_actions", False):
-        return ()
+    """The robot's (action, state) pose pairs (the command features use them in every mode)."""
     from bytemini import ACTION_STATE_PAIRS
 
     return ACTION_STATE_PAIRS
@@ -296,7 +334,7 @@ def fit_model_normalizers(model, data, keep: Tensor | None = None) -> None:
     if isinstance(model, StateMLPModel):
         chunks, pad = episode_chunks(data["action"], data["episode"], model.chunk_len)
         model.fit_normalizers(state=state, privileged=data["observation", "privileged"][keep],
-                              action=chunks[keep], pad=pad[keep])
+                              last_action=data[OBS_KEYS[2]][keep], action=chunks[keep], pad=pad[keep])
     else:
         model.fit_normalizers(state=state, action=data["action"][keep])
 
@@ -317,21 +355,21 @@ def load_model(path, map_location=None):
 
 # -- ablation baselines of the progress model (state-only preset) ----------------------
 class _ConcatRegression(nn.Module):
-    def __init__(self, obs_norm: Normalizer, net: nn.Module):
+    def __init__(self, obs: _Obs, net: nn.Module):
         super().__init__()
-        self.obs, self.net = _Obs(obs_norm), net
+        self.obs, self.net = obs, net
 
-    def forward(self, state, privileged):
-        return self.net(self.obs(state, privileged))
+    def forward(self, state, privileged, last_action):
+        return self.net(self.obs(state, privileged, last_action))
 
 
 class _ConcatScalarCritic(nn.Module):
-    def __init__(self, obs_norm: Normalizer, chunk_norm: _ChunkNorm, net: nn.Module):
+    def __init__(self, obs: _Obs, chunk_norm: _ChunkNorm, net: nn.Module):
         super().__init__()
-        self.obs, self.chunk_norm, self.net = _Obs(obs_norm), chunk_norm, net
+        self.obs, self.chunk_norm, self.net = obs, chunk_norm, net
 
-    def forward(self, state, privileged, chunk):
-        return self.net(self.obs(state, privileged), self.chunk_norm(state, chunk))
+    def forward(self, state, privileged, last_action, chunk):
+        return self.net(self.obs(state, privileged, last_action), self.chunk_norm(state, last_action, chunk))
 
 
 def baseline_models(model: "StateMLPModel"):
@@ -339,16 +377,17 @@ def baseline_models(model: "StateMLPModel"):
     from torchrl_grrl.data.progress_baselines import RegressionProgressModel, ScalarChunkCritic
 
     k = model.kwargs
-    obs_dim = k["state_dim"] + k["privileged_dim"]
+    obs_dim = k["state_dim"] + k["privileged_dim"] + k["action_dim"]
     hidden = tuple(k["hidden"])
-    reg = TensorDictModule(_ConcatRegression(model.obs_normalizer, RegressionProgressModel(obs_dim, hidden=hidden)),
+    obs = _Obs(model.obs_normalizer, model.offset)
+    reg = TensorDictModule(_ConcatRegression(obs, RegressionProgressModel(obs_dim, hidden=hidden)),
                            OBS_KEYS, ["progress_regression"])
     scalar = TensorDictModule(
-        _ConcatScalarCritic(model.obs_normalizer, model.chunk_norm,
+        _ConcatScalarCritic(obs, model.chunk_norm,
                             ScalarChunkCritic(obs_dim, k["action_dim"], k["chunk_len"], hidden=hidden)),
         [*OBS_KEYS, CHUNK], ["state_action_value"])
     actor = TensorDictModule(
-        _Actor(_Obs(model.obs_normalizer), MLPChunkActor(obs_dim, k["action_dim"], k["chunk_len"], hidden=hidden),
+        _Actor(obs, MLPChunkActor(obs_dim, k["action_dim"], k["chunk_len"], hidden=hidden),
                model.action_normalizer, k["actor_scale"], model.offset), OBS_KEYS, [CHUNK])
     return reg, scalar, actor
 

@@ -287,12 +287,19 @@ def build_report(cfg) -> tuple[str, dict]:
 
 
 CALIBRATION_NOTE = (
-    "How the knobs were chosen (measured on the 2-core CPU while calibrating, see `recipes/conf/config.yaml`): "
-    "with the default task (`difficulty=0.5`, eyelets 1-4) and the default operator the demos succeed about half "
-    "of the time and plain BC on a few dozen demos never even grasps the lace; `difficulty=0` with one target "
-    "eyelet (2) raises demo success to about 70-80% and makes layouts repeatable (only the shoe size, colour and "
-    "the lace end vary), and a calmer operator makes the demos more consistent while keeping misses, retries and "
-    "drops for the filter to find.\n"
+    "How the knobs were chosen (measured on the 2-core CPU while calibrating, 10-20 fixed-seed episodes per "
+    "setting, see `recipes/conf/config.yaml`): with the default task (`difficulty=0.5`, eyelets 1-4) and the "
+    "default operator the demos succeed about half of the time; `difficulty=0` with one target eyelet (2) raises "
+    "demo success to 70-90% and makes layouts repeatable (only the shoe size, colour and the lace end vary). "
+    "`difficulty=0.3` made plain BC worse, not better (it picked the lace in 0-20% of the episodes). "
+    "Absolute wrist-pose targets left plain BC 1-3 cm off (it never grasped); targets relative to the "
+    "measured pinch pose (`model.relative_actions=measured`) let it pick the lace in 40-60% of the episodes; "
+    "relative to the last command (`command`) the replanning integrated the prediction errors into a drift "
+    "(0%). Operator pauses become fixed points that BC stalls in, so the pause, drop and fumble rates are "
+    "calibrated down while the missed insertions (retries) stay for the filter to find. The progress critic "
+    "needs `train_progress.alpha` far below TD3+BC's 2.5 on this sparse 400-step task: with 2.5 the actor "
+    "leaves the data and ρ rises to 0.7-0.8 everywhere (episode starts included); with 0.05 and a critic "
+    "initialised at value 0 ρ follows the demos' discounted success (mean error ~0.1 after 2000 updates).\n"
 )
 
 

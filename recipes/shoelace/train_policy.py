@@ -6,7 +6,7 @@ The paper's three offline rows. Batches come from a TorchRL ``TensorDictReplayBu
 dataset's memory-mapped storage with :class:`torchrl_grrl.data.FilteredChunkSampler` (the
 filter's mask is honoured without copying data; the hindsight copies are always excluded) and,
 for ``filtered_mirror``, :class:`torchrl_grrl.data.MirrorTransform` with the robot's published
-:func:`bytemini.symmetry.make_symmetry` (each sample mirrored with probability ``mirror_p``).
+:func:`bytemini.symmetry.make_symmetry` (plus the last-action observation; each sample mirrored with probability ``mirror_p``).
 The loss is :class:`torchrl_grrl.objectives.FlowMatchingChunkLoss` on normalised chunks.
 Outputs ``<run>/train_policy/<variant>/policy_model.pt``; each variant resumes from its
 ``checkpoint.pt``, and finished variants are not retrained.
@@ -16,28 +16,39 @@ from __future__ import annotations
 import torch
 
 from recipes.shoelace.collect_demos import dataset_path
-from recipes.shoelace.common import env_facts, make_logger, require_done, stage_dir, stage_main, train_loop
+from recipes.shoelace.common import env_facts, make_logger, robot_symmetry, require_done, stage_dir, stage_main, train_loop
 from recipes.shoelace.filter import keep_mask
 from recipes.shoelace.models import NORM_CHUNK, build_model, dataset_transform, fit_model_normalizers, save_model
 from recipes.shoelace.train_progress import teleop_rows
 
 
-def make_bc_buffer(cfg, ds, variant: str):
-    """The BC replay buffer of one variant (and the rows it samples from)."""
+def make_bc_sampler(cfg, ds, variant: str):
+    """``(sample, keep)``: a function returning one BC batch of the variant, and the rows it samples from.
+
+    The mirror runs on the sampled batch, not as a replay-buffer transform: the buffer attaches the
+    sampler's chunk (``("vla_action", "chunk")``, ``"action_is_pad"``) *after* its transforms, so a
+    buffer transform would mirror the state and action but leave the chunk target unmirrored.
+    """
     from torchrl.data import TensorDictReplayBuffer
 
     from torchrl_grrl.data import FilteredChunkSampler, MirrorTransform
 
     keep = teleop_rows(ds) if variant == "all" else keep_mask(ds)
-    transform = None
+    mirror = None
     if variant == "filtered_mirror":
-        from bytemini.symmetry import make_symmetry
-
-        transform = MirrorTransform(make_symmetry(), p=float(cfg.train_policy.mirror_p))
-    rb = TensorDictReplayBuffer(storage=ds.storage(), transform=dataset_transform(cfg, ds, transform),
+        mirror = MirrorTransform(robot_symmetry(), p=float(cfg.train_policy.mirror_p))
+    # only the columns BC reads; in RAM unless there are camera images (then read from the memmap)
+    storage = ds.storage(["observation", "action", "episode"], in_memory=not cfg.env.pixels)
+    rb = TensorDictReplayBuffer(storage=storage,
                                 sampler=FilteredChunkSampler(chunk_size=int(cfg.chunk_len), mask_key=None, mask=~keep),
                                 batch_size=int(cfg.train_policy.batch_size))
-    return rb, keep
+    post = dataset_transform(cfg, ds, mirror)
+
+    def sample():
+        batch = rb.sample()
+        return post(batch) if post is not None else batch
+
+    return sample, keep
 
 
 def train_variant(cfg, ds, facts, variant: str, logger) -> dict:
@@ -47,16 +58,14 @@ def train_variant(cfg, ds, facts, variant: str, logger) -> dict:
     out.mkdir(exist_ok=True)
     final = out / "policy_model.pt"
     device = torch.device(cfg.device)
-    rb, keep = make_bc_buffer(cfg, ds, variant)
+    sample, keep = make_bc_sampler(cfg, ds, variant)
     model = build_model(cfg, **{k: facts[k] for k in ("state_dim", "privileged_dim", "action_dim", "cameras",
                                                       "image_size", "instructions")})
     rows = ds.data.select("observation", "action", "episode").to_tensordict()
     if variant == "filtered_mirror":  # normalise for the data the policy will see: both mirror images
-        from bytemini.symmetry import make_symmetry
-
         from torchrl_grrl.data import MirrorTransform
 
-        mirrored = MirrorTransform(make_symmetry(), p=1.0)(rows.clone())
+        mirrored = MirrorTransform(robot_symmetry(), p=1.0)(rows.clone())
         mirrored["episode"] = rows["episode"] + int(rows["episode"].max()) + 1
         rows, keep = torch.cat([rows, mirrored]), torch.cat([keep, keep])
     fit_model_normalizers(model, rows, keep)
@@ -67,7 +76,7 @@ def train_variant(cfg, ds, facts, variant: str, logger) -> dict:
     opt = torch.optim.Adam(loss.parameters(), lr=float(cfg.train_policy.lr))
 
     def step(i):
-        batch = norm(rb.sample().to(device))
+        batch = norm(sample().to(device))
         value = loss(batch)["loss_flow"]
         opt.zero_grad()
         value.backward()

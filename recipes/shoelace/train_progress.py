@@ -69,7 +69,7 @@ def run(cfg) -> dict:
     from torchrl.envs.transforms import ActionChunkTransform
     from torchrl.objectives import SoftUpdate
 
-    from torchrl_grrl.data import TrajectoryDataset
+    from torchrl_grrl.data import MarkSliceEnds, TrajectoryDataset
     from torchrl_grrl.data.progress_baselines import chunk_transitions, fit_regression_progress, make_scalar_td3bc_loss
     from torchrl_grrl.objectives import CategoricalTD3BCLoss
 
@@ -84,15 +84,27 @@ def run(cfg) -> dict:
     bounds = (facts["low"].to(device), facts["high"].to(device))
     loss = CategoricalTD3BCLoss(model.actor_network(), model.qvalue_networks(), num_atoms=int(cfg.num_atoms),
                                 gamma=float(cfg.gamma), alpha=float(p.alpha), policy_noise=float(p.policy_noise),
-                                noise_clip=float(p.noise_clip), bounds=bounds, check_inputs=False).to(device)
+                                noise_clip=float(p.noise_clip), bounds=bounds, check_inputs=False,
+                                # BC measured in data std units (TD3+BC's [-1, 1] convention), not metres
+                                action_scale=model.action_normalizer.std.clone()).to(device)
     updater = SoftUpdate(loss, tau=float(p.tau))
+    # only the columns the loss reads, in RAM unless there are camera images
+    columns = ["observation", "action", "episode", ("next", "observation"), ("next", "reward"), ("next", "done"),
+               ("next", "terminated"), ("next", "truncated")]
+    # span=True: slices may overhang an episode's ends, so its last (rewarded) steps are sampled as
+    # often as any other (the default start-only sampling under-samples them ~slice_len times)
     rb = TensorDictReplayBuffer(
-        storage=ds.storage(),
+        storage=ds.storage(columns, in_memory=not cfg.env.pixels),
         sampler=SliceSampler(slice_len=int(p.slice_len), traj_key="episode", output_layout="batch_time",
-                             strict_length=False, cache_values=True),
-        transform=dataset_transform(cfg, ds, ActionChunkTransform(H)),
+                             strict_length=False, span=True, cache_values=True),
         batch_size=int(p.batch_slices) * int(p.slice_len),
     )
+    # MarkSliceEnds must see the sampler's slice ends, which the buffer attaches after its own
+    # transforms: so the chunking runs on the sample
+    to_chunks = dataset_transform(cfg, ds, MarkSliceEnds(), ActionChunkTransform(H))
+
+    def sample():
+        return to_chunks(rb.sample())
     # leaves only: a GR-RL model's shared backbone appears in the stacked critic params as an expanded
     # view; its own parameters are trained with the critic (and kept out of the actor's optimiser)
     shared = list(model.backbone.parameters()) if hasattr(model, "backbone") else []
@@ -101,7 +113,7 @@ def run(cfg) -> dict:
     opt_a = torch.optim.Adam(_leaves(loss.actor_network_params, exclude=q_params), lr=float(p.lr))
     logger = make_logger(cfg, "train_progress")
     last = train_loop(desc="train_progress", steps=int(p.steps),
-                      step_fn=_td3_step(loss, opt_q, opt_a, updater, rb.sample, device),
+                      step_fn=_td3_step(loss, opt_q, opt_a, updater, sample, device),
                       state={"loss": loss, "opt_q": opt_q, "opt_a": opt_a}, ckpt_path=out / "checkpoint.pt",
                       checkpoint_every=int(p.checkpoint_every), logger=logger, prefix="distributional/")
     model.load_qvalue_params(loss.qvalue_network_params)

@@ -1,24 +1,44 @@
 """The quick preset's MLP model: relative pose targets, chunk statistics, raw chunks in and out."""
+import pytest
 import torch
 from tensordict import TensorDict
 
+from recipes.shoelace.common import add_last_action
 from recipes.shoelace.models import CHUNK, NORM_CHUNK, StateMLPModel, episode_chunks, fit_model_normalizers
 
+LAST = ("observation", "last_action")
 
-def _model(pairs):
+
+def _model(pairs, relative_to="command"):
     torch.manual_seed(0)
-    return StateMLPModel(state_dim=5, privileged_dim=2, action_dim=3, chunk_len=4, hidden=(16,), relative_pairs=pairs)
+    return StateMLPModel(state_dim=5, privileged_dim=2, action_dim=3, chunk_len=4, hidden=(16,), relative_pairs=pairs,
+                         relative_to=relative_to)
 
 
 def _data(n=40):
+    """Episodes of 10 steps where action entry 0 commands the pose that state entry 2 measures, with a
+    tracking error of 0.3 (the measured pose lags the command)."""
     g = torch.Generator().manual_seed(1)
     state = torch.randn(n, 5, generator=g) * 3 + 10
-    state[:, 2] = 0.05 * torch.randn(n, generator=g).cumsum(0) + 3.0 * (torch.arange(n) // 10)  # a slow pose
+    command = 0.05 * torch.randn(n, generator=g).cumsum(0) + 3.0 * (torch.arange(n) // 10)
     action = torch.randn(n, 3, generator=g)
-    action[:, 0] += state[:, 2]  # entry 0 tracks state entry 2 (a pose target near the measured pose)
+    action[:, 0] = command
+    state[:, 2] = command - 0.3
     episode = torch.arange(n) // 10
-    return TensorDict({"observation": {"state": state, "privileged": torch.randn(n, 2, generator=g)},
-                       "action": action, "episode": episode}, [n])
+    parts = []
+    for e in range(n // 10):
+        sl = slice(10 * e, 10 * e + 10)
+        td = TensorDict({"observation": {"state": state[sl], "privileged": torch.randn(10, 2, generator=g)},
+                         "action": action[sl], "episode": episode[sl]}, [10])
+        parts.append(add_last_action(td))
+    return torch.cat(parts)
+
+
+def test_add_last_action_shifts_the_actions_within_the_episode():
+    td = _data(10)
+    assert torch.isnan(td[LAST][0]).all()
+    torch.testing.assert_close(td[LAST][1:], td["action"][:-1])
+    torch.testing.assert_close(td["next", *LAST], td["action"])
 
 
 def test_episode_chunks_cut_at_episode_ends_and_repeat_the_last_action():
@@ -29,55 +49,51 @@ def test_episode_chunks_cut_at_episode_ends_and_repeat_the_last_action():
     assert chunks[6].flatten().tolist() == [6, 6, 6] and pad[6].tolist() == [False, True, True]
 
 
-def test_relative_entries_are_normalised_around_the_measured_pose():
+@pytest.mark.parametrize("relative_to", ["command", "measured", "none"])
+def test_relative_entries_are_normalised_around_their_reference(relative_to):
     data = _data()
-    model = _model([(0, 2)])
+    model = _model([(0, 2)], relative_to)
     fit_model_normalizers(model, data)
     chunks, pad = episode_chunks(data["action"], data["episode"], 4)
-    rel = chunks[..., 0] - data["observation", "state"][:, 2:3]
+    measured = data["observation", "state"][:, 2:3]
+    last = data[LAST][:, 0:1]
+    ref = {"command": torch.where(torch.isnan(last), measured, last), "measured": measured,
+           "none": torch.zeros_like(measured)}[relative_to]
+    rel = chunks[..., 0] - ref
     torch.testing.assert_close(model.action_normalizer.mean[0], rel[~pad].mean())
     # the absolute entries keep their own statistics
     torch.testing.assert_close(model.action_normalizer.mean[1], chunks[..., 1][~pad].mean())
-    assert model.action_normalizer.std[0] < 2.0 < _stats_absolute(data)
-
-
-def _stats_absolute(data):
-    m = _model([])
-    fit_model_normalizers(m, data)
-    return float(m.action_normalizer.std[0])
+    if relative_to == "command":  # holding still relative to the command is ~0, not the tracking error
+        assert abs(float(model.action_normalizer.mean[0])) < 0.1 < 0.3
 
 
 def test_policy_writes_raw_chunks_that_the_chunk_normaliser_inverts():
-    data = _data(8)
+    data = _data(10)
     model = _model([(0, 2), (1, 4)])
     fit_model_normalizers(model, _data())
-    td = data.select("observation").set("noise", torch.randn(8, 4, 3))
+    td = data.select("observation").set("noise", torch.randn(10, 4, 3))
     out = model.policy()(td.clone())
-    # the flow's own sample in normalised relative units, mapped back by the chunk normaliser
-    flat = model.flow.flow(model.flow.obs(td["observation", "state"], td["observation", "privileged"]), td["noise"])
+    obs = (td["observation", "state"], td["observation", "privileged"], td[LAST])
+    flat = model.flow.flow(model.flow.obs(*obs), td["noise"])
     back = model.chunk_normalizer_module()(out)[NORM_CHUNK]
     torch.testing.assert_close(back, flat, atol=1e-4, rtol=1e-4)
-    # moving the measured pose moves the relative entries' targets with it, not the absolute ones
-    shifted = td.clone()
-    shifted["observation", "state"][:, 2] += 0.5
-    flat2 = model.flow.flow(model.flow.obs(shifted["observation", "state"], shifted["observation", "privileged"]),
-                            shifted["noise"])
-    out2 = model.policy()(shifted)[CHUNK]
-    expected = model.action_normalizer.denormalize(flat2)
-    expected[..., 0] += shifted["observation", "state"][:, 2:3]
-    expected[..., 1] += shifted["observation", "state"][:, 4:5]
-    torch.testing.assert_close(out2, expected)
+    # the pose entries are offset by the last command (the measured pose after the reset, where it is NaN)
+    expected = model.action_normalizer.denormalize(flat)
+    last, state = td[LAST], td["observation", "state"]
+    expected[..., 0] += torch.where(torch.isnan(last[:, 0]), state[:, 2], last[:, 0]).unsqueeze(-1)
+    expected[..., 1] += torch.where(torch.isnan(last[:, 1]), state[:, 4], last[:, 1]).unsqueeze(-1)
+    torch.testing.assert_close(out[CHUNK], expected)
+    assert torch.isfinite(out[CHUNK]).all()
 
 
 def test_critics_see_the_same_relative_chunk_under_vmap():
     from tensordict import TensorDict as TD
-    from tensordict.nn import TensorDictModule  # noqa: F401
 
-    data = _data(6)
+    data = _data(10)
     model = _model([(0, 2)])
     fit_model_normalizers(model, _data())
     nets = model.qvalue_networks()
-    td = data.select("observation").set(CHUNK, torch.randn(6, 4, 3))
+    td = data.select("observation").set(CHUNK, torch.randn(10, 4, 3))
     direct = torch.stack([net(td.clone())["state_action_value_logits"] for net in nets])
     params = TD.from_modules(*nets, as_module=True)
 

@@ -37,8 +37,8 @@ def test_first_stages_produce_their_outputs_and_resume(tmp_path):
     assert list((tmp_path / "tiny" / "filter").glob("progress_*.png"))
 
 
-@pytest.mark.slow
 def test_the_whole_pipeline_end_to_end(tmp_path):
+    """The CI smoke test of the README's main job: every stage on tiny settings (about a minute)."""
     cfg = validate(load_config(tiny(tmp_path)))
     result = pipeline.run_pipeline(cfg)
     run = tmp_path / "tiny"
@@ -73,6 +73,16 @@ def test_the_whole_pipeline_end_to_end(tmp_path):
     assert "stage_success.png" in images and "online_success.png" in images
     for name in images:
         assert imread(run / "report" / name).ndim == 3
+    # mirrored BC batches: the chunk target is mirrored with the state and action (its first step is the action)
+    from torchrl_grrl.data import TrajectoryDataset
+
+    from recipes.shoelace.train_policy import make_bc_sampler
+
+    mirror_p, cfg.train_policy.mirror_p = cfg.train_policy.mirror_p, 1.0
+    sample, _ = make_bc_sampler(cfg, TrajectoryDataset(collect_demos.dataset_path(cfg)), "filtered_mirror")
+    batch = sample()
+    torch.testing.assert_close(batch["vla_action", "chunk"][:, 0], batch["action"])
+    cfg.train_policy.mirror_p = mirror_p
     # everything is done: a second pipeline run skips every stage
     again = pipeline.run_pipeline(cfg)
     assert all(info.get("skipped") for info in again["stages"].values())

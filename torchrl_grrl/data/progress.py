@@ -386,6 +386,11 @@ class FilteredChunkSampler(Sampler):
     convention), and returned with its pad mask. Nothing is copied but the
     sampled rows.
 
+    The chunk and the pad mask are sampler outputs, which
+    :class:`~torchrl.data.TensorDictReplayBuffer` attaches to the batch *after*
+    its transforms have run: a transform that must see the chunk (e.g.
+    :class:`~torchrl_grrl.data.MirrorTransform`) goes on ``rb.sample()``'s output.
+
     Keyword Args:
         chunk_size (int): ``H``.
         mask_key (NestedKey or None): storage column, ``True`` = excluded.

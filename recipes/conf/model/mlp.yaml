@@ -4,4 +4,5 @@ hidden: [256, 256]      # hidden sizes of every MLP (flow velocity, critics, act
 flow_steps: 10          # Euler steps of the flow policy
 noise_bound: 3.0        # tanh bound of the predicted noise (null: unbounded)
 actor_scale: 3.0        # TD3+BC actor range in normalised action units (±std multiples)
-relative_actions: true  # predict wrist-pose targets relative to the measured pinch pose (bytemini.ACTION_STATE_PAIRS); false: absolute
+relative_actions: measured  # wrist-pose targets relative to: measured (the measured pinch pose) | command (the last commanded pose, ("observation", "last_action")) | none (absolute); calibrated: measured picks the lace in ~40% of BC episodes, command and none in 0% (docs/reports/quick)
+critic_init_value: 0.0  # chunk critics start near value 0 (sparse success reward); null: default init
