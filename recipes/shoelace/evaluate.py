@@ -62,6 +62,13 @@ def evaluate_policy(cfg, policy, facts, *, name: str, episodes: int, seed: int, 
     return {"summary": summarize_records(records), "episodes": records}
 
 
+def best_key(summary: dict, index: int) -> tuple:
+    """Rank policies by success, then by the deepest task stages reached (pulled tight, handed over,
+    threaded, picked), then by pipeline order: with no successes the policy that gets furthest is steered."""
+    stages = ("success", "pulled_tight", "handed_over", "threaded", "picked")
+    return (*(summary[k]["rate"] for k in stages), index)
+
+
 def run(cfg) -> dict:
     require_done(cfg, "train_policy", "evaluate")
     out = stage_dir(cfg, "evaluate")
@@ -80,7 +87,7 @@ def run(cfg) -> dict:
         write_json_atomic(path, res)
         results[variant] = res
     order = list(cfg.train_policy.variants)
-    best = max(order, key=lambda v: (results[v]["summary"]["success"]["rate"], order.index(v)))
+    best = max(order, key=lambda v: best_key(results[v]["summary"], order.index(v)))
     write_json_atomic(out / "results.json", {"best": best, "policies": results})
     parts = ", ".join(f"{v} {r['summary']['success']['rate']:.0%} (picked {r['summary']['picked']['rate']:.0%})"
                       for v, r in results.items())

@@ -173,3 +173,19 @@ def test_an_uninstalled_logger_is_refused_up_front(name):
         pytest.skip(f"{name} is installed")
     with pytest.raises(ConfigError, match="'logger'.*not installed"):
         validate(load_config([f"logger={name}"]))
+
+
+def test_the_best_offline_policy_is_ranked_by_success_then_by_the_stages_it_reaches():
+    from recipes.shoelace.evaluate import best_key
+
+    def summary(**rates):
+        base = dict(success=0.0, pulled_tight=0.0, handed_over=0.0, threaded=0.0, picked=0.0)
+        return {k: {"rate": v} for k, v in {**base, **rates}.items()}
+
+    order = ["all", "filtered", "filtered_mirror"]
+    res = {"all": summary(picked=0.2), "filtered": summary(), "filtered_mirror": summary()}
+    assert max(order, key=lambda v: best_key(res[v], order.index(v))) == "all"
+    res["filtered"] = summary(success=0.05)
+    assert max(order, key=lambda v: best_key(res[v], order.index(v))) == "filtered"
+    res = {v: summary(picked=0.5) for v in order}  # a full tie: the later (more processed) variant
+    assert max(order, key=lambda v: best_key(res[v], order.index(v))) == "filtered_mirror"
