@@ -179,7 +179,9 @@ def build_report(cfg) -> tuple[str, dict]:
 
     L.append("### What improved and what did not\n")
     order = list(rows)
-    for prev, cur in zip(order, order[1:]):
+    # each offline row against the one before it; the steered policy against the policy it steered
+    pairs = [(p, c) if c != "steered" else (best, c) for p, c in zip(order, order[1:])]
+    for prev, cur in pairs:
         a, b = rows[prev]["success"], rows[cur]["success"]
         overlap = not (b["ci95"][0] > a["ci95"][1] or a["ci95"][0] > b["ci95"][1])
         if b["rate"] > a["rate"]:
