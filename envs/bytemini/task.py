@@ -415,8 +415,10 @@ class ShoeLacingSim:
                 layout["crossed_ends"] = str(x.choice(SIDES))
         return layout
 
-    def _lace_path(self, scale: float, kappa: float, sgn: float) -> np.ndarray:
-        """Dense polyline (shoe frame) of one half, from the shoe midline outward."""
+    def _lace_exit(self, scale: float):
+        """The start of either half's polyline (shoe frame, +y side): from the shoe midline out through
+        the lower eyelet and down its outer side to just above the table. Returns ``(points, x0, y_down,
+        r, rho)`` for the caller to continue from."""
         g = self.geom
         x0 = scale * g.eyelet_x0
         zl = g.eyelet_height
@@ -428,6 +430,11 @@ class ShoeLacingSim:
             pts.append(np.array([x0, ye + rho * np.sin(t), zl - rho + rho * np.cos(t)]))
         yd = ye + rho
         pts.append(np.array([x0, yd, r + rho]))
+        return pts, x0, yd, r, rho
+
+    def _lace_path(self, scale: float, kappa: float, sgn: float) -> np.ndarray:
+        """Dense polyline (shoe frame) of one half, from the shoe midline outward."""
+        pts, x0, yd, r, rho = self._lace_exit(scale)
         for t in np.linspace(0, np.pi / 2, 12)[1:]:  # down -> outward on the table
             pts.append(np.array([x0, yd + rho - rho * np.cos(t), r + rho - rho * np.sin(t)]))
         p = pts[-1].copy()
@@ -475,18 +482,8 @@ class ShoeLacingSim:
         60 degrees (the mirrored half crosses it there: an X). The end on top
         is laid one lace thickness higher and settles onto the other.
         """
-        g = self.geom
-        x0 = scale * g.eyelet_x0
-        zl = g.eyelet_height
-        r = g.lace_radius + 0.0005
-        ye = scale * g.eyelet_row_y + 0.015
-        rho = 0.02
-        pts = [np.array([x0, 0.0, zl]), np.array([x0, ye, zl])]
-        for t in np.linspace(0, np.pi / 2, 12)[1:]:  # outward -> down
-            pts.append(np.array([x0, ye + rho * np.sin(t), zl - rho + rho * np.cos(t)]))
-        yd = ye + rho
-        pts.append(np.array([x0, yd, r + rho]))
-        z_table = r + (2 * g.lace_radius + 0.001 if on_top else 0.0)
+        pts, x0, yd, r, rho = self._lace_exit(scale)
+        z_table = r + (2 * self.geom.lace_radius + 0.001 if on_top else 0.0)
         for t in np.linspace(0, np.pi / 2, 12)[1:]:  # down -> toward the toe on the table
             pts.append(np.array([x0 + rho - rho * np.cos(t), yd, z_table + rho - rho * np.sin(t)]))
         # a right turn of radius R (clear of the toe for every shoe size) down
