@@ -295,7 +295,7 @@ CALIBRATION_NOTE = (
     "demo success to 70-90% and makes layouts repeatable (only the shoe size, colour and the lace end vary). "
     "`difficulty=0.3` made plain BC worse, not better (it picked the lace in 0-20% of the episodes). "
     "Absolute wrist-pose targets left plain BC 1-3 cm off (it never grasped); targets relative to the "
-    "measured pinch pose (`model.relative_actions=measured`) let it pick the lace in 40-60% of the episodes; "
+    "measured pinch pose (`model.relative_actions=measured`) let it pick the lace in 20-60% of the episodes with 60 demos and 85% with 150 (the default); "
     "relative to the last command (`command`) the replanning integrated the prediction errors into a drift "
     "(0%). Operator pauses become fixed points that BC stalls in, so the pause, drop and fumble rates are "
     "calibrated down while the missed insertions (retries) stay for the filter to find. The progress critic "
