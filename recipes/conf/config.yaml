@@ -39,7 +39,7 @@ teleop:                 # bytemini.teleop.TeleopNoise: how human the scripted op
   fail_prob: 0.02       # chance of an unrecoverable fumble per episode (calibrated down from 0.05)
 
 collect_demos:
-  num_demos: 150        # teleoperated episodes to record (calibrated: plain BC picked the lace in 20% of 20 episodes with 60 demos, 85% with 150)
+  num_demos: 150        # teleoperated episodes to record (calibration runs, 20 fixed-seed episodes: plain BC picked the lace in 20% with 60 demos; with 150, 85% after 6000 BC steps, 0% after 4000 in the committed run)
   workers: 2            # processes that run the simulator + operator in parallel
   checkpoint_every: 4   # episodes appended to the dataset per atomic write (resume granularity)
 
