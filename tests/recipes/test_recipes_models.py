@@ -63,8 +63,12 @@ def test_relative_entries_are_normalised_around_their_reference(relative_to):
     torch.testing.assert_close(model.action_normalizer.mean[0], rel[~pad].mean())
     # the absolute entries keep their own statistics
     torch.testing.assert_close(model.action_normalizer.mean[1], chunks[..., 1][~pad].mean())
-    if relative_to == "command":  # holding still relative to the command is ~0, not the tracking error
-        assert abs(float(model.action_normalizer.mean[0])) < 0.1 < 0.3
+    # the pose lags its command by 0.3: relative to the command the targets centre on ~0, relative to
+    # the measured pose on the tracking error
+    if relative_to == "command":
+        assert abs(float(model.action_normalizer.mean[0])) < 0.1
+    elif relative_to == "measured":
+        assert abs(float(model.action_normalizer.mean[0]) - 0.3) < 0.1
 
 
 def test_policy_writes_raw_chunks_that_the_chunk_normaliser_inverts():
