@@ -194,6 +194,8 @@ def validate(cfg: DictConfig) -> DictConfig:
         civ = cfg.model.get("critic_init_value")
         _check(civ is None or (isinstance(civ, (int, float)) and 0.0 <= civ <= 1.0), "model.critic_init_value",
                "must be in [0, 1] or null", civ)
+        cf = cfg.model.get("command_features")
+        _check(isinstance(cf, bool), "model.command_features", "must be true or false", cf)
         _check(not cfg.env.pixels, "model.kind",
                "is 'mlp', which reads state + privileged only; use model=grrl with env=pixels", kind)
     else:

@@ -87,16 +87,20 @@ class _ChunkNorm(nn.Module):
 
 
 class _Obs(nn.Module):
-    """``[state, privileged, command features]`` -> normalised observation vector.
+    """``[state, privileged(, command features)]`` -> normalised observation vector.
 
     The command features are the last action minus the measured pose on the pose entries (the
-    controller's tracking error) and the last gripper / base commands; 0 after a reset (NaN)."""
+    controller's tracking error) and the last gripper / base commands; 0 after a reset (NaN).
+    They are optional: a policy that sees its last command learns to repeat it (the "copycat"
+    failure of behaviour cloning with action history), and stalls wherever the demos hold still."""
 
-    def __init__(self, norm: Normalizer, offset: _Offset):
+    def __init__(self, norm: Normalizer, offset: _Offset, command_features: bool = True):
         super().__init__()
-        self.norm, self.offset = norm, offset
+        self.norm, self.offset, self.command_features = norm, offset, command_features
 
     def features(self, state: Tensor, privileged: Tensor, last_action: Tensor) -> Tensor:
+        if not self.command_features:
+            return torch.cat([state, privileged], -1)
         command = last_action - self.offset.measured(state)
         command = torch.where(torch.isnan(command), torch.zeros_like(command), command)
         return torch.cat([state, privileged, command], -1)
@@ -184,6 +188,9 @@ class StateMLPModel(nn.Module):
             ``("observation", "last_action")``), ``"measured"`` (the measured pose) or ``"none"``.
         critic_init_value (float or None): initial value of the chunk critics' distributions
             (``MLPChunkCritic(init_value=...)``); ``None``: PyTorch's default init.
+        command_features (bool): whether the networks also read the last command relative to the
+            measured pose (see ``_Obs``). ``("observation", "last_action")`` is read either way
+            (``relative_to="command"`` needs it).
 
     Examples:
         >>> import torch
@@ -198,20 +205,22 @@ class StateMLPModel(nn.Module):
     def __init__(self, *, state_dim: int, privileged_dim: int, action_dim: int, chunk_len: int,
                  hidden=(256, 256), num_atoms: int = 51, num_critics: int = 2, flow_steps: int = 10,
                  noise_bound: float | None = None, actor_scale: float = 3.0, relative_pairs=(),
-                 relative_to: str = "command", critic_init_value: float | None = None):
+                 relative_to: str = "command", critic_init_value: float | None = None,
+                 command_features: bool = True):
         super().__init__()
         self.kwargs = dict(state_dim=state_dim, privileged_dim=privileged_dim, action_dim=action_dim,
                            chunk_len=chunk_len, hidden=list(hidden), num_atoms=num_atoms,
                            num_critics=num_critics, flow_steps=flow_steps, noise_bound=noise_bound,
                            actor_scale=actor_scale, relative_pairs=[list(map(int, p)) for p in relative_pairs],
-                           relative_to=relative_to, critic_init_value=critic_init_value)
-        obs_dim = state_dim + privileged_dim + action_dim  # + the command features
+                           relative_to=relative_to, critic_init_value=critic_init_value,
+                           command_features=bool(command_features))
+        obs_dim = _obs_dim(self.kwargs)
         H, A = chunk_len, action_dim
         self.chunk_len, self.action_dim, self.num_atoms = H, A, num_atoms
         self.obs_normalizer = Normalizer(obs_dim)
         self.action_normalizer = Normalizer(action_dim)
         self.offset = _Offset(state_dim, A, relative_pairs, relative_to)
-        obs = _Obs(self.obs_normalizer, self.offset)
+        obs = _Obs(self.obs_normalizer, self.offset, command_features)
         self.chunk_norm = _ChunkNorm(self.offset, self.action_normalizer)
         # flow in normalised units; clip at ±6 std (never binding on real data)
         self.flow = _Flow(obs, MLPChunkFlow(obs_dim, A, H, hidden=hidden, num_steps=flow_steps, low=-6.0, high=6.0),
@@ -295,7 +304,8 @@ def build_model(cfg, *, state_dim: int, privileged_dim: int, action_dim: int, ca
                              num_critics=2, flow_steps=m.flow_steps, noise_bound=m.noise_bound,
                              actor_scale=m.actor_scale, relative_pairs=_relative_pairs(m),
                              relative_to=m.relative_actions,
-                             critic_init_value=m.get("critic_init_value"))
+                             critic_init_value=m.get("critic_init_value"),
+                             command_features=m.get("command_features", True))
     config = GRRLConfig(state_dim=state_dim, action_dim=action_dim, chunk_len=cfg.chunk_len,
                         cameras=tuple(cameras), image_size=tuple(image_size), d_model=m.d_model,
                         num_heads=m.num_heads, backbone_layers=m.backbone_layers, mlp_ratio=m.mlp_ratio,
@@ -303,6 +313,12 @@ def build_model(cfg, *, state_dim: int, privileged_dim: int, action_dim: int, ca
                         noise_bound=m.noise_bound, max_instruction_len=m.max_instruction_len)
     tokenizer = WordTokenizer.build(list(instructions) or ["lace the shoe"], max_len=m.max_instruction_len)
     return GRRLModel(config, tokenizer)
+
+
+def _obs_dim(kwargs: dict) -> int:
+    """Width of the observation vector of a StateMLPModel built with ``kwargs``."""
+    command = kwargs["action_dim"] if kwargs.get("command_features", True) else 0
+    return kwargs["state_dim"] + kwargs["privileged_dim"] + command
 
 
 def _relative_pairs(m) -> tuple:
@@ -377,9 +393,9 @@ def baseline_models(model: "StateMLPModel"):
     from torchrl_grrl.data.progress_baselines import RegressionProgressModel, ScalarChunkCritic
 
     k = model.kwargs
-    obs_dim = k["state_dim"] + k["privileged_dim"] + k["action_dim"]
+    obs_dim = _obs_dim(k)
     hidden = tuple(k["hidden"])
-    obs = _Obs(model.obs_normalizer, model.offset)
+    obs = _Obs(model.obs_normalizer, model.offset, k.get("command_features", True))
     reg = TensorDictModule(_ConcatRegression(obs, RegressionProgressModel(obs_dim, hidden=hidden)),
                            OBS_KEYS, ["progress_regression"])
     scalar = TensorDictModule(

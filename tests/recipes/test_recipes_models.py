@@ -107,3 +107,28 @@ def test_critics_see_the_same_relative_chunk_under_vmap():
 
     vmapped = torch.vmap(call, (0, None))(params, td.clone())
     torch.testing.assert_close(vmapped, direct)
+
+
+@pytest.mark.parametrize("command_features", [True, False])
+def test_command_features_decide_whether_the_last_command_reaches_the_networks(command_features):
+    torch.manual_seed(0)
+    model = StateMLPModel(state_dim=5, privileged_dim=2, action_dim=3, chunk_len=4, hidden=(16,),
+                          relative_pairs=[(0, 2)], relative_to="measured", command_features=command_features)
+    fit_model_normalizers(model, _data())
+    assert model.obs_normalizer.size == 5 + 2 + (3 if command_features else 0)
+    td = _data(10).select("observation").set("noise", torch.randn(10, 4, 3))
+    other = td.clone()
+    other[LAST] = td[LAST] + 1.0
+    out, out_other = model.policy()(td.clone())[CHUNK], model.policy()(other)[CHUNK]
+    chunk = torch.randn(10, 4, 3)
+    q = model.qvalue_network()(td.clone().set(CHUNK, chunk))["state_action_value_logits"]
+    q_other = model.qvalue_network()(other.clone().set(CHUNK, chunk))["state_action_value_logits"]
+    if command_features:
+        assert not torch.allclose(out, out_other) and not torch.allclose(q, q_other)
+    else:
+        torch.testing.assert_close(out, out_other)
+        torch.testing.assert_close(q, q_other)
+    # a reloaded model keeps the choice
+    blob = StateMLPModel(**model.kwargs)
+    blob.load_state_dict(model.state_dict())
+    torch.testing.assert_close(blob.policy()(td.clone())[CHUNK], out)
