@@ -64,11 +64,13 @@ train_policy:
   steps: 4000           # gradient steps of flow-matching BC per variant (in-RAM batches: ~5 ms a step on one core)
   batch_size: 256       # chunks per batch
   lr: 0.001             # Adam learning rate
+  lr_schedule: cosine   # constant | cosine (decay to 0 over `steps`)
+  ema_decay: 0.999      # moving average of the weights, saved as the policy (0: the last iterate); calibrated: the last iterate's success swung 0-90% picked across training seeds
   mirror_p: 0.5         # probability that a sample is mirrored (filtered_mirror)
   checkpoint_every: 500 # steps between checkpoints
 
 executor:
-  execute_steps: 5      # receding horizon: actions executed per predicted chunk
+  execute_steps: 10     # receding horizon: actions executed per predicted chunk; calibrated: 5 (of H=10) made every pause in the demos a fixed point (BC threaded 0% of 20 episodes, 55% with 10)
   jerk_weight: 0.0      # trajectory optimiser jerk weight (0 disables the optimiser)
 
 evaluate:

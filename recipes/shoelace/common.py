@@ -86,13 +86,13 @@ def _int(cfg, field, lo=None, hi=None):
     return v
 
 
-def _float(cfg, field, lo=None, hi=None, lo_open=False):
+def _float(cfg, field, lo=None, hi=None, lo_open=False, hi_open=False):
     v = _get(cfg, field)
     _check(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v), field, "must be a number", v)
     if lo is not None:
         _check(v > lo if lo_open else v >= lo, field, f"must be {'>' if lo_open else '>='} {lo}", v)
     if hi is not None:
-        _check(v <= hi, field, f"must be <= {hi}", v)
+        _check(v < hi if hi_open else v <= hi, field, f"must be {'<' if hi_open else '<='} {hi}", v)
     return v
 
 
@@ -231,6 +231,8 @@ def validate(cfg: DictConfig) -> DictConfig:
     _int(cfg, "train_policy.batch_size", 1)
     _float(cfg, "train_policy.lr", 0.0, lo_open=True)
     _float(cfg, "train_policy.mirror_p", 0.0, 1.0)
+    _choice(cfg, "train_policy.lr_schedule", ("constant", "cosine"))
+    _float(cfg, "train_policy.ema_decay", 0.0, 1.0, hi_open=True)
     _int(cfg, "train_policy.checkpoint_every", 1)
     _int(cfg, "executor.execute_steps", 1, H)
     _float(cfg, "executor.jerk_weight", 0.0)

@@ -7,7 +7,9 @@ dataset's memory-mapped storage with :class:`torchrl_grrl.data.FilteredChunkSamp
 filter's mask is honoured without copying data; the hindsight copies are always excluded) and,
 for ``filtered_mirror``, :class:`torchrl_grrl.data.MirrorTransform` with the robot's published
 :func:`bytemini.symmetry.make_symmetry` (plus the last-action observation; each sample mirrored with probability ``mirror_p``).
-The loss is :class:`torchrl_grrl.objectives.FlowMatchingChunkLoss` on normalised chunks.
+The loss is :class:`torchrl_grrl.objectives.FlowMatchingChunkLoss` on normalised chunks (Adam, an
+optional cosine learning-rate decay, and an exponential moving average of the weights that becomes
+the saved policy, as diffusion-policy training does).
 Outputs ``<run>/train_policy/<variant>/policy_model.pt``; each variant resumes from its
 ``checkpoint.pt``, and finished variants are not retrained.
 """
@@ -73,7 +75,20 @@ def train_variant(cfg, ds, facts, variant: str, logger) -> dict:
     norm = model.chunk_normalizer_module()
     loss = FlowMatchingChunkLoss(model.velocity_network())
     loss.set_keys(action=NORM_CHUNK)
-    opt = torch.optim.Adam(loss.parameters(), lr=float(cfg.train_policy.lr))
+    tp = cfg.train_policy
+    steps = int(tp.steps)
+    opt = torch.optim.Adam(loss.parameters(), lr=float(tp.lr))
+    state = {"model": model, "opt": opt}
+    sched = None
+    if tp.lr_schedule == "cosine":
+        sched = state["sched"] = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    ema = None
+    if float(tp.ema_decay) > 0:
+        # the rolled-out policy is the weights' moving average: one flow-BC run's last iterate
+        # swung between 0% and 90% picked across training seeds, the average much less
+        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+        ema = state["ema"] = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(float(tp.ema_decay)))
 
     def step(i):
         batch = norm(sample().to(device))
@@ -81,11 +96,17 @@ def train_variant(cfg, ds, facts, variant: str, logger) -> dict:
         opt.zero_grad()
         value.backward()
         opt.step()
+        if sched is not None:
+            sched.step()
+        if ema is not None:
+            ema.update_parameters(model)
         return {"loss_flow": value.detach()}
 
-    last = train_loop(desc=f"train_policy ({variant})", steps=int(cfg.train_policy.steps), step_fn=step,
-                      state={"model": model, "opt": opt}, ckpt_path=out / "checkpoint.pt",
-                      checkpoint_every=int(cfg.train_policy.checkpoint_every), logger=logger, prefix=f"{variant}/")
+    last = train_loop(desc=f"train_policy ({variant})", steps=steps, step_fn=step, state=state,
+                      ckpt_path=out / "checkpoint.pt", checkpoint_every=int(tp.checkpoint_every), logger=logger,
+                      prefix=f"{variant}/")
+    if ema is not None:  # parameters averaged; buffers (the fitted normalisers) never change
+        model.load_state_dict(ema.module.state_dict())
     save_model(model.cpu(), final)
     return {"loss_flow": last.get("loss_flow"), "rows": int(keep.sum())}
 
