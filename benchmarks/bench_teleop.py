@@ -14,7 +14,9 @@ Usage::
 Ends with one JSON line: ``clean_success_rate``, ``noisy_success_rate``,
 ``retry_episode_fraction`` (noisy episodes with at least one retry keyframe),
 ``clean_retry_episode_fraction`` (the same for the clean operator, whose
-retries are not the noise knobs' doing), plus per-stage rates, label
+retries are not the noise knobs' doing), plus per-stage rates and counts
+(episodes that ever set each stage flag, next to the successes, and the
+successes that skipped a stage: 0 when the stage table is monotone), label
 statistics and the clean success on the crossed-ends and rotated-shoe
 episodes (``[episodes, rate]``).
 """
@@ -55,6 +57,11 @@ def run(noise: TeleopNoise, seeds, config: TaskConfig):
         "success_rate": float(np.mean([m["success"] for m in metas])),
         "retry_episode_fraction": float(np.mean([len(m["retry_keyframes"]) > 0 for m in metas])),
         "stage_rates": {n: float(np.mean([m["stage_reached"][n] for m in metas])) for n in STAGE_NAMES},
+        # episodes that ever set each flag (the flags latch), next to the successes; a
+        # success that skipped a stage would make the stage table non-monotone
+        "stage_counts": {"episodes": len(metas), "success": sum(m["success"] for m in metas),
+                         **{n: sum(m["stage_reached"][n] for m in metas) for n in STAGE_NAMES}},
+        "success_without_all_stages": sum(m["success"] and not all(m["stage_reached"].values()) for m in metas),
         "failures": {f: sum(m["failure"] == f for m in metas) for f in sorted({m["failure"] for m in metas})},
         "mean_steps": steps / len(metas),
         "suboptimal_step_fraction": float((reasons > 0).float().mean()),
@@ -104,6 +111,8 @@ def main():
         print(f"{name:18s} success {st['success_rate']:.3f}  retries in {st['retry_episode_fraction']:.3f} of episodes  "
               f"mean length {st['mean_steps']:.0f} steps  suboptimal steps {st['suboptimal_step_fraction']:.3f}")
         print(" " * 19 + "stages " + ", ".join(f"{k} {v:.2f}" for k, v in st["stage_rates"].items()))
+        print(" " * 19 + "episodes with the flag " + ", ".join(f"{k} {v}" for k, v in st["stage_counts"].items())
+              + f"; successes that skipped a stage {st['success_without_all_stages']}")
         print(" " * 19 + f"failures {st['failures']}  labels {st['label_counts']}")
         print(" " * 19 + "success on crossed ends {1} ({0} episodes), on rotated shoes {3} ({2} episodes)".format(
             *st["crossed_ends"], *st["rotated"]))
@@ -122,6 +131,10 @@ def main():
         "noisy_over_clean_success": round(ratio, 4),
         "clean_stage_rates": clean["stage_rates"],
         "noisy_stage_rates": noisy["stage_rates"],
+        "clean_stage_counts": clean["stage_counts"],
+        "noisy_stage_counts": noisy["stage_counts"],
+        "clean_success_without_all_stages": clean["success_without_all_stages"],
+        "noisy_success_without_all_stages": noisy["success_without_all_stages"],
         "noisy_suboptimal_step_fraction": round(noisy["suboptimal_step_fraction"], 4),
         "clean_crossed_ends_episodes_success": list(clean["crossed_ends"]),
         "clean_rotated_episodes_success": list(clean["rotated"]),

@@ -773,7 +773,7 @@ class ShoeLacingSim:
             self.stages[1] = True
         if self.stages[1] and self.picker >= 0 and any(h != self.picker for h in holders) and threaded:
             self.stages[2] = True
-        if threaded and self._taut(e, T):
+        if threaded and self._taut():
             self.stages[3] = True
         speed = np.abs(kp - self._prev_kp).max() / POLICY_DT
         self._prev_kp = kp  # a fresh array every step, never written in place
@@ -800,25 +800,43 @@ class ShoeLacingSim:
             self._episode_ready = False
         return obs, float(success), terminated, truncated
 
-    def _taut(self, e: int, T: int) -> bool:
+    def lace_slack(self) -> float | None:
+        """Slack (m) of the lace between the target end's lower eyelet and the target eyelet.
+
+        The arc length along the lace polyline between its crossings of the
+        two rings minus the straight distance of the ring centres; ``None``
+        while either ring is not crossed. "pulled tight" is this below
+        :attr:`taut_allowance` (with the end threaded); the teleoperator pulls
+        on the same measure.
+        """
+        e = self.target_end
+        lower_ring = 0 if e == 0 else self.geom.num_eyelets
+        T = self.target_ring
+        u0 = self._crossing_param(lower_ring)
+        u1 = self._crossing_param(T)
+        if u0 is None or u1 is None:
+            return None
+        arc = abs(u1 - u0) * self.geom.lace_segment
+        return float(arc - np.linalg.norm(self._ring_c[T] - self._ring_c[lower_ring]))
+
+    def _taut(self) -> bool:
         """Is the lace between the end's lower eyelet and the target eyelet tight?
 
         The arc length along the lace between the two crossings is compared
         with the straight distance of the eyelets plus an allowance for
-        wrapping around the two rims.
+        wrapping around the two rims (see :attr:`taut_allowance`).
         """
-        ne = self.geom.num_eyelets
-        lower_ring = 0 if e == 0 else ne
-        u0 = self._crossing_param(lower_ring)
-        u1 = self._crossing_param(T)
-        if u0 is None or u1 is None:
-            return False
-        arc = abs(u1 - u0) * self.geom.lace_segment
-        straight = np.linalg.norm(self._ring_c[T] - self._ring_c[lower_ring])
-        return bool(arc < straight + self.taut_allowance)
+        slack = self.lace_slack()
+        return slack is not None and slack < self.taut_allowance
 
-    #: slack (m) allowed on top of the eyelet distance for "pulled tight"
-    taut_allowance = 0.07
+    #: slack (m) allowed on top of the eyelet distance for "pulled tight". The
+    #: lace is a chain of 3.6 cm links that folds only at its joints, and it
+    #: wraps 180 degrees around the rim of each of the two eyelets: pulled as
+    #: tight as it goes (the shoe slides along rather than the lace getting any
+    #: shorter) it keeps 3-14 cm of slack, most for the first eyelet (measured
+    #: with the scripted operator, 100 clean episodes at difficulty 0.5: at most
+    #: 0.143 m), while a lace that has not been pulled has 0.17-0.32 m.
+    taut_allowance = 0.15
 
     def _crossing_param(self, ring: int):
         """Position along the lace (in pieces from the left tip) of a ring's crossing."""
@@ -968,6 +986,7 @@ class ShoeLacingSim:
             "total_counts": self._total.copy(),
             "base_pose": mm.ctrl.base_pose(d, mm.ctrl.base_q),
             "failure": self.failure,
+            "slack": self.lace_slack(),
         }
 
 

@@ -62,6 +62,7 @@ LABEL_CODES = {
     6: "regrasp",
     7: "unrecoverable",
     8: "missed_grasp",
+    9: "loose_pull",
 }
 
 
@@ -138,11 +139,18 @@ class ScriptedTeleoperator:
     seed: int = 0
     max_attempts: int = 4
     tip_past: float = 0.04  # how far the tip is pushed through (m)
+    top_up_lift: float = 0.012  # lift (m) of a second push when the tip stopped short
     take_at: float = 0.027  # where the receiver takes the end, past the eyelet (m)
+    take_step: float = 0.01  # how much farther out each retry of the take aims (m)
     approach_open: float = 0.55  # jaw opening when reaching for the lace (narrow: misses the rest of it)
+    take_open: float = 0.35  # narrower still when taking the end past the eyelet (other lace lies close by)
     tempo: float = 0.7  # scales every motion's duration
     reach_x: float = 0.5  # farthest comfortable grasp point ahead of the base (m)
     face_tol: float = 0.3  # shoe yaw (rad) beyond which the operator turns the base to face it
+    pull_moves: int = 12  # most 2 cm pull increments after the hand-over
+    pull_progress: float = 0.003  # slack decrease (m) per increment below which the lace has stopped shortening
+    pull_drag: float = 0.06  # shoe displacement (m) that, with no progress, ends a pull as failed
+    max_pull_attempts: int = 2  # pulls (with a re-grasp between) before giving up
 
     def __post_init__(self):
         self.rng = np.random.default_rng(self.seed)
@@ -338,7 +346,7 @@ class ScriptedTeleoperator:
         # 4. hand over to the receiver
         self._receive(rec, ins, e, T)
         # 5. pull tight, put down, let go
-        self._pull_and_put_down(rec, e, T)
+        self._pull_and_put_down(rec, ins, e, T)
 
     def _ride_along(self, steps: int) -> None:
         """Steps of the base command with the hands holding their home pose in the base frame."""
@@ -393,8 +401,18 @@ class ScriptedTeleoperator:
         self._give_up()
 
     def _give_up(self) -> None:
+        """The operator stops (the episode ends unsuccessful, labelled unrecoverable).
+
+        The hands open, except when the end is threaded: an arm holding the
+        lace keeps holding it, so that letting go cannot turn the given-up
+        attempt into a success (threaded lace at rest) that skipped stages.
+        """
+        sim = self.sim
+        threaded = self._info()["end_counts"][sim.target_end, sim.target_ring] == 1
+        held = self._info()["held"]
         for a in range(2):
-            self.hands[a].grip = 1.0
+            if not (threaded and held[a] >= 0):
+                self.hands[a].grip = 1.0
         self._wait(30, 7)
         raise _Abort
 
@@ -444,7 +462,22 @@ class ScriptedTeleoperator:
             self._move({arm: (push, yaw, 0.0)}, 1.0, 3 if miss else label)
             self._wait(4, 3 if miss else label)
             if self._info()["end_counts"][e, T] == 1:
-                return
+                # through, but the tip may have stopped short of where the
+                # receiver takes it (against the lace lying inside): push on
+                # by what is missing, lifting the tip over the obstacle
+                past = self._tip_past(e, T)
+                if past < self.take_at + 0.01:
+                    h = self.hands[arm]
+                    lift = np.array([0.0, 0.0, self.top_up_lift])
+                    self._move({arm: (h.pos + n * (self.take_at + 0.015 - past) + lift, yaw, 0.0)}, 0.4, label, hesitate=False)
+                    self._wait(3, label)
+                    past = self._tip_past(e, T)
+                # still stuck short (the end bent at the rim, too little of it
+                # through to take): back off and push again, like a miss (the
+                # last attempt goes on to the hand-over as it is)
+                through = self._info()["end_counts"][e, T] == 1
+                if through and (past >= self.take_at - 0.005 or attempt == self.max_attempts - 1):
+                    return
             # missed: back off along the axis and retry
             self._retry(t0, 3)
             self._move({arm: (start - n * 0.03, yaw, 0.0)}, 0.8, 4, hesitate=False)
@@ -452,6 +485,11 @@ class ScriptedTeleoperator:
             self._maybe_regrasp(arm, e)
             label = 4
         self._give_up()
+
+    def _tip_past(self, e: int, T: int) -> float:
+        """How far (m) the tip of end ``e`` is past ring ``T``'s plane, inward (the shoe may have moved)."""
+        info = self._info()
+        return float((self._end_points(e)[0] - info["ring_centres"][T]) @ info["ring_normals"][T])
 
     def _maybe_drop(self, arm: int, e: int) -> None:
         if self.noise.drop_prob > 0 and self.rng.uniform() < self.noise.drop_prob:
@@ -468,65 +506,129 @@ class ScriptedTeleoperator:
             self._move({arm: (self.hands[arm].pos + np.array([0, 0, 0.04]), None, 1.0)}, 0.4, 6, hesitate=False)
             self._pick(arm, e, label=6)
 
-    def _take_point(self, e: int, c: np.ndarray, n: np.ndarray) -> np.ndarray:
-        """The point of the end ``take_at`` past the eyelet plane (or its tip)."""
+    def _take_point(self, e: int, c: np.ndarray, n: np.ndarray, at: float | None = None) -> np.ndarray:
+        """The point of the end ``at`` (default ``take_at``) past the eyelet plane (or its tip)."""
+        at = self.take_at if at is None else at
         pts = self._end_points(e)
         dist = (pts - c) @ n
         for i in range(len(pts) - 1):
-            if dist[i] >= self.take_at >= dist[i + 1]:
-                t = (dist[i] - self.take_at) / (dist[i] - dist[i + 1])
+            if dist[i] >= at >= dist[i + 1]:
+                t = (dist[i] - at) / (dist[i] - dist[i + 1])
                 return pts[i] + t * (pts[i + 1] - pts[i])
         return pts[0]
 
-    def _receive(self, rec: int, ins: int, e: int, T: int) -> None:
+    def _take(self, rec: int, e: int, T: int, label: int, attempt: int = 0) -> bool:
+        """One attempt of the receiver at taking the end past the target eyelet.
+
+        A retry takes it a little farther out (``take_step`` per attempt), away
+        from whatever stopped the jaws (the other gripper, a rim, the lace).
+        """
         info = self._info()
         c, n = info["ring_centres"][T], info["ring_normals"][T]
         yaw = float(np.arctan2(n[1], n[0]))
+        at = self.take_at + self.take_step * attempt
+        target = self._take_point(e, c, n, at)
+        self._move({rec: (target + np.array([0, 0, 0.06]), yaw, self.take_open)}, 1.3, label)
+        for dz in (0.02, 0.002):  # descend in two stages, re-aiming at the lace
+            target = self._take_point(e, c, n, at)
+            self._move({rec: (target + np.array([0, 0, dz]), yaw, self.take_open)}, 0.35, label, hesitate=False)
+        self._settle(rec, label)
+        self._move({rec: (self.hands[rec].pos, yaw, 0.0)}, 0.25, label, hesitate=False)
+        self._wait(4, label)
+        held = self._info()["held"][rec]
+        # the end itself (its last five bodies, what the env's hand-over test
+        # counts), not another part of the lace lying under the jaws
+        return bool(held >= 0 and held in self._end_piece_bodies(e, range(0, 5)))
+
+    def _let_go(self, arm: int, label: int) -> None:
+        """Open and lift clear (a missed or a failed grasp)."""
+        self._move({arm: (self.hands[arm].pos + np.array([0, 0, 0.05]), None, 1.0)}, 0.5, label, hesitate=False)
+
+    def _receive(self, rec: int, ins: int, e: int, T: int) -> None:
         label = 0
         for attempt in range(self.max_attempts):
             t0 = len(self._steps)
-            target = self._take_point(e, c, n)
-            self._move({rec: (target + np.array([0, 0, 0.06]), yaw, self.approach_open)}, 1.3, label)
-            for dz in (0.02, 0.002):  # descend in two stages, re-aiming at the lace
-                target = self._take_point(e, c, n)
-                self._move({rec: (target + np.array([0, 0, dz]), yaw, self.approach_open)}, 0.35, label, hesitate=False)
-            self._settle(rec, label)
-            self._move({rec: (self.hands[rec].pos, yaw, 0.0)}, 0.25, label, hesitate=False)
-            self._wait(4, label)
-            if self._info()["held"][rec] >= 0:
+            if self._take(rec, e, T, label, attempt):
                 break
             self._retry(t0, 8)
-            self._move({rec: (self.hands[rec].pos + np.array([0, 0, 0.05]), None, 1.0)}, 0.5, 6, hesitate=False)
+            self._let_go(rec, 6)
             label = 6
         else:
             self._give_up()
         # the inserter lets go and retreats
+        n = self._info()["ring_normals"][T]
         h = self.hands[ins]
         self._move({ins: (h.pos, h.yaw, 1.0)}, 0.3, 0, hesitate=False)
         self._move({ins: (h.pos + np.array([0, 0, 0.08]) - n * 0.03, h.yaw, 1.0)}, 0.8, 0, hesitate=False)
 
-    def _pull_and_put_down(self, rec: int, e: int, T: int) -> None:
+    def _pull(self, rec: int, T: int, label: int) -> None:
+        """Pull the held end up, then inward and up, until the lace is tight.
+
+        Closed-loop on the env's own slack measure (the arc test of "pulled
+        tight"): one 2 cm increment at a time, on until the test holds and the
+        lace has stopped shortening, at most ``pull_moves`` increments. A pull
+        that drags the shoe along (``pull_drag``) without the lace getting any
+        shorter is stopped early: the lace is caught (a loop over the
+        receiver's fingers, or lace drawn through the lower eyelet instead).
+        """
         sim = self.sim
         info = self._info()
-        c, n = info["ring_centres"][T], info["ring_normals"][T]
+        n = info["ring_normals"][T]
+        shoe0 = sim.data.xpos[sim.m.shoe_body][:2].copy()
         h = self.hands[rec]
-        start = h.pos.copy()
         # up first (the tip must clear the opposite row), then inward and up
-        self._move({rec: (start + np.array([0, 0, 0.05]), h.yaw, 0.0)}, 0.6)
+        self._move({rec: (h.pos + np.array([0, 0, 0.05]), h.yaw, 0.0)}, 0.6, label)
         start = h.pos.copy()
-        for k in range(1, 11):
+        s = self._info()["slack"]
+        slack = [] if s is None else [s]
+        for k in range(1, self.pull_moves + 1):
             goal = start + n * 0.02 * k + np.array([0, 0, 0.01 * k])
-            self._move({rec: (goal, h.yaw, 0.0)}, 0.35, 0, hesitate=False)
+            self._move({rec: (goal, h.yaw, 0.0)}, 0.35, label, hesitate=False)
+            s = self._info()["slack"]
+            if s is None:  # the end came out of an eyelet: no use pulling on
+                return
+            slack.append(s)
+            stalled = len(slack) >= 3 and slack[-3] - s < 2 * self.pull_progress
+            dragged = np.linalg.norm(sim.data.xpos[sim.m.shoe_body][:2] - shoe0) > self.pull_drag
+            if stalled and (sim.stages[3] or dragged):
+                return
+
+    def _pull_and_put_down(self, rec: int, ins: int, e: int, T: int) -> None:
+        sim = self.sim
+        puller, label = rec, 0
+        for attempt in range(self.max_pull_attempts):
+            t0 = len(self._steps)
+            self._pull(puller, T, label)
             if sim.stages[3]:
                 break
+            # the lace did not come tight: the other (free) arm takes the end
+            # just past the eyelet, the puller lets go, and the new one pulls.
+            # (Letting go first would leave a threaded lace nobody holds: it
+            # comes to rest, which ends the episode as a success.)
+            self._retry(t0, 9)
+            label, other = 6, 1 - puller
+            for k in range(self.max_attempts):
+                t1 = len(self._steps)
+                if self._take(other, e, T, label, k):
+                    break
+                self._retry(t1, 8)
+                self._let_go(other, label)
+            else:
+                self._give_up()
+            self._let_go(puller, label)
+            puller = other
+        else:
+            # never tight: the operator stops, holding the lace (no put-down)
+            self._give_up()
         self._wait(5)
         # put down: onto the shoe top or the table, then let go and lift
         g = sim.geom
-        down = h.pos + n * 0.03
+        h = self.hands[puller]
+        down = h.pos + self._info()["ring_normals"][T] * 0.03
         down[2] = g.table_top + g.upper_top + 0.012
-        self._move({rec: (down, h.yaw, 0.0)}, 1.0)
-        self._move({rec: (down, h.yaw, 1.0)}, 0.3, hesitate=False)
-        self._move({rec: (down + np.array([0, 0, 0.08]), h.yaw, 1.0)}, 0.8, hesitate=False)
+        self._move({puller: (down, h.yaw, 0.0)}, 1.0)
+        self._move({puller: (down, h.yaw, 1.0)}, 0.3, hesitate=False)
+        self._move({puller: (down + np.array([0, 0, 0.08]), h.yaw, 1.0)}, 0.8, hesitate=False)
 
 
 def collect_episode(

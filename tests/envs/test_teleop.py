@@ -41,7 +41,7 @@ def test_labels_match_retries_with_forced_misses():
     assert meta["retry_keyframes"], "a missed insertion must leave a retry keyframe"
     for k in meta["retry_keyframes"]:
         assert LABEL_CODES[int(reason[k])] in ("retry_backoff", "regrasp")
-        assert LABEL_CODES[int(reason[k - 1])] in ("missed_insertion", "missed_grasp", "dropped")  # the failed attempt
+        assert LABEL_CODES[int(reason[k - 1])] in ("missed_insertion", "missed_grasp", "dropped", "loose_pull")  # the failed attempt
     # the miss is backed off from: the step after the keyframe retreats
     k = meta["retry_keyframes"][0]
     assert LABEL_CODES[int(reason[k])] == "retry_backoff" and LABEL_CODES[int(reason[k - 1])] == "missed_insertion"
@@ -75,3 +75,64 @@ def test_mirrored_teleop_episode_is_reproduced(clean_episode):
     assert errs[:200].max() < 1e-4  # exact but for rounding while the lace is quiet
     assert errs.max() < 0.015  # contact chaos while pulling tight stays at the mm level
     assert rb == 1.0 and b.stages.all()  # same outcome, mirrored
+
+
+def _assert_success_passed_every_stage(td, meta):
+    """A successful episode set every stage flag, each before (put_down: at) the success step."""
+    reward = td["next", "reward"][:, 0]
+    flags = td["next", "stage_flags"]
+    if not meta["success"]:
+        # an operator who gave up (unrecoverable) never ends with a success
+        return
+    t = int(torch.nonzero(reward > 0)[0])
+    assert t == td.shape[0] - 1  # success terminates
+    for i, name in enumerate(STAGE_NAMES):
+        assert flags[: t + 1, i].any(), f"seed {meta['seed']}: success without {name!r}"
+        first = int(torch.nonzero(flags[:, i])[0])
+        assert first < t or name == "put_down", (name, first, t)
+    assert not (td["suboptimal_reason"][:, 0] == 7).any(), "a given-up episode must not succeed"
+
+
+@pytest.mark.parametrize(
+    "difficulty,noisy,seed",
+    [(0.0, False, 1), (0.5, True, 7)],
+)
+def test_operator_success_passes_every_stage(difficulty, noisy, seed):
+    from bytemini import TaskConfig
+
+    env = ShoeLacingEnv(config=TaskConfig(difficulty=difficulty))
+    td, meta = collect_episode(env, seed=seed, noise=TeleopNoise() if noisy else TeleopNoise.clean())
+    assert meta["success"], meta["stage_reached"]  # these seeds succeed: the check below is not vacuous
+    _assert_success_passed_every_stage(td, meta)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("difficulty", [0.0, 0.5])
+@pytest.mark.parametrize("noisy", [False, True])
+def test_operator_successes_pass_every_stage_many_seeds(difficulty, noisy):
+    from bytemini import TaskConfig
+
+    env = ShoeLacingEnv(config=TaskConfig(difficulty=difficulty))
+    wins = 0
+    for seed in range(100, 110):
+        td, meta = collect_episode(env, seed=seed, noise=TeleopNoise() if noisy else TeleopNoise.clean())
+        _assert_success_passed_every_stage(td, meta)
+        wins += meta["success"]
+    assert wins >= 5  # most of them succeed: the check is not vacuous
+
+
+def test_given_up_episode_is_not_a_success():
+    # every receive attempt fails (no arm may take the end): the operator gives
+    # up holding the threaded lace instead of letting go (a threaded lace at
+    # rest that nobody holds would end the episode as a success)
+    from bytemini.teleop import ScriptedTeleoperator
+
+    class NoTake(ScriptedTeleoperator):
+        def _take(self, *args, **kwargs):
+            self._wait(2)
+            return False
+
+    env = ShoeLacingEnv()
+    td, meta = NoTake(noise=TeleopNoise.clean(), seed=2).run(env, seed=2)
+    assert meta["stage_reached"]["threaded"] and not meta["success"]
+    assert (td["suboptimal_reason"][:, 0] == 7).any()
