@@ -164,7 +164,10 @@ def build_report(cfg) -> tuple[str, dict]:
     L.append(f"{n_eval} evaluation episodes per policy, the same fixed seeds (`evaluate.seed={cfg.evaluate.seed}`) "
              f"for every row; rates in %, 95% Wilson intervals in brackets. A stage column counts the episodes "
              "that reached it (picked the correct lace end, threaded the correct eyelet, handed the end over, "
-             "pulled it tight, succeeded).\n")
+             "pulled it tight, succeeded). Success is the task's reward: the correct end threaded through the "
+             "correct eyelet and the lace at rest on the table with no gripper holding it -- it does not need the "
+             "hand-over or the pull, so a policy that lets go right after threading can succeed with those "
+             "columns at 0.\n")
     head = "| policy | " + " | ".join(COLUMN_NAMES[k] for k in STAGE_FLAG_NAMES) + " | paper success |"
     L.append(head)
     L.append("|" + "---|" * (len(STAGE_FLAG_NAMES) + 2))
