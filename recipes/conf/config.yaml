@@ -70,7 +70,9 @@ train_policy:
   checkpoint_every: 500 # steps between checkpoints
 
 executor:
+  kind: receding        # receding (execute_steps of each chunk, then re-plan) | temporal_ensemble (ACT: re-plan every step, average the overlapping chunks) for evaluate; warmup and steer always run receding (the noise critic scores the chunk its ε produces); one calibration model threaded 15% of 20 episodes with the ensemble, 0% receding
   execute_steps: 10     # receding horizon: actions executed per predicted chunk; calibrated: 5 (of H=10) made every pause in the demos a fixed point (BC threaded 0% of 20 episodes, 55% with 10)
+  ensemble_decay: 0.01  # temporal_ensemble: ACT's m (> 0 favours older chunks)
   jerk_weight: 0.0      # trajectory optimiser jerk weight (0 disables the optimiser)
 
 evaluate:

@@ -234,7 +234,9 @@ def validate(cfg: DictConfig) -> DictConfig:
     _choice(cfg, "train_policy.lr_schedule", ("constant", "cosine"))
     _float(cfg, "train_policy.ema_decay", 0.0, 1.0, hi_open=True)
     _int(cfg, "train_policy.checkpoint_every", 1)
+    _choice(cfg, "executor.kind", ("receding", "temporal_ensemble"))
     _int(cfg, "executor.execute_steps", 1, H)
+    _float(cfg, "executor.ensemble_decay")
     _float(cfg, "executor.jerk_weight", 0.0)
     _int(cfg, "evaluate.episodes", 1)
     _int(cfg, "evaluate.workers", 1)
@@ -503,8 +505,9 @@ def on_device(module, device):
     return OnDevice()
 
 
-def make_executor(cfg, policy, facts):
-    """Receding-horizon execution of the policy's chunks (+ the trajectory optimiser when jerk_weight > 0)."""
+def make_executor(cfg, policy, facts, kind: str | None = None):
+    """Receding-horizon execution of the policy's chunks, or ACT-style temporal ensembling
+    (``kind``, default ``executor.kind``), plus the trajectory optimiser when ``jerk_weight > 0``."""
     from torchrl_grrl.deploy import RecedingHorizonExecutor, TrajectoryOptimizer
 
     H, A = int(cfg.chunk_len), facts["action_dim"]
@@ -513,6 +516,11 @@ def make_executor(cfg, policy, facts):
         # rotation-vector blocks of both wrists (see bytemini.task's action layout)
         optimizer = TrajectoryOptimizer(H, A, jerk_weight=float(cfg.executor.jerk_weight), low=facts["low"],
                                         high=facts["high"], rotation_vectors=[[3, 4, 5], [10, 11, 12]])
+    if (kind or cfg.executor.kind) == "temporal_ensemble":
+        from torchrl_grrl.deploy import TemporalEnsembleExecutor
+
+        return TemporalEnsembleExecutor(on_device(policy, cfg.device), horizon=H, action_dim=A,
+                                        decay=float(cfg.executor.ensemble_decay), optimizer=optimizer)
     return RecedingHorizonExecutor(on_device(policy, cfg.device), horizon=H, action_dim=A, execute_steps=int(cfg.executor.execute_steps),
                                    optimizer=optimizer)
 

@@ -95,7 +95,9 @@ def build_agent(cfg, *, sigma_init: float, sigma_end: float, annealing_frames: i
                                   penalty_coef=float(cfg.steer.penalty_coef))
     losses = tuple(l.to(device) for l in losses)
     updater = SteeringUpdater(*losses, lr=float(cfg.steer.lr), tau=float(cfg.steer.tau))
-    executor = make_executor(cfg, steered, facts)
+    # the noise critic scores the chunk that ε produces, so the executed actions must be that chunk's:
+    # receding execution whatever executor.kind says (an ensemble would execute a blend of chunks)
+    executor = make_executor(cfg, steered, facts, kind="receding")
     return SteeringAgent(facts, policy_model, critic_model, steered, executor, losses, updater)
 
 

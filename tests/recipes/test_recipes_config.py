@@ -43,6 +43,8 @@ def test_full_preset_composes_validates_and_builds_the_grrl_model():
     ("stages=[filter,collect_demos]", "stages"),
     ("steer.batch_slices=3", "steer.batch_slices"),
     ("executor.execute_steps=11", "executor.execute_steps"),
+    ("executor.kind=ensemble", "executor.kind"),
+    ("executor.ensemble_decay=fast", "executor.ensemble_decay"),
     ("train_policy.variants=[filtered,all]", "train_policy.variants"),
     ("train_policy.variants=[mirror]", "train_policy.variants"),
     ("train_policy.ema_decay=1.0", "train_policy.ema_decay"),
@@ -192,3 +194,20 @@ def test_the_best_offline_policy_is_ranked_by_success_then_by_the_stages_it_reac
     assert max(order, key=lambda v: best_key(res[v], order.index(v))) == "filtered"
     res = {v: summary(picked=0.5) for v in order}  # a full tie: the later (more processed) variant
     assert max(order, key=lambda v: best_key(res[v], order.index(v))) == "filtered_mirror"
+
+
+def test_make_executor_builds_the_configured_kind_and_steering_forces_receding():
+    import torch
+    from tensordict.nn import TensorDictModule
+
+    from recipes.shoelace.common import make_executor
+    from torchrl_grrl.deploy import RecedingHorizonExecutor, TemporalEnsembleExecutor
+
+    policy = TensorDictModule(lambda o, n: o[..., None, :3].expand(-1, 10, 3) + 0 * n,
+                              in_keys=["observation", "noise"], out_keys=[("vla_action", "chunk")])
+    facts = {"action_dim": 3, "low": -torch.ones(3), "high": torch.ones(3)}
+    cfg = load_config(["executor.kind=temporal_ensemble", "executor.ensemble_decay=0.5"])
+    ex = make_executor(cfg, policy, facts)
+    assert isinstance(ex, TemporalEnsembleExecutor) and ex.decay == 0.5
+    ex = make_executor(cfg, policy, facts, kind="receding")
+    assert isinstance(ex, RecedingHorizonExecutor) and ex.execute_steps == cfg.executor.execute_steps
