@@ -575,7 +575,18 @@ def run_episodes(cfg, executor, *, episodes: int, seed: int, workers: int, desc:
     finally:
         bar.close()
         env.close()
+        restore_threads(cfg)
     return records, frames
+
+
+def restore_threads(cfg) -> None:
+    """Set ``torch_threads`` again after a ParallelEnv or collector closed.
+
+    TorchRL's batched envs give their workers' threads back to the main process when they close
+    (``torch.set_num_threads(min(initial, current + num_workers))``): training after that ran
+    with two threads on a loaded 2-core machine, and the critic re-alignment slowed from ~0.2 s
+    to ~4 s per update."""
+    torch.set_num_threads(int(cfg.torch_threads))
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:

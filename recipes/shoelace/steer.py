@@ -25,6 +25,7 @@ import torch
 from recipes.shoelace.common import (
     load_if_exists,
     make_logger,
+    restore_threads,
     log_scalars,
     require_done,
     run_dir,
@@ -107,6 +108,7 @@ def run(cfg) -> dict:
                 collect_episodes(collector, agent, remaining, "steer (online episodes)", on_batch=on_batch)
         finally:
             collector.shutdown()
+            restore_threads(cfg)
     # rounds still due when collection stopped (the last episodes of a round)
     while state["rounds_done"] < int(s.rounds):
         agent.updater.round(sample, schedule.updates_per_round, update_actor=True)

@@ -19,6 +19,7 @@ import torch
 from recipes.shoelace.common import (
     load_if_exists,
     make_logger,
+    restore_threads,
     require_done,
     save_atomic,
     stage_dir,
@@ -58,6 +59,7 @@ def run(cfg) -> dict:
                                             on_batch=keep)
         finally:
             collector.shutdown()
+            restore_threads(cfg)
     replay = make_replay(cfg)
     for b in saved:
         replay.warm_start(b["data"], policy_version=0)

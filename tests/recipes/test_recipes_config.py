@@ -211,3 +211,26 @@ def test_make_executor_builds_the_configured_kind_and_steering_forces_receding()
     assert isinstance(ex, TemporalEnsembleExecutor) and ex.decay == 0.5
     ex = make_executor(cfg, policy, facts, kind="receding")
     assert isinstance(ex, RecedingHorizonExecutor) and ex.execute_steps == cfg.executor.execute_steps
+
+
+def test_run_episodes_gives_the_process_its_configured_threads_back(tmp_path, monkeypatch):
+    """TorchRL's ParallelEnv raises the main process's threads when it closes; training after an
+    evaluation must still run with ``torch_threads``."""
+    import torchrl
+    from tensordict.nn import TensorDictModule
+
+    from recipes.shoelace.common import env_facts, make_executor, run_episodes
+
+    monkeypatch.setattr(torchrl, "_THREAD_POOL_INIT", 4)  # as on a machine with 4 cores
+    cfg = validate(load_config(tiny(tmp_path, "task.max_steps=3", "torch_threads=1")))
+    facts = env_facts(cfg)
+    mid = 0.5 * (facts["low"] + facts["high"])
+    policy = TensorDictModule(lambda n: mid.expand(n.shape) + 0 * n, in_keys=["noise"],
+                              out_keys=[("vla_action", "chunk")])
+    torch.set_num_threads(1)
+    try:
+        records, _ = run_episodes(cfg, make_executor(cfg, policy, facts), episodes=2, seed=0, workers=2, desc="t")
+        assert len(records) == 2
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(1)
