@@ -12,7 +12,7 @@ task logic, observations, ``step_mdp``) over that raw cost; the goal is
 
 Usage::
 
-    python benchmarks/bench_env.py [--steps 400] [--image-size 64] [--profile]
+    python benchmarks/bench_env.py [--steps 400] [--image-size 64] [--profile] [--clock wall|cpu]
 
 ``--profile`` adds a breakdown of the state-only env step (a second, timed
 rollout with wrapped methods, so its total is a little above the figures of
@@ -48,6 +48,13 @@ def _actions(env, n, seed):
     return torch.minimum(torch.maximum(mid + walk * (hi - lo) / 4, lo), hi)
 
 
+#: the clock of the timings: wall time (default) or this thread's CPU time
+#: (``--clock cpu``: time the process was descheduled by other load is not
+#: counted, so ratios on a busy machine are steadier; cache effects remain)
+CLOCKS = {"wall": time.perf_counter, "cpu": time.thread_time}
+_clock = CLOCKS["wall"]
+
+
 def run_paired(env, actions):
     """Per step: the env step, then the raw ``mj_step`` x substeps replayed from
     the same start state on a scratch ``MjData`` (pairs share the machine load).
@@ -67,16 +74,16 @@ def run_paired(env, actions):
         m, d = env.sim.model, env.sim.data
         s = np.empty(mujoco.mj_stateSize(m, sig))
         mujoco.mj_getState(m, d, s, sig)
-        t0 = time.perf_counter()
+        t0 = _clock()
         out, td = env.step_and_maybe_reset(td.set("action", a))
-        t2 = time.perf_counter()
+        t2 = _clock()
         d2 = scratch.get(id(m))
         if d2 is None:
             d2 = scratch[id(m)] = mujoco.MjData(m)
         mujoco.mj_setState(m, d2, s, sig)
-        t3 = time.perf_counter()
+        t3 = _clock()
         mujoco.mj_step(m, d2, env.sim.substeps)
-        t4 = time.perf_counter()
+        t4 = _clock()
         if out["next", "done"].item():
             continue  # this step's time includes a reset
         t_env.append(t2 - t0)
@@ -90,7 +97,7 @@ def profile_breakdown(env, actions):
 
     sim = env.sim
     acc = dict(total=0.0, env_step=0.0, sim_step=0.0, set_action=0.0, advance=0.0, ticks=0.0, task_obs=0.0, mj_step=0.0)
-    pc = time.perf_counter
+    pc = _clock
     saved = []
 
     def wrap(obj, name, key):
@@ -177,7 +184,10 @@ def main():
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--profile", action="store_true", help="print a breakdown of the state-only step")
+    p.add_argument("--clock", choices=sorted(CLOCKS), default="wall", help="wall time or this thread's CPU time")
     args = p.parse_args()
+    global _clock
+    _clock = CLOCKS[args.clock]
     torch.set_num_threads(1)
 
     env = ShoeLacingEnv(seed=args.seed)
@@ -215,6 +225,7 @@ def main():
         "ms_per_camera": round(per_cam_ms, 3),
         "image_size": args.image_size,
         "steps": args.steps,
+        "clock": args.clock,
         "timed_steps_state": int(len(e_t)),
         **({"breakdown_us": {k: round(v, 1) for k, v in breakdown.items()}} if breakdown else {}),
     }))

@@ -177,6 +177,31 @@ class DiffIKController:
         w = self.rotation_weight
         self._jac_w = np.repeat([1.0, 1.0, 1.0, w, w, w], 7).reshape(6, 7)
         self._grip_key, self._grip_ctrl = None, None
+        self._inv_w = 1.0 / w  # mju_quat2Vel(res, q, dt) = rotation vector / dt
+        self._e_pos_rows = [self._e[a, :3] for a in range(2)]
+        self._e_rot = [self._e[a, 3:] for a in range(2)]
+        self._WR = np.empty((3, 3))
+        self._Rb9 = self._Rb.reshape(9)
+        self._Rerr = np.empty((3, 3))
+        self._Rerr9 = self._Rerr.reshape(9)
+        self._rhs = np.empty((2, 6))
+        self._tmp6 = np.empty(6)
+        self._sol = np.empty((2, 6))
+        self._dq = np.empty((2, 7))
+        self._quat_rows = [self._quat[a] for a in range(2)]
+        self._jac_rows = [(self._jac[a, :3], self._jac[a, 3:]) for a in range(2)]
+        self._jac_flat = self._jac.reshape(-1)
+        self.q_home = self.q_home  # sets the posture-term constant
+
+    @property
+    def q_home(self) -> np.ndarray:
+        """Home posture ``[2, 7]`` the null-space term pulls toward."""
+        return self._q_home
+
+    @q_home.setter
+    def q_home(self, value) -> None:
+        self._q_home = np.array(value, dtype=float)
+        self._gain_home = self.nullspace_gain * self._q_home
 
     def _bind(self, data: mujoco.MjData) -> None:
         """Views into ``data``'s buffers for the tick (valid while ``data`` lives)."""
@@ -191,6 +216,8 @@ class DiffIKController:
         s0 = self._site0
         self._v_site_xpos = data.site_xpos[s0 : s0 + 2]
         self._v_site_xmat = data.site_xmat[s0 : s0 + 2].reshape(2, 3, 3)
+        self._site_xpos_rows = [self._v_site_xpos[a] for a in range(2)]
+        self._site_xmat_rows = [self._v_site_xmat[a] for a in range(2)]
 
     # -- frames ---------------------------------------------------------------
     @staticmethod
@@ -210,6 +237,13 @@ class DiffIKController:
         p[0], p[1] = x, y
         return p, R
 
+    def base_frame_from(self, x: float, y: float, c: float, s: float) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`base_frame` from the base position and ``cos``/``sin`` of its yaw (same buffers)."""
+        R, p = self._frame_R, self._frame_p
+        R[0, 0], R[0, 1], R[1, 0], R[1, 1] = c, -s, s, c
+        p[0], p[1] = x, y
+        return p, R
+
     def pinch_pose_base(self, data: mujoco.MjData, base=None) -> tuple[np.ndarray, np.ndarray]:
         """Pinch positions ``[2, 3]`` and rotation matrices ``[2, 3, 3]`` in the base frame.
 
@@ -218,7 +252,7 @@ class DiffIKController:
         p0, Rb = self.base_pose(data, self.base_q) if base is None else base
         s0 = self._site0  # the two pinch sites are consecutive
         pos = (data.site_xpos[s0 : s0 + 2] - p0) @ Rb
-        R = np.einsum("ji,njk->nik", Rb, data.site_xmat[s0 : s0 + 2].reshape(2, 3, 3))
+        R = np.matmul(Rb.T, data.site_xmat[s0 : s0 + 2].reshape(2, 3, 3))
         return pos, R
 
     # -- control --------------------------------------------------------------
@@ -238,11 +272,22 @@ class DiffIKController:
             gripper: ``[2]`` commands in ``[0, 1]`` (0 closed, 1 open).
             base_vel: ``[3]`` (vx, vy, wz) in the base frame.
         """
-        # Hot path (4 calls per policy step): the same float operations as the
-        # plain formulation, without per-call allocation and index look-ups.
+        self.apply_fast(
+            data,
+            np.ascontiguousarray(target_pos, dtype=float),
+            np.ascontiguousarray(target_rot, dtype=float),
+            np.asarray(gripper, dtype=float),
+            np.asarray(base_vel, dtype=float),
+        )
+
+    def apply_fast(self, data: mujoco.MjData, target_pos: np.ndarray, target_rot: np.ndarray, gripper: np.ndarray, base_vel: np.ndarray) -> None:
+        """:meth:`apply` for C-contiguous float64 arrays (no conversion or checks)."""
+        # Hot path (4 calls per policy step). The small per-arm products and
+        # the 6x6 solve are MuJoCo's mju_* routines on preallocated buffers
+        # (a call costs less than a numpy ufunc on arrays this small); the
+        # element-wise parts stay numpy over both arms at once.
         if data is not self._bound:
             self._bind(data)
-        m = self.model
         x, y, yaw = self._v_qpos[self._bq0 : self._bq0 + 3].tolist()
         # Python floats: math.cos/sin are the libm calls numpy's float64
         # cos/sin make (same values), without numpy scalars
@@ -251,40 +296,51 @@ class DiffIKController:
         Rb[0, 0], Rb[0, 1], Rb[1, 0], Rb[1, 1] = c, -s, s, c
         p0 = self._p0
         p0[0], p0[1] = x, y
-        w = self.rotation_weight
-        J, e, jac, quat = self._J, self._e, self._jac, self._quat
-        target_pos, target_rot = np.asarray(target_pos, dtype=float), np.asarray(target_rot, dtype=float)
-        # both arms at once: the stacked products equal the per-arm ones bitwise
-        np.subtract(p0 + (Rb @ target_pos[:, :, None])[..., 0], self._v_site_xpos, out=e[:, :3])
-        Rerr = Rb @ target_rot @ self._v_site_xmat.transpose(0, 2, 1)
+        mu = mujoco
+        m, inv_w, WR, Rerr, Rerr9 = self.model, self._inv_w, self._WR, self._Rerr, self._Rerr9
+        quat, epos, erot, jrows, sx, sm = self._quat_rows, self._e_pos_rows, self._e_rot, self._jac_rows, self._site_xpos_rows, self._site_xmat_rows
         for a in range(2):
-            # mat_to_rotvec(Rerr[a]) written straight into the error vector
+            # position error: p0 + Rb p* - p, rotation error: rotation vector
+            # of (Rb R*) R^T (times the rotation weight), both in the world frame
+            ea = epos[a]
+            mu.mju_mulMatVec3(ea, self._Rb9, target_pos[a])
+            mu.mju_addTo3(ea, p0)
+            mu.mju_subFrom3(ea, sx[a])
+            mu.mju_mulMatMat(WR, Rb, target_rot[a])
+            mu.mju_mulMatMatT(Rerr, WR, sm[a])
             qa = quat[a]
-            mujoco.mju_mat2Quat(qa, Rerr[a].reshape(9))
+            mu.mju_mat2Quat(qa, Rerr9)
             if qa[0] < 0:
                 np.negative(qa, out=qa)
-            mujoco.mju_quat2Vel(e[a, 3:], qa, 1.0)
-            mujoco.mj_jacSite(m, data, jac[a, :3], jac[a, 3:], self._site_i[a])
-        e[:, 3:] *= w
+            mu.mju_quat2Vel(erot[a], qa, inv_w)
+            jp, jr = jrows[a]
+            mu.mj_jacSite(m, data, jp, jr, self._site_i[a])
         # each arm's 7 columns in one gather, rotational rows times w (x 1.0 is exact)
-        np.multiply(np.take(jac.reshape(-1), self._jac_idx), self._jac_w, out=J)
+        J = self._J
+        np.multiply(np.take(self._jac_flat, self._jac_idx), self._jac_w, out=J)
         q = self._v_arm_q
         # dq = n + J^T (J J^T + λ² I)^-1 (e - J n): DLS step plus the posture
         # term n projected (with the damped inverse) onto the null space.
-        n = self.nullspace_gain * (self.q_home - q)
-        Jt = J.transpose(0, 2, 1)
-        A = np.matmul(J, Jt, out=self._A)
-        A += self._damp_eye6
-        rhs = (e - (J @ n[..., None])[..., 0])[..., None]
-        # the gufunc behind np.linalg.solve (same LAPACK call): A is SPD, so
-        # the singular-matrix error state np.linalg.solve sets up is not needed
-        dq = n + (Jt @ _solve(A, rhs, signature="dd->d"))[..., 0]
+        n = self._gain_home - self.nullspace_gain * q
+        A, rhs, tmp, sol, dq, e, damp = self._A, self._rhs, self._tmp6, self._sol, self._dq, self._e, self._damp_eye6
+        for a in range(2):
+            Ja, Aa = J[a], A[a]
+            mu.mju_mulMatMatT(Aa, Ja, Ja)
+            Aa += damp
+            mu.mju_mulMatVec(tmp, Ja, n[a])
+            mu.mju_sub(rhs[a], e[a], tmp)
+            mu.mju_cholFactor(Aa, 0.0)  # A is SPD (damped)
+            mu.mju_cholSolve(sol[a], Aa, rhs[a])
+            mu.mju_mulMatTVec(dq[a], Ja, sol[a])
+        dq += n
         # np.minimum/maximum: np.clip's dispatch costs more than the math here
-        dq = np.minimum(np.maximum(dq, -self.max_joint_step), self.max_joint_step)
-        np.minimum(np.maximum(q + dq, self.lo), self.hi, out=self._v_ctrl_arm)
+        np.maximum(dq, -self.max_joint_step, out=dq)
+        np.minimum(dq, self.max_joint_step, out=dq)
+        dq += q
+        np.minimum(np.maximum(dq, self.lo, out=dq), self.hi, out=self._v_ctrl_arm)
         # gripper: 0 closed (a small negative target squeezes), 1 open; the
         # command changes once per policy step, so its targets are kept by value
-        g_key = np.asarray(gripper, dtype=float).tolist()
+        g_key = gripper.tolist() if type(gripper) is np.ndarray else np.asarray(gripper, dtype=float).tolist()
         if g_key != self._grip_key:
             g = np.minimum(np.maximum(np.asarray(gripper, dtype=float), 0.0), 1.0)
             self._grip_ctrl = (-0.004 + (self.finger_travel + 0.004) * g)[:, None]

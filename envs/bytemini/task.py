@@ -49,6 +49,7 @@ passing through the ring's rod: a tunnelling event (a physics failure).
 """
 from __future__ import annotations
 
+import math
 import os
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
@@ -154,6 +155,19 @@ def _quat_from_mat(R: np.ndarray) -> np.ndarray:
     return q
 
 
+_EYE3 = np.eye(3)
+
+
+def _mat_quats(R: np.ndarray) -> list:
+    """Unit quaternions (w, x, y, z; Python floats) of rotation matrices ``[n, 3, 3]``."""
+    q = np.empty(4)
+    out = []
+    for Ri in R:
+        mujoco.mju_mat2Quat(q, np.ascontiguousarray(Ri, dtype=float).reshape(9))
+        out.append(tuple(q.tolist()))
+    return out
+
+
 def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Rotation matrix taking unit vector ``a`` to unit vector ``b`` (no twist)."""
     v = np.cross(a, b)
@@ -222,6 +236,16 @@ class _Model:
         ne = geom.num_eyelets
         self.ring_sign = np.concatenate([np.full(ne, -1.0), np.ones(ne)])[:, None]
         self.upper_geoms = np.array([m.geom(n).id for n in ("upper", "toe")])
+        # MjData attribute access builds a new array view each time: the
+        # per-step reads use these (views into the same buffers)
+        self.v_qpos, self.v_qvel = d.qpos, d.qvel
+        self.v_xpos, self.v_xmat, self.v_site_xpos = d.xpos, d.xmat, d.site_xpos
+        self.v_bad_warnings = d.warning.number[_BAD_WARNING_SLICE]
+        s0 = int(c.site[0])  # the two pinch sites are consecutive (checked by the controller)
+        self.v_pinch_xpos = d.site_xpos[s0 : s0 + 2]
+        self.v_pinch_xmat = d.site_xmat[s0 : s0 + 2].reshape(2, 3, 3)
+        self.v_shoe_xmat = d.xmat[self.shoe_body].reshape(3, 3)
+        self.v_shoe_y = self.v_shoe_xmat[:, 1]
         self.nb = nb
         self.q_home = self._home_posture()
         self.ctrl.q_home = self.q_home.copy()
@@ -341,8 +365,8 @@ class ShoeLacingSim:
         pos, R = c.pinch_pose_base(d)
         self._target_pos = pos.copy()
         self._target_R = R.copy()
+        self._target_q = _mat_quats(self._target_R)
         self._prev_pos, self._prev_R = pos.copy(), R.copy()
-        self._rel_rotvec = np.zeros((2, 3))
         self._base_vel = np.zeros(3)
         # settle the lace with the robot holding still
         self._hold_schedule()
@@ -574,18 +598,59 @@ class ShoeLacingSim:
         self._prev_pos, self._prev_R = self._target_pos, self._target_R
         a2 = a[:14].reshape(2, 7)
         self._target_pos = a2[:, 0:3].copy()
-        self._target_R = rotvec_to_mat(a2[:, 3:6])
-        rel = self._target_R @ self._prev_R.transpose(0, 2, 1)  # = per-arm products, bitwise
-        mat_to_rotvec(rel[0], out=self._rel_rotvec[0])
-        mat_to_rotvec(rel[1], out=self._rel_rotvec[1])
         self._grip_cmd = a2[:, 6].copy()
         self._base_vel = a[14:17]
         self._tick = 0
         # controller targets for the ticks of this policy step: linear in
-        # position, geodesic in rotation, from the previous target to the new
+        # position, geodesic in rotation, from the previous target to the new.
+        # Rotations as unit quaternions in Python floats (two arms: cheaper
+        # than small numpy arrays): the relative rotation q_t q_p^* as an
+        # axis u and angle th, then R_k = (I + sin(a_k th) [u] + (1 - cos(a_k th)) [u]^2) R_p.
+        rows = a2.tolist()
+        qp = self._target_q
+        qt, axes, angles = [], [], []
+        for k in range(2):
+            vx, vy, vz = rows[k][3:6]
+            th = math.sqrt(vx * vx + vy * vy + vz * vz)
+            if th > 1e-12:
+                f = math.sin(0.5 * th) / th
+                q1 = (math.cos(0.5 * th), f * vx, f * vy, f * vz)
+            else:
+                q1 = (1.0, 0.5 * vx, 0.5 * vy, 0.5 * vz)
+            qt.append(q1)
+            w1, x1, y1, z1 = q1
+            w2, x2, y2, z2 = qp[k]
+            # q1 * conj(q2), the shorter way round (w >= 0)
+            w = w1 * w2 + x1 * x2 + y1 * y2 + z1 * z2
+            x = w2 * x1 - w1 * x2 - y1 * z2 + z1 * y2
+            y = w2 * y1 - w1 * y2 - z1 * x2 + x1 * z2
+            z = w2 * z1 - w1 * z2 - x1 * y2 + y1 * x2
+            if w < 0.0:
+                w, x, y, z = -w, -x, -y, -z
+            sn = math.sqrt(x * x + y * y + z * z)
+            if sn > 1e-12:
+                axes.append((x / sn, y / sn, z / sn))
+                angles.append(2.0 * math.atan2(sn, w))
+            else:
+                axes.append((1.0, 0.0, 0.0))
+                angles.append(0.0)
+        self._target_q = qt
+        (ux, uy, uz), (vx, vy, vz) = axes
+        K = np.array([
+            [[0.0, -uz, uy], [uz, 0.0, -ux], [-uy, ux, 0.0]],
+            [[0.0, -vz, vy], [vz, 0.0, -vx], [-vy, vx, 0.0]],
+        ])
+        ath = self._alpha_flat * angles  # [ticks, 2]
+        sk = np.sin(ath)[..., None, None]
+        ck = (1.0 - np.cos(ath))[..., None, None]
         alpha = self._alpha
-        self._sched_pos = self._prev_pos[None] + alpha * (self._target_pos - self._prev_pos)[None]
-        self._sched_R = rotvec_to_mat(alpha * self._rel_rotvec[None]) @ self._prev_R[None]
+        self._sched_pos = self._prev_pos + alpha * (self._target_pos - self._prev_pos)
+        self._sched_R = (_EYE3 + sk * K + ck * (K @ K)) @ self._prev_R
+        # the last tick's target is the new target (the same rotation, rounded
+        # the way the schedule rounds it)
+        self._target_R = self._sched_R[-1]
+
+    _alpha_flat = _alpha[:, :, 0]
 
     def advance(self, nstep: int) -> None:
         """Run ``nstep`` physics steps, with a controller tick every 5 (100 Hz)."""
@@ -601,13 +666,13 @@ class ShoeLacingSim:
 
     def _control_tick(self, tick: int) -> None:
         mm = self.m
-        mm.ctrl.apply(self.data, self._sched_pos[tick], self._sched_R[tick], self._grip_cmd, self._base_vel)
+        mm.ctrl.apply_fast(self.data, self._sched_pos[tick], self._sched_R[tick], self._grip_cmd, self._base_vel)
         self._update_grasps()
 
     def _hold_schedule(self) -> None:
         ticks = self.substeps // CONTROL_EVERY
-        self._sched_pos = np.repeat(self._target_pos[None], ticks, 0)
-        self._sched_R = np.repeat(self._target_R[None], ticks, 0)
+        self._sched_pos = np.repeat(np.ascontiguousarray(self._target_pos, dtype=float)[None], ticks, 0)
+        self._sched_R = np.repeat(np.ascontiguousarray(self._target_R, dtype=float)[None], ticks, 0)
         self._tick = 0
 
     def _update_grasps(self) -> None:
@@ -665,21 +730,29 @@ class ShoeLacingSim:
         self._held[a] = -1
 
     # -- geometry of the lace ----------------------------------------------------
-    def _polyline_world(self) -> np.ndarray:
+    def _polyline_world(self, out: np.ndarray | None = None) -> np.ndarray:
         """22 lace points, left tip to right tip (world frame)."""
-        d, mm = self.data, self.m
-        out = np.empty((mm.nb + 1, 3))
-        out[0] = d.site_xpos[mm.tip_site[0]]
-        np.take(d.xpos, mm.poly_body, axis=0, out=out[1:-1])  # l_n .. l_1, r_1 .. r_n origins
-        out[-1] = d.site_xpos[mm.tip_site[1]]
+        mm = self.m
+        if out is None:
+            out = np.empty((mm.nb + 1, 3))
+        sx = mm.v_site_xpos
+        out[0] = sx[mm.tip_site[0]]
+        np.take(mm.v_xpos, mm.poly_body, axis=0, out=out[1:-1])  # l_n .. l_1, r_1 .. r_n origins
+        out[-1] = sx[mm.tip_site[1]]
         return out
 
     def _keypoints_world(self) -> None:
-        self._kp = self._polyline_world()
-        d, mm = self.data, self.m
-        self._ring_c = d.site_xpos[mm.eyelet_site]  # a gather: a copy
+        mm = self.m
+        nk = mm.nb + 1
+        # one fresh buffer per step: lace points, eyelet centres, shoe origin
+        # (the rows the observation expresses in the base frame in one product)
+        W = np.empty((nk + len(mm.eyelet_site) + 1, 3))
+        self._kp = self._polyline_world(W[:nk])
+        self._ring_c = np.take(mm.v_site_xpos, mm.eyelet_site, axis=0, out=W[nk:-1])
+        W[-1] = mm.v_xpos[mm.shoe_body]
+        self._world_pts = W
         # inward axes: -y of the shoe on the left row, +y on the right row
-        self._ring_n = mm.ring_sign * d.xmat[mm.shoe_body].reshape(3, 3)[:, 1]
+        self._ring_n = mm.ring_sign * mm.v_shoe_y
 
     def _crossings(self, kp: np.ndarray) -> np.ndarray:
         """Signed crossings ``[rings, pieces]`` of the polyline (oriented left tip -> right tip)."""
@@ -729,8 +802,8 @@ class ShoeLacingSim:
         # MuJoCo resets a state it finds non-finite and counts a warning: any of
         # them, a non-finite state or a runaway velocity ends the episode as an
         # instability (max |x| is NaN or inf exactly when an entry is)
-        bad = d.warning.number[_BAD_WARNING_SLICE].any()
-        if bad or not (np.abs(d.qpos).max() < np.inf and np.abs(d.qvel).max() <= 200.0):
+        bad = mm.v_bad_warnings.any()
+        if bad or not (np.abs(mm.v_qpos).max() < np.inf and np.abs(mm.v_qvel).max() <= 200.0):
             self.failure = 3
             self._episode_ready = False
             return self._last_obs, 0.0, True, False
@@ -850,43 +923,40 @@ class ShoeLacingSim:
 
     # -- observations --------------------------------------------------------------
     def _observation(self) -> OrderedDict:
-        # Written straight into float32 arrays: the same rounding of the same
-        # float64 values as casting float64 arrays at the end.
-        d, mm, c = self.data, self.m, self.m.ctrl
-        base = c.base_frame(d)
-        p0, Rb = base
-        st = np.empty(STATE_DIM, dtype=np.float32)
-        qpos, qvel = d.qpos, d.qvel
+        # Written straight into float32 arrays (float64 math, one rounding).
+        mm, c = self.m, self.m.ctrl
+        qpos, qvel = mm.v_qpos, mm.v_qvel
         b0, bd0 = c.base_q[0], c.base_dof[0]  # consecutive (checked by the controller)
-        st[0:3] = qpos[b0 : b0 + 3]
-        bv = qvel[bd0 : bd0 + 3]
-        st[3:5] = Rb[:2, :2].T @ bv[:2]
-        st[5] = bv[2]
-        pos, R = c.pinch_pose_base(d, base)
+        x, y, yaw = qpos[b0 : b0 + 3].tolist()
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        p0, Rb = c.base_frame_from(x, y, cy, sy)
+        st = np.empty(STATE_DIM, dtype=np.float32)
+        vx, vy, wz = qvel[bd0 : bd0 + 3].tolist()
+        st[0:6] = (x, y, yaw, cy * vx + sy * vy, cy * vy - sy * vx, wz)
         arms = st[6:].reshape(2, 21)  # per arm: q, qd, pinch position, rotation vector, jaw
         arms[:, 0:7] = mm.v_arm_q
         arms[:, 7:14] = mm.v_arm_qd
-        arms[:, 14:17] = pos
+        np.matmul(mm.v_pinch_xpos - p0, Rb, out=arms[:, 14:17])
+        R = np.matmul(Rb.T, mm.v_pinch_xmat)  # [2, 3, 3], base frame
         rv = self._rv
         mat_to_rotvec(R[0], out=rv[0])
         mat_to_rotvec(R[1], out=rv[1])
-        arms[:, 17:20] = rv[:2]
         fq = mm.v_finger_q
         arms[:, 20] = (fq[:, 0] + fq[:, 1]) / (2 * c.finger_travel)
+        mat_to_rotvec(Rb.T @ mm.v_shoe_xmat, out=rv[2])
+        arms[:, 17:20] = rv[:2]
         pr = np.empty(self.privileged_dim, dtype=np.float32)
-        i = 3 * self.num_keypoints
-        pr[:i] = ((self._kp - p0) @ Rb).reshape(-1)
-        ne2 = 2 * self.geom.num_eyelets
-        pr[i : i + 3 * ne2] = ((self._ring_c - p0) @ Rb).reshape(-1)
-        i += 3 * ne2
-        pr[i : i + 3] = (d.xpos[mm.shoe_body] - p0) @ Rb
-        pr[i + 3 : i + 6] = mat_to_rotvec(Rb.T @ d.xmat[mm.shoe_body].reshape(3, 3), out=rv[2])
-        i += 6
+        W = self._world_pts  # lace keypoints, eyelet centres, shoe origin
+        i = 3 * len(W)
+        np.matmul(W - p0, Rb, out=pr[:i].reshape(-1, 3))
+        pr[i : i + 3] = rv[2]
+        i += 3
         nb = mm.nb
         for h in self._held.tolist():
             pr[i] = float(h >= 0)
             pr[i + 1] = (2.0 * h / (nb - 1) - 1.0) if h >= 0 else 0.0
             i += 2
+        ne2 = 2 * self.geom.num_eyelets
         pr[i : i + 2 * ne2] = self._end_counts.reshape(-1)
         i += 2 * ne2
         pr[i : i + 2 + ne2] = self._onehots  # target end, target ring
@@ -944,8 +1014,8 @@ class ShoeLacingSim:
         self._grip_cmd = np.array(state["grip_cmd"]).copy()
         self._target_pos = np.array(state["target_pos"]).copy()
         self._target_R = np.array(state["target_R"]).copy()
+        self._target_q = _mat_quats(self._target_R)
         self._prev_pos, self._prev_R = self._target_pos.copy(), self._target_R.copy()
-        self._rel_rotvec = np.zeros((2, 3))
         self._base_vel = np.zeros(3)
         self._hold_schedule()
         mujoco.mj_forward(m, d)

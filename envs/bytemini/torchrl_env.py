@@ -258,11 +258,12 @@ class ShoeLacingEnv(EnvBase):
             out[c] = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
         return out
 
-    def _pack(self, obs: dict) -> TensorDict:
+    def _pack(self, obs: dict, step: tuple | None = None) -> TensorDict:
         # Built once per step with the unchecked constructors: every entry is a
         # fresh CPU tensor of the spec's shape and dtype, batch size (), and the
         # env's device is set up front, so that EnvBase.step does not re-cast
-        # the whole output when it stores it under "next".
+        # the whole output when it stores it under "next". ``step``: (reward,
+        # terminated, truncated) of a step, added as its [1]-shaped entries.
         dev = self._td_device
         o = {
             "state": torch.from_numpy(obs["state"]),
@@ -270,16 +271,21 @@ class ShoeLacingEnv(EnvBase):
         }
         if self.pixels:
             o["image"] = TensorDict._new_unsafe(self._images(), batch_size=_NO_BATCH, device=dev)
-        return TensorDict._new_unsafe(
-            {
-                "observation": TensorDict._new_unsafe(o, batch_size=_NO_BATCH, device=dev),
-                "language_instruction": NonTensorData(self.sim.instruction, batch_size=_NO_BATCH, device=dev),
-                "stage_flags": torch.from_numpy(obs["stage_flags"]),
-                "failure_code": torch.from_numpy(np.array([self.sim.failure], dtype=np.int64)),
-            },
-            batch_size=_NO_BATCH,
-            device=dev,
-        )
+        entries = {
+            "observation": TensorDict._new_unsafe(o, batch_size=_NO_BATCH, device=dev),
+            "language_instruction": NonTensorData(self.sim.instruction, batch_size=_NO_BATCH, device=dev),
+            "stage_flags": torch.from_numpy(obs["stage_flags"]),
+            "failure_code": torch.from_numpy(np.array([self.sim.failure], dtype=np.int64)),
+        }
+        if step is not None:
+            reward, terminated, truncated = step
+            # one buffer for the three flags, one [1] view (own element) each
+            flags = torch.from_numpy(np.array([terminated, truncated, terminated or truncated]))
+            entries["reward"] = torch.from_numpy(np.array([reward], dtype=np.float32))
+            entries["terminated"] = flags[0:1]
+            entries["truncated"] = flags[1:2]
+            entries["done"] = flags[2:3]
+        return TensorDict._new_unsafe(entries, batch_size=_NO_BATCH, device=dev)
 
     def _reset(self, tensordict: TensorDictBase | None = None, *, options: dict | None = None, **kwargs) -> TensorDictBase:
         # env.reset(options={...}) fixes layout fields (ShoeLacingSim.reset)
@@ -309,16 +315,29 @@ class ShoeLacingEnv(EnvBase):
                 raise ValueError(f"ShoeLacingEnv.step: 'action' entries {bad.tolist()} are outside the action spec.")
         # ShoeLacingSim.step refuses non-finite entries and clips to the bounds
         obs, reward, terminated, truncated = self.sim.step(a)
-        out = self._pack(obs)
-        out._set_str("reward", torch.from_numpy(np.array([reward], dtype=np.float32)), inplace=False, validated=True)
-        out._set_str("terminated", torch.from_numpy(np.array([terminated])), inplace=False, validated=True)
-        out._set_str("truncated", torch.from_numpy(np.array([truncated])), inplace=False, validated=True)
-        out._set_str(
-            "done", torch.from_numpy(np.array([terminated or truncated])), inplace=False, validated=True
-        )
-        return out
+        return self._pack(obs, (reward, terminated, truncated))
 
     # -- TorchRL step plumbing ------------------------------------------------------
+    def step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # EnvBase.step for the plain case (a TensorDict on the env's device,
+        # batch size (), no partial-step mask, no preset "next"): _step, then
+        # the output stored under "next" without re-validating what _step built
+        # to the spec (see _pack). Anything else goes to the generic code.
+        if (
+            type(tensordict) is not TensorDict
+            or self.run_type_checks
+            or self._td_device is None
+            or tensordict.batch_size != _NO_BATCH
+            or tensordict.device != self._td_device
+        ):
+            return super().step(tensordict)
+        entries = tensordict._tensordict
+        if "_step" in entries or "next" in entries:
+            return super().step(tensordict)
+        out = self._step(tensordict)
+        tensordict._set_str("next", out, validated=True, inplace=False, non_blocking=False)
+        return tensordict
+
     def _step_proc_data(self, next_tensordict_out):
         # _step writes the reward ([1]) and all three done flags ([1]) itself:
         # EnvBase's reshaping and completion of missing done keys would be no-ops

@@ -72,3 +72,30 @@ def test_step_proc_data_is_a_no_op_on_the_step_output():
     out = env._step(TensorDict({"action": env.action_spec.rand()}, batch_size=[]))
     ref = EnvBase._step_proc_data(env, out.copy())
     assert _leaves(ref) == _leaves(out)
+
+
+def test_lean_step_matches_torchrl():
+    # ShoeLacingEnv.step's plain-case path gives what EnvBase.step gives
+    outs = []
+    for generic in (False, True):
+        env = ShoeLacingEnv(seed=3)
+        td = env.reset()
+        torch.manual_seed(0)
+        a = env.action_spec.rand()
+        td = td.set("action", a)
+        outs.append(EnvBase.step(env, td) if generic else env.step(td))
+    fast, ref = outs
+    assert sorted(map(str, fast.keys(True, True))) == sorted(map(str, ref.keys(True, True)))
+    for k in ref.keys(True, True):
+        f, r = fast.get(k), ref.get(k)
+        if isinstance(r, torch.Tensor):
+            assert torch.equal(f, r) and f.dtype == r.dtype, k
+        else:
+            assert f == r, k
+    assert fast["next"].batch_size == ref["next"].batch_size and fast["next"].device == ref["next"].device
+    # inputs the lean path does not handle go to the generic one
+    env = ShoeLacingEnv(seed=3)
+    td = env.reset().set("action", a)
+    td["next"] = TensorDict({"extra": torch.ones(1)}, batch_size=[])
+    out = env.step(td)
+    assert out["next", "extra"].item() == 1.0 and "reward" in out["next"].keys()
