@@ -27,6 +27,8 @@ task:                   # bytemini.TaskConfig: the task-difficulty knobs (calibr
   target_eyelets: [2]   # eyelets an instruction may name (1..4); calibrated: eyelet 2 gives ~75% demo success, eyelet 1 ~30%
   target_ends: [left, right]    # lace ends an instruction may name
   max_steps: 500        # policy steps (25 Hz) before an episode is truncated
+  eyelet_radius: 0.011  # ring centre-line radius (m): the clearance knob (lace radius 3 mm, ring rod 1.5 mm)
+  eyelet_pitch: 0.03    # distance between neighbouring eyelets (m), before the shoe-size scale
 
 teleop:                 # bytemini.teleop.TeleopNoise: how human the scripted operator is
   hesitation_prob: 0.05 # chance per motion segment of a pause (calibrated down from 0.25: a pause in the demos becomes a fixed point BC stalls in)

@@ -1,6 +1,8 @@
 """Config composition and validation, the run-directory contract (skip, force, refuse stale), resume."""
 import json
 
+import numpy as np
+
 import pytest
 import torch
 
@@ -44,6 +46,8 @@ def test_full_preset_composes_validates_and_builds_the_grrl_model():
     ("steer.batch_slices=3", "steer.batch_slices"),
     ("executor.execute_steps=11", "executor.execute_steps"),
     ("executor.kind=ensemble", "executor.kind"),
+    ("task.eyelet_radius=0.004", "task.eyelet_radius"),
+    ("task.eyelet_radius=0.016", "task.eyelet_radius"),  # overlaps its neighbours at the default pitch
     ("executor.ensemble_decay=fast", "executor.ensemble_decay"),
     ("train_policy.variants=[filtered,all]", "train_policy.variants"),
     ("train_policy.variants=[mirror]", "train_policy.variants"),
@@ -234,3 +238,21 @@ def test_run_episodes_gives_the_process_its_configured_threads_back(tmp_path, mo
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(1)
+
+
+def test_eyelet_clearance_reaches_the_simulated_scene():
+    from bytemini import make_env
+
+    from recipes.shoelace.common import task_config
+
+    cfg = validate(load_config(["task.eyelet_radius=0.014", "task.eyelet_pitch=0.036"]))
+    config = task_config(cfg)
+    assert (config.geometry.eyelet_radius, config.geometry.eyelet_pitch) == (0.014, 0.036)
+    env = make_env(config=config)
+    env.set_seed(0)
+    env.reset()
+    centres = env.sim.privileged_info()["ring_centres"]
+    # neighbouring eyelets of one row are one (size-scaled) pitch apart
+    pitch = float(np.linalg.norm(centres[1] - centres[0]))
+    assert 0.8 * 0.036 < pitch < 1.2 * 0.036
+    env.close()
