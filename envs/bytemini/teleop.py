@@ -13,9 +13,17 @@ grasps) and completes the task the way a teleoperator would:
 3. carries it over the shoe to the outside of the target eyelet, aligns the
    tip with the eyelet axis (closing the loop on the observed tip position),
    and pushes it through (outside -> inside); a miss backs off and retries;
-4. the other arm (the *receiver*) takes the tip that came through (hand-over),
-   the inserter lets go and retreats;
-5. the receiver pulls the lace tight, puts the end down and lets go.
+4. the other arm (the *receiver*) takes the end that came through (hand-over;
+   a grasp of any other part of the lace is a miss), the inserter lets go and
+   retreats;
+5. the receiver pulls the lace tight, closed-loop on the env's own slack
+   measure (``ShoeLacingSim.lace_slack``: on until the "pulled tight" test
+   holds and the lace stops shortening; a pull that only drags the shoe is
+   handed to the other arm and pulled again), puts the end down and lets go.
+
+A successful episode passes through every stage flag: the operator never lets
+go of a threaded end before it is pulled tight (a threaded lace at rest that
+nobody holds is a success), and one who gives up keeps holding it.
 
 Human-like behaviour, each with its own knob in :class:`TeleopNoise`:
 hesitations (pauses), speed changes, jitter, deliberately missed insertions
