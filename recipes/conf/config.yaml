@@ -67,7 +67,7 @@ train_policy:
   batch_size: 256       # chunks per batch
   lr: 0.001             # Adam learning rate
   lr_schedule: cosine   # constant | cosine (decay to 0 over `steps`)
-  ema_decay: 0.999      # moving average of the weights, saved as the policy (0: the last iterate); calibrated: the last iterate's success swung 0-90% picked across training seeds
+  ema_decay: 0.999      # moving average of the weights, saved as the policy (0: the last iterate); calibration, picked lace over training seeds: last iterate 25-100%, average 30-100% (no clear narrowing)
   mirror_p: 0.5         # probability that a sample is mirrored (filtered_mirror)
   checkpoint_every: 500 # steps between checkpoints
 

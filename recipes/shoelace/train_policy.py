@@ -84,8 +84,8 @@ def train_variant(cfg, ds, facts, variant: str, logger) -> dict:
         sched = state["sched"] = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     ema = None
     if float(tp.ema_decay) > 0:
-        # the rolled-out policy is the weights' moving average: one flow-BC run's last iterate
-        # swung between 0% and 90% picked across training seeds, the average much less
+        # the rolled-out policy is the weights' moving average (as diffusion-policy training does):
+        # single flow-BC runs swing widely across training seeds (picked 25-100% for the last iterate)
         from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
         ema = state["ema"] = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(float(tp.ema_decay)))
