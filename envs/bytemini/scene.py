@@ -82,6 +82,18 @@ class SceneGeometry:
     impratio: float = 1.0
     robot: RobotGeometry = field(default_factory=RobotGeometry)
 
+    def __post_init__(self):
+        # the lace must fit through a ring, and the rings of the smallest shoe (eyelet centres
+        # scale with the shoe, the rings do not) must not touch their neighbours
+        if not self.eyelet_radius > self.eyelet_rod + self.lace_radius:
+            raise ValueError(f"SceneGeometry.eyelet_radius={self.eyelet_radius} leaves no room for the lace: it "
+                             f"must exceed eyelet_rod + lace_radius = {self.eyelet_rod + self.lace_radius}.")
+        gap = min(SHOE_SCALES) * self.eyelet_pitch - 2 * (self.eyelet_radius + self.eyelet_rod)
+        if not gap > 0:
+            raise ValueError(f"SceneGeometry: rings of eyelet_radius={self.eyelet_radius} overlap at eyelet_pitch="
+                             f"{self.eyelet_pitch} on the smallest shoe (scale {min(SHOE_SCALES)}): need "
+                             f"2 * (eyelet_radius + eyelet_rod) < {min(SHOE_SCALES)} * eyelet_pitch.")
+
     @property
     def num_lace_bodies(self) -> int:
         return 2 * self.lace_segments_per_side + 1

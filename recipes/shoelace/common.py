@@ -170,16 +170,14 @@ def validate(cfg: DictConfig) -> DictConfig:
     ends = _list(cfg, "task.target_ends", 1)
     _check(all(e in ("left", "right") for e in ends), "task.target_ends", "must hold 'left' and/or 'right'", ends)
     _int(cfg, "task.max_steps", 1)
+    radius = _float(cfg, "task.eyelet_radius", 0.0, lo_open=True)
+    pitch = _float(cfg, "task.eyelet_pitch", 0.0, lo_open=True)
     from bytemini.scene import SceneGeometry
 
-    g = SceneGeometry()
-    # the lace (radius lace_radius) must fit inside a ring, and neighbouring rings of the largest shoe
-    # (size scale up to ~1.1) must not touch
-    radius = _float(cfg, "task.eyelet_radius", g.eyelet_rod + g.lace_radius, lo_open=True)
-    pitch = _float(cfg, "task.eyelet_pitch", 0.0, lo_open=True)
-    _check(2 * (radius + g.eyelet_rod) < 0.9 * pitch, "task.eyelet_radius",
-           f"rings of radius {radius} overlap at task.eyelet_pitch={pitch}: need 2 * (radius + "
-           f"{g.eyelet_rod}) < 0.9 * pitch", radius)
+    try:  # the scene knows which rings fit (lace through them, no overlap)
+        SceneGeometry(eyelet_radius=radius, eyelet_pitch=pitch)
+    except ValueError as err:
+        _check(False, "task.eyelet_radius", f"with task.eyelet_pitch={pitch}: {err}", radius)
     # teleop
     for k in ("hesitation_prob", "miss_prob", "drop_prob", "fail_prob"):
         _float(cfg, f"teleop.{k}", 0.0, 1.0)

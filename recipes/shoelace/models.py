@@ -302,7 +302,7 @@ def build_model(cfg, *, state_dim: int, privileged_dim: int, action_dim: int, ca
         return StateMLPModel(state_dim=state_dim, privileged_dim=privileged_dim, action_dim=action_dim,
                              chunk_len=cfg.chunk_len, hidden=tuple(m.hidden), num_atoms=cfg.num_atoms,
                              num_critics=2, flow_steps=m.flow_steps, noise_bound=m.noise_bound,
-                             actor_scale=m.actor_scale, relative_pairs=_relative_pairs(m),
+                             actor_scale=m.actor_scale, relative_pairs=_relative_pairs(),
                              relative_to=m.relative_actions,
                              critic_init_value=m.get("critic_init_value"),
                              command_features=m.get("command_features", True))
@@ -321,8 +321,8 @@ def _obs_dim(kwargs: dict) -> int:
     return kwargs["state_dim"] + kwargs["privileged_dim"] + command
 
 
-def _relative_pairs(m) -> tuple:
-    """The robot's (action, state) pose pairs (the command features use them in every mode)."""
+def _relative_pairs() -> tuple:
+    """The robot's (action, state) pose pairs: the offset and the command features use them."""
     from bytemini import ACTION_STATE_PAIRS
 
     return ACTION_STATE_PAIRS

@@ -84,3 +84,16 @@ def test_teleop_turns_to_face_a_rotated_shoe(yaw):
     assert meta["success"], meta["stage_reached"]
     base_yaw = td["next", "observation", "state"][:, 2]
     assert abs(float(base_yaw[-1]) - yaw) < 0.15  # it turned the base to face the shoe
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"eyelet_radius": 0.004}, "no room for the lace"),
+    ({"eyelet_radius": 0.014}, "overlap"),  # at the default 30 mm pitch
+    ({"eyelet_radius": 0.011, "eyelet_pitch": 0.026}, "overlap"),
+])
+def test_scene_geometry_rejects_rings_that_do_not_fit(kwargs, match):
+    from bytemini.scene import SceneGeometry
+
+    with pytest.raises(ValueError, match=match):
+        SceneGeometry(**kwargs)
+    SceneGeometry(eyelet_radius=0.014, eyelet_pitch=0.036)  # wider rings, spaced out: fine
