@@ -174,7 +174,9 @@ def test_filter_dataset_streams_and_sampler_honours_mask(tmp_path):
     assert 0 < int(mask.sum()) < len(ds)
     ds = TrajectoryDataset(tmp_path / "d")
     storage = ds.storage()
-    rb = TensorDictReplayBuffer(storage=storage, sampler=FilteredChunkSampler(chunk_size=H), batch_size=512)
+    # 4096 uniform draws over ~100 kept steps miss one with probability ~1e-15 (512 missed one now and then)
+    torch.manual_seed(0)
+    rb = TensorDictReplayBuffer(storage=storage, sampler=FilteredChunkSampler(chunk_size=H), batch_size=4096)
     s = rb.sample()
     idx = s["index"]
     assert not mask[idx].any() and s["suboptimal"].logical_not().all()
