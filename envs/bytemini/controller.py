@@ -175,7 +175,6 @@ class DiffIKController:
             [[[(a * 6 + r) * nv + d0 + j for j in range(7)] for r in range(6)] for a, d0 in enumerate(self._d0)]
         )
         w = self.rotation_weight
-        self._jac_w = np.repeat([1.0, 1.0, 1.0, w, w, w], 7).reshape(6, 7)
         self._grip_key, self._grip_ctrl = None, None
         self._inv_w = 1.0 / w  # mju_quat2Vel(res, q, dt) = rotation vector / dt
         self._e_pos_rows = [self._e[a, :3] for a in range(2)]
@@ -191,6 +190,10 @@ class DiffIKController:
         self._quat_rows = [self._quat[a] for a in range(2)]
         self._jac_rows = [(self._jac[a, :3], self._jac[a, 3:]) for a in range(2)]
         self._jac_flat = self._jac.reshape(-1)
+        self._jac_rot_flat = [self._jac[a, 3:].reshape(-1) for a in range(2)]  # views
+        self._A9 = [self._A[a].reshape(-1) for a in range(2)]  # views
+        self._damp9 = self._damp_eye6.reshape(-1)
+        self._n = np.empty((2, 7))
         self.q_home = self.q_home  # sets the posture-term constant
 
     @property
@@ -209,6 +212,8 @@ class DiffIKController:
         self._bound = data
         self._v_qpos = data.qpos
         self._v_arm_q = two_rows(data.qpos, self.qadr[:, 0], 7)
+        self._v_arm_q_rows = [data.qpos[q0 : q0 + 7] for q0 in self._q0]
+        self._v_base_q = data.qpos[self._bq0 : self._bq0 + 3]
         self._v_ctrl_arm = two_rows(data.ctrl, self.act[:, 0], 7)
         self._v_ctrl_finger = two_rows(data.ctrl, self.finger_act[:, 0], 2)
         b0 = int(self.base_act[0])
@@ -288,7 +293,7 @@ class DiffIKController:
         # element-wise parts stay numpy over both arms at once.
         if data is not self._bound:
             self._bind(data)
-        x, y, yaw = self._v_qpos[self._bq0 : self._bq0 + 3].tolist()
+        x, y, yaw = self._v_base_q.tolist()
         # Python floats: math.cos/sin are the libm calls numpy's float64
         # cos/sin make (same values), without numpy scalars
         c, s = math.cos(yaw), math.sin(yaw)
@@ -297,7 +302,7 @@ class DiffIKController:
         p0 = self._p0
         p0[0], p0[1] = x, y
         mu = mujoco
-        m, inv_w, WR, Rerr, Rerr9 = self.model, self._inv_w, self._WR, self._Rerr, self._Rerr9
+        m, inv_w, WR, Rerr, Rerr9, w = self.model, self._inv_w, self._WR, self._Rerr, self._Rerr9, self.rotation_weight
         quat, epos, erot, jrows, sx, sm = self._quat_rows, self._e_pos_rows, self._e_rot, self._jac_rows, self._site_xpos_rows, self._site_xmat_rows
         for a in range(2):
             # position error: p0 + Rb p* - p, rotation error: rotation vector
@@ -315,28 +320,37 @@ class DiffIKController:
             mu.mju_quat2Vel(erot[a], qa, inv_w)
             jp, jr = jrows[a]
             mu.mj_jacSite(m, data, jp, jr, self._site_i[a])
-        # each arm's 7 columns in one gather, rotational rows times w (x 1.0 is exact)
+            # rotational rows times w, in place over all nv columns (the same
+            # product per entry as scaling the 7 gathered ones)
+            jr_flat = self._jac_rot_flat[a]
+            mu.mju_scl(jr_flat, jr_flat, w)
+        # each arm's 7 columns in one gather
         J = self._J
-        np.multiply(np.take(self._jac_flat, self._jac_idx), self._jac_w, out=J)
-        q = self._v_arm_q
+        self._jac_flat.take(self._jac_idx, out=J)
+        q_rows = self._v_arm_q_rows
         # dq = n + J^T (J J^T + λ² I)^-1 (e - J n): DLS step plus the posture
         # term n projected (with the damped inverse) onto the null space.
-        n = self._gain_home - self.nullspace_gain * q
-        A, rhs, tmp, sol, dq, e, damp = self._A, self._rhs, self._tmp6, self._sol, self._dq, self._e, self._damp_eye6
+        # n = k_n (q_home - q) as gain_home + (-k_n) q (bitwise the same).
+        # MuJoCo's mju_* calls on preallocated buffers: in the tick, between
+        # physics chunks that have evicted the caches, each costs well under a
+        # numpy ufunc call on arrays this small.
+        n, A9, rhs, tmp, sol, dq, e, damp9 = self._n, self._A9, self._rhs, self._tmp6, self._sol, self._dq, self._e, self._damp9
+        gh, neg_kn, A = self._gain_home, -self.nullspace_gain, self._A
         for a in range(2):
-            Ja, Aa = J[a], A[a]
+            Ja, Aa, na, dqa = J[a], A[a], n[a], dq[a]
+            mu.mju_addScl(na, gh[a], q_rows[a], neg_kn)
             mu.mju_mulMatMatT(Aa, Ja, Ja)
-            Aa += damp
-            mu.mju_mulMatVec(tmp, Ja, n[a])
+            mu.mju_addTo(A9[a], damp9)
+            mu.mju_mulMatVec(tmp, Ja, na)
             mu.mju_sub(rhs[a], e[a], tmp)
             mu.mju_cholFactor(Aa, 0.0)  # A is SPD (damped)
             mu.mju_cholSolve(sol[a], Aa, rhs[a])
-            mu.mju_mulMatTVec(dq[a], Ja, sol[a])
-        dq += n
+            mu.mju_mulMatTVec(dqa, Ja, sol[a])
+            mu.mju_addTo(dqa, na)
         # np.minimum/maximum: np.clip's dispatch costs more than the math here
         np.maximum(dq, -self.max_joint_step, out=dq)
         np.minimum(dq, self.max_joint_step, out=dq)
-        dq += q
+        dq += self._v_arm_q
         np.minimum(np.maximum(dq, self.lo, out=dq), self.hi, out=self._v_ctrl_arm)
         # gripper: 0 closed (a small negative target squeezes), 1 open; the
         # command changes once per policy step, so its targets are kept by value

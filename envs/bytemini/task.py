@@ -676,12 +676,17 @@ class ShoeLacingSim:
         self._tick = 0
 
     def _update_grasps(self) -> None:
+        # per tick: Python values of the (small) grasp state, and the common
+        # case (nothing held, both grippers open) settled without numpy
+        held_l, grip_l = self._held.tolist(), self._grip_cmd.tolist()
+        if held_l[0] < 0 and held_l[1] < 0 and grip_l[0] >= 0.5 and grip_l[1] >= 0.5:
+            return
         d, mm, g = self.data, self.m, self.geom
         for a in range(2):
-            held = self._held[a]
+            held = held_l[a]
             if held >= 0:
                 eq = mm.weld[a, held]
-                if self._grip_cmd[a] > 0.5:
+                if grip_l[a] > 0.5:
                     self._release(a)
                     continue
                 rows = np.nonzero((d.efc_type[: d.nefc] == 0) & (d.efc_id[: d.nefc] == eq))[0]
@@ -689,10 +694,10 @@ class ShoeLacingSim:
                     self._release(a)
                     self.slip_events = getattr(self, "slip_events", 0) + 1
                 continue
-            if self._grip_cmd[a] >= 0.5:
+            if grip_l[a] >= 0.5:
                 continue
-            fq = mm.finger_q[a]
-            gap = d.qpos[fq[0]] + d.qpos[fq[1]]  # = the two-element sum, bitwise
+            f0, f1 = mm.v_finger_q[a].tolist()
+            gap = f0 + f1  # = the two-element sum, bitwise
             # the jaws must have closed *onto* the lace (stopped by it), so that
             # the squeezed segment lies aligned between the pads when welded
             if not (2 * g.lace_radius - 0.002 < gap < 2 * g.lace_radius + 0.0015):

@@ -202,6 +202,7 @@ class ShoeLacingEnv(EnvBase):
         # device unset and TorchRL moves the output (no fast path there)
         self._td_device = self.device if self.device is not None and self.device.type == "cpu" else None
         self._renderers: dict = {}
+        self._last_done = None  # the done flag of the last _step (read by _step_and_maybe_reset)
         self._make_specs()
 
     # -- specs -------------------------------------------------------------------
@@ -315,6 +316,7 @@ class ShoeLacingEnv(EnvBase):
                 raise ValueError(f"ShoeLacingEnv.step: 'action' entries {bad.tolist()} are outside the action spec.")
         # ShoeLacingSim.step refuses non-finite entries and clips to the bounds
         obs, reward, terminated, truncated = self.sim.step(a)
+        self._last_done = bool(terminated or truncated)
         return self._pack(obs, (reward, terminated, truncated))
 
     # -- TorchRL step plumbing ------------------------------------------------------
@@ -337,6 +339,23 @@ class ShoeLacingEnv(EnvBase):
         out = self._step(tensordict)
         tensordict._set_str("next", out, validated=True, inplace=False, non_blocking=False)
         return tensordict
+
+    def _step_and_maybe_reset(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
+        # EnvBase's version for the plain case (no post-step hooks, no native
+        # autoreset): step, the lean step_mdp, and a reset only when the step
+        # just taken by _step ended the episode (EnvBase asks the torch done
+        # flags with any_done every step; _step knows the answer). Anything
+        # else goes to the generic code.
+        if self._post_step_mdp_hooks is not None or self.__dict__.get("_torchrl_native_autoreset", False):
+            return super()._step_and_maybe_reset(tensordict)
+        if tensordict.device != self.device:
+            tensordict = tensordict.to(self.device)
+        self._last_done = None
+        tensordict = self.step(tensordict)
+        tensordict_ = self._step_mdp(tensordict)
+        if self._last_done is not False:  # done, or a step that did not come from _step
+            tensordict_ = self.maybe_reset(tensordict_)
+        return tensordict, tensordict_
 
     def _step_proc_data(self, next_tensordict_out):
         # _step writes the reward ([1]) and all three done flags ([1]) itself:
