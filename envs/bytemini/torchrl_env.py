@@ -281,11 +281,9 @@ class ShoeLacingEnv(EnvBase):
         if step is not None:
             reward, terminated, truncated = step
             # one buffer for the three flags, one [1] view (own element) each
-            flags = torch.from_numpy(np.array([terminated, truncated, terminated or truncated]))
+            flags = torch.from_numpy(np.array([[terminated], [truncated], [terminated or truncated]]))
             entries["reward"] = torch.from_numpy(np.array([reward], dtype=np.float32))
-            entries["terminated"] = flags[0:1]
-            entries["truncated"] = flags[1:2]
-            entries["done"] = flags[2:3]
+            entries["terminated"], entries["truncated"], entries["done"] = flags.unbind(0)
         return TensorDict._new_unsafe(entries, batch_size=_NO_BATCH, device=dev)
 
     def _reset(self, tensordict: TensorDictBase | None = None, *, options: dict | None = None, **kwargs) -> TensorDictBase:
@@ -316,7 +314,8 @@ class ShoeLacingEnv(EnvBase):
                 raise ValueError(f"ShoeLacingEnv.step: 'action' entries {bad.tolist()} are outside the action spec.")
         # ShoeLacingSim.step refuses non-finite entries and clips to the bounds
         obs, reward, terminated, truncated = self.sim.step(a)
-        self._last_done = bool(terminated or truncated)
+        # (through __dict__: EnvBase.__setattr__ costs more than the rest here)
+        self.__dict__["_last_done"] = bool(terminated or truncated)
         return self._pack(obs, (reward, terminated, truncated))
 
     # -- TorchRL step plumbing ------------------------------------------------------
@@ -350,7 +349,7 @@ class ShoeLacingEnv(EnvBase):
             return super()._step_and_maybe_reset(tensordict)
         if tensordict.device != self.device:
             tensordict = tensordict.to(self.device)
-        self._last_done = None
+        self.__dict__["_last_done"] = None
         tensordict = self.step(tensordict)
         tensordict_ = self._step_mdp(tensordict)
         if self._last_done is not False:  # done, or a step that did not come from _step
