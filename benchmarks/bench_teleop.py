@@ -18,7 +18,8 @@ retries are not the noise knobs' doing), plus per-stage rates and counts
 (episodes that ever set each stage flag, next to the successes, and the
 successes that skipped a stage: 0 when the stage table is monotone), label
 statistics and the clean success on the crossed-ends and rotated-shoe
-episodes (``[episodes, rate]``).
+episodes and on those where the operator pulled the shoe near or turned it by
+its heel tab (``[episodes, rate]``; the noisy operator's too for the latter).
 """
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from bytemini import STAGE_NAMES, ShoeLacingEnv, TaskConfig  # noqa: E402
-from bytemini.teleop import LABEL_CODES, REASON_KEY, ScriptedTeleoperator, TeleopNoise, collect_episode  # noqa: E402
+from bytemini.teleop import LABEL_CODES, LABEL_KEY, REASON_KEY, ScriptedTeleoperator, TeleopNoise, collect_episode  # noqa: E402
 
 
 def _rate(metas, pick):
@@ -53,6 +54,7 @@ def run(noise: TeleopNoise, seeds, config: TaskConfig):
     wall = time.perf_counter() - t0
     steps = sum(m["num_steps"] for m in metas)
     reasons = torch.cat([td[REASON_KEY][:, 0] for td in episodes])
+    suboptimal = torch.cat([td[LABEL_KEY][:, 0] for td in episodes])
     stats = {
         "success_rate": float(np.mean([m["success"] for m in metas])),
         "retry_episode_fraction": float(np.mean([len(m["retry_keyframes"]) > 0 for m in metas])),
@@ -64,7 +66,7 @@ def run(noise: TeleopNoise, seeds, config: TaskConfig):
         "success_without_all_stages": sum(m["success"] and not all(m["stage_reached"].values()) for m in metas),
         "failures": {f: sum(m["failure"] == f for m in metas) for f in sorted({m["failure"] for m in metas})},
         "mean_steps": steps / len(metas),
-        "suboptimal_step_fraction": float((reasons > 0).float().mean()),
+        "suboptimal_step_fraction": float(suboptimal.float().mean()),
         "label_counts": {LABEL_CODES[int(c)]: int((reasons == c).sum()) for c in torch.unique(reasons)},
         "env_steps_per_s": steps / wall,
     }
@@ -72,6 +74,13 @@ def run(noise: TeleopNoise, seeds, config: TaskConfig):
     face_tol = ScriptedTeleoperator.face_tol
     stats["crossed_ends"] = _rate(metas, lambda lay: lay.get("crossed_ends") is not None)
     stats["rotated"] = _rate(metas, lambda lay: abs(lay["shoe_pose"][2]) > face_tol)
+    # episodes whose operator pulled the shoe near / turned it by its heel tab:
+    # [episodes, clean success rate] as for the layouts above
+    for key, moved in (("shoe_pull", lambda m: m["shoe_moved"]["pull"]),
+                       ("shoe_turn", lambda m: m["shoe_moved"]["turn"]),
+                       ("shoe_moved", lambda m: m["shoe_moved"]["pull"] or m["shoe_moved"]["turn"])):
+        sel = [m["success"] for m in metas if moved(m)]
+        stats[key] = (len(sel), float(np.mean(sel)) if sel else None)
     return episodes, metas, stats
 
 
@@ -116,6 +125,8 @@ def main():
         print(" " * 19 + f"failures {st['failures']}  labels {st['label_counts']}")
         print(" " * 19 + "success on crossed ends {1} ({0} episodes), on rotated shoes {3} ({2} episodes)".format(
             *st["crossed_ends"], *st["rotated"]))
+        print(" " * 19 + "shoe pulled near {1} ({0} episodes), turned by hand {3} ({2} episodes), either {5} ({4})".format(
+            *st["shoe_pull"], *st["shoe_turn"], *st["shoe_moved"]))
     ratio = noisy["success_rate"] / max(clean["success_rate"], 1e-9)
     print(f"noisy / clean success ratio: {ratio:.3f}")
     if args.out:
@@ -138,6 +149,9 @@ def main():
         "noisy_suboptimal_step_fraction": round(noisy["suboptimal_step_fraction"], 4),
         "clean_crossed_ends_episodes_success": list(clean["crossed_ends"]),
         "clean_rotated_episodes_success": list(clean["rotated"]),
+        "clean_shoe_pull_episodes_success": list(clean["shoe_pull"]),
+        "clean_shoe_turn_episodes_success": list(clean["shoe_turn"]),
+        "noisy_shoe_moved_episodes_success": list(noisy["shoe_moved"]),
         "episodes": args.episodes,
         "difficulty": args.difficulty,
     }))

@@ -18,8 +18,9 @@ left, z up; the shoe's sagittal plane is its y = 0 plane):
   along -y, each the exact mirror image of the other. The *left end* is the
   end of the left chain (it leaves the left lower eyelet), whatever side of the
   table it lies on;
-* every gripper has a (disabled) weld to every lace body; the grasp logic in
-  :mod:`bytemini.task` enables one when a closed gripper pinches a segment.
+* every gripper has a (disabled) weld to every lace body and one to the shoe;
+  the grasp logic in :mod:`bytemini.task` enables one when a closed gripper
+  pinches a segment, or the shoe's heel tab.
 """
 from __future__ import annotations
 
@@ -80,6 +81,9 @@ class SceneGeometry:
     # impratio 10 (as first measured) made 3 g lace links in contact with the
     # shoe blow up within a second; 1 and 3 were stable in random-action runs.
     impratio: float = 1.0
+    # heel tab half sizes (x: thickness across the shoe's length, y, z); 12 mm
+    # thick, twice the lace, so a pinch of either is told apart by the jaw gap
+    heel_tab_half: tuple = (0.006, 0.014, 0.015)
     robot: RobotGeometry = field(default_factory=RobotGeometry)
 
     def __post_init__(self):
@@ -151,12 +155,33 @@ def _shoe_xml(geom: SceneGeometry, scale: float) -> str:
             )
             parts.append(f'<site name="eyelet_{row}{k}" pos="{_f(c)}" size="0.002" group="3"/>')
     inner = "\n      ".join(parts)
+    # The heel tab (a pull loop, like a sneaker's) the robot grasps to pull the
+    # shoe closer or turn it: a stiff plate standing up from the heel, across
+    # the shoe's x axis, on a body of its own without mass or joints (fixed to
+    # the shoe, whose inertia and collision geometry stay what they were). It
+    # collides with the grippers only (contype 0, conaffinity 8), so nothing
+    # else ever touches it; a closed gripper pinching it welds to the shoe
+    # (see bytemini.task).
+    tx, tz = heel_tab_pos(geom, s)
+    hx, hy, hz = geom.heel_tab_half
+    tab = (f'<body name="shoe_tab" pos="{_f((tx, 0.0, tz))}">'
+           f'<inertial pos="0 0 0" mass="0" diaginertia="0 0 0"/>'
+           f'<geom name="heel_tab" type="box" size="{_f((hx, hy, hz))}" rgba="0.2 0.2 0.22 1" contype="0" '
+           f'conaffinity="8" group="1" friction="1.5 0.02 0.001" solref="0.004 1" solimp="0.95 0.99 0.001"/>'
+           f'<site name="heel_tab" pos="0 0 0" size="0.002" group="3"/></body>')
     return f"""
     <body name="shoe" pos="0.58 0 {geom.table_top}">
       <freejoint name="shoe"/>
       <inertial pos="0 0 0.03" mass="0.35" diaginertia="0.002 0.0025 0.0025"/>
       {inner}
+      {tab}
     </body>"""
+
+
+def heel_tab_pos(geom: SceneGeometry, scale: float) -> tuple:
+    """Centre ``(x, z)`` of the heel tab in the shoe frame (``y = 0``): at the back
+    of the upper, standing above its top."""
+    return -0.108 * scale, geom.upper_top + geom.heel_tab_half[2] - 0.003
 
 
 def _lace_xml(geom: SceneGeometry) -> str:
@@ -219,6 +244,12 @@ def scene_xml(geom: SceneGeometry | None = None, *, shoe_scale: float = 1.0) -> 
                 f'    <weld name="grasp_{side}_{b}" body1="{side}_link7" body2="{b}" active="false" '
                 'solref="0.004 1" solimp="0.95 0.99 0.001"/>'
             )
+    # the shoe welds come after all the lace welds (their ids stay what they were)
+    for side in SIDES:
+        welds.append(
+            f'    <weld name="grasp_{side}_shoe" body1="{side}_link7" body2="shoe" active="false" '
+            'solref="0.004 1" solimp="0.95 0.99 0.001"/>'
+        )
     return f"""<mujoco model="bytemini_shoelace">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.002" integrator="implicitfast" solver="Newton" cone="elliptic" impratio="{g.impratio}"

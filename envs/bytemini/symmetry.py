@@ -209,6 +209,8 @@ class PhysicsMirror:
         for a in range(2):
             for j in range(self.nb):
                 self.eq_index[weld[a, j]] = weld[1 - a, self.nb - 1 - j]
+            # grasp_{side}_shoe <-> grasp_{other}_shoe
+            self.eq_index[sim.m.shoe_weld[a]] = sim.m.shoe_weld[1 - a]
 
     @staticmethod
     def _np(perm: SignedPermutation, x: np.ndarray) -> np.ndarray:
@@ -231,6 +233,7 @@ class PhysicsMirror:
         out["eq_active"] = np.asarray(state["eq_active"])[self.eq_index].copy()
         held = np.asarray(state["held"])[::-1].copy()
         out["held"] = np.where(held >= 0, self.nb - 1 - held, -1)
+        out["held_shoe"] = list(state.get("held_shoe", (False, False)))[::-1]
         out["grip_cmd"] = np.asarray(state["grip_cmd"])[::-1].copy()
         out["target_pos"] = np.asarray(state["target_pos"])[::-1] * _POS
         out["target_R"] = M @ np.asarray(state["target_R"])[::-1] @ M

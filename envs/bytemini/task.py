@@ -36,7 +36,10 @@ the right tip, 66); the 10 eyelet centres (left row 0..4, right row 0..4;
 held position along the lace in [-1, 1] (-1 left tip); per lace end (left,
 right) the signed crossing count of that end's portion through every eyelet
 (20); the target end one-hot (2); the target eyelet one-hot (10); the stage
-flags (5).
+flags (5). A grasp of the shoe's heel tab (a gripper welded to the shoe, to
+pull it near or turn it) is not a holding flag: it shows in the shoe pose
+moving with the hand and in the jaw opening (the tab is 12 mm thick, the
+lace 6 mm).
 
 Threading: for every eyelet ring the lace polyline's pieces crossing the
 ring's disk (radius = ring centre line) are counted with sign (+1 along the
@@ -111,13 +114,24 @@ class TaskConfig:
         difficulty (float): in [0, 1]; scales the shoe-pose and lace-layout
             randomisation and the chances of a far-away or rotated shoe and
             of crossed ends (the two free ends laid crossing in front of the
-            toe, probability ``0.25 * difficulty``; never at 0, where the
-            layouts are repeatable).
+            toe, probability ``0.25 * difficulty``), of a shoe out of the
+            base's reach (on the far side of the table, ``0.05 * difficulty``)
+            and of a shoe turned across the table (yaw 1.1-1.5 rad,
+            ``0.05 * difficulty``); the last three are never drawn at 0, where
+            the layouts are repeatable, and the last two always without crossed
+            ends. A shoe out of reach or turned across cannot be faced by
+            driving or turning the base (the table edge stops the torso at
+            base x = ``table_x[0]``): the robot has to pull or turn the shoe
+            by its heel tab.
         target_eyelets (tuple of int): eyelet indices an instruction may name
             (0 is the lower eyelet the lace already goes through).
         target_ends (tuple of str): lace ends an instruction may name.
         max_steps (int): policy steps before truncation (25 Hz).
+        shoe_move_steps (int): extra policy steps of an episode whose shoe
+            the robot has to move first (:meth:`ShoeLacingSim.shoe_out_of_reach`;
+            never at difficulty 0).
         grasp_force_cap (float): weld force (N) above which a grasp slips.
+        shoe_grasp_force_cap (float): the same for a grasp of the shoe's heel tab.
         terminate_on_failure (bool): end the episode on a detected failure.
         settle_steps (int): physics steps run after the lace is laid out.
         geometry (SceneGeometry): scene dimensions.
@@ -127,7 +141,9 @@ class TaskConfig:
     target_eyelets: tuple = (1, 2, 3, 4)
     target_ends: tuple = ("left", "right")
     max_steps: int = 600
+    shoe_move_steps: int = 200
     grasp_force_cap: float = 25.0
+    shoe_grasp_force_cap: float = 60.0
     terminate_on_failure: bool = True
     settle_steps: int = 150
     geometry: SceneGeometry = field(default_factory=SceneGeometry)
@@ -142,6 +158,8 @@ class TaskConfig:
             raise ValueError(f"TaskConfig.target_ends must be a non-empty subset of {SIDES}, got {self.target_ends}.")
         if int(self.max_steps) < 1:
             raise ValueError(f"TaskConfig.max_steps must be >= 1, got {self.max_steps}.")
+        if int(self.shoe_move_steps) < 0:
+            raise ValueError(f"TaskConfig.shoe_move_steps must be >= 0, got {self.shoe_move_steps}.")
 
 
 def _rotz(yaw: float) -> np.ndarray:
@@ -213,6 +231,8 @@ class _Model:
         )
         nb = len(names)
         self.weld = np.array([[m.equality(f"grasp_{s}_{b}").id for b in names] for s in SIDES])
+        self.shoe_weld = [int(m.equality(f"grasp_{s}_shoe").id) for s in SIDES]
+        self.tab_site = int(m.site("heel_tab").id)
         self.gripper_body = np.array([m.body(f"{s}_link7").id for s in SIDES])
         self.finger_q = np.array(
             [[m.jnt_qposadr[m.joint(f"{s}_finger_{f}").id] for f in ("pos", "neg")] for s in SIDES]
@@ -329,9 +349,12 @@ class ShoeLacingSim:
 
     def seed(self, seed: int | None) -> None:
         self.rng = np.random.default_rng(seed)
-        # a second, independent stream for the randomisations added later
-        # (crossed ends): the layouts drawn from ``rng`` stay what they were
-        self._extra_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
+        # independent streams for the randomisations added later (crossed
+        # ends; then a shoe out of reach or turned across): the layouts drawn
+        # from ``rng``, and the crossed ends, stay what they were
+        kids = np.random.SeedSequence(seed).spawn(2)
+        self._extra_rng = np.random.default_rng(kids[0])
+        self._shoe_rng = np.random.default_rng(kids[1])
 
     # -- episode ---------------------------------------------------------------
     def reset(self, *, options: dict | None = None) -> OrderedDict:
@@ -361,6 +384,7 @@ class ShoeLacingSim:
         self._lay_lace(np.array([sx, sy, self.geom.table_top]), _rotz(syaw), layout["lace_curvature"], crossed)
         mujoco.mj_forward(m, d)
         self._held = np.full(2, -1)
+        self._held_shoe = [False, False]  # a gripper welded to the shoe (heel tab)
         self._grip_cmd = np.ones(2)
         pos, R = c.pinch_pose_base(d)
         self._target_pos = pos.copy()
@@ -381,6 +405,7 @@ class ShoeLacingSim:
         self.instruction = self.instruction_text(layout["target_end"], self.target_eyelet)
         self._target_onehots()
         self.steps = 0
+        self.max_steps = self._step_limit()
         self.stages = np.zeros(len(STAGE_NAMES), dtype=bool)
         self.picker = -1
         self.failure = 0
@@ -400,6 +425,29 @@ class ShoeLacingSim:
         obs = self._observation()
         self._last_obs = obs
         return obs
+
+    #: a shoe farther out than this (world x, m) is out of the base's reach:
+    #: the table edge stops the base at ``table_x[0]`` (0.36 m), which leaves
+    #: such a shoe over 0.44 m ahead of it
+    far_shoe_x = 0.80
+    #: a shoe turned by more than this (rad) lies across the table: facing it
+    #: would take a base turned by as much, which the table edge leaves no room for
+    turned_shoe_yaw = 0.95
+
+    @classmethod
+    def shoe_out_of_reach(cls, layout: dict) -> bool:
+        """Does ``layout``'s shoe need moving by the robot (far away or turned across)?
+
+        Such episodes (drawn only at difficulty > 0) get
+        ``TaskConfig.shoe_move_steps`` more policy steps.
+        """
+        x, _, yaw = layout["shoe_pose"]
+        return bool(x > cls.far_shoe_x or abs(yaw) > cls.turned_shoe_yaw)
+
+    def _step_limit(self) -> int:
+        """Policy steps of this episode before truncation."""
+        cfg = self.config
+        return int(cfg.max_steps) + (int(cfg.shoe_move_steps) if self.shoe_out_of_reach(self.layout) else 0)
 
     def _target_onehots(self) -> None:
         """The target end and ring one-hots of the privileged observation (fixed per episode)."""
@@ -437,6 +485,17 @@ class ShoeLacingSim:
             x = self._extra_rng
             if x.uniform() < 0.25 * dif:
                 layout["crossed_ends"] = str(x.choice(SIDES))
+            # a shoe the base cannot face: out of its reach, or turned across
+            # (farther out, so that the lace ends stay on the table)
+            z = self._shoe_rng
+            u = z.uniform()
+            if u < 0.1 * dif:
+                layout["crossed_ends"] = None  # laid plain (crossed, the ends would lie off the table)
+                if u < 0.05 * dif:
+                    layout["shoe_pose"] = (float(z.uniform(0.84, 0.90)), float(sy), float(syaw))
+                else:
+                    yaw = float(z.choice([-1.0, 1.0]) * z.uniform(1.1, 1.5))
+                    layout["shoe_pose"] = (float(z.uniform(0.62, 0.68)), float(sy), yaw)
         return layout
 
     def _lace_exit(self, scale: float):
@@ -678,11 +737,18 @@ class ShoeLacingSim:
     def _update_grasps(self) -> None:
         # per tick: Python values of the (small) grasp state, and the common
         # case (nothing held, both grippers open) settled without numpy
-        held_l, grip_l = self._held.tolist(), self._grip_cmd.tolist()
-        if held_l[0] < 0 and held_l[1] < 0 and grip_l[0] >= 0.5 and grip_l[1] >= 0.5:
+        held_l, grip_l, hs = self._held.tolist(), self._grip_cmd.tolist(), self._held_shoe
+        if held_l[0] < 0 and held_l[1] < 0 and grip_l[0] >= 0.5 and grip_l[1] >= 0.5 and not (hs[0] or hs[1]):
             return
         d, mm, g = self.data, self.m, self.geom
         for a in range(2):
+            if hs[a]:  # holding the shoe by its heel tab
+                if grip_l[a] > 0.5:
+                    self._release_shoe(a)
+                elif self._weld_force(mm.shoe_weld[a]) > self.config.shoe_grasp_force_cap:
+                    self._release_shoe(a)
+                    self.slip_events += 1
+                continue
             held = held_l[a]
             if held >= 0:
                 eq = mm.weld[a, held]
@@ -701,6 +767,10 @@ class ShoeLacingSim:
             # the jaws must have closed *onto* the lace (stopped by it), so that
             # the squeezed segment lies aligned between the pads when welded
             if not (2 * g.lace_radius - 0.002 < gap < 2 * g.lace_radius + 0.0015):
+                # or onto the heel tab, which is twice as thick as the lace
+                tab = 2 * g.heel_tab_half[0]
+                if tab - 0.002 < gap < tab + 0.002 and abs(d.qvel[mm.finger_dof[a]]).max() <= 0.01:
+                    self._try_grasp_shoe(a)
                 continue
             if abs(d.qvel[mm.finger_dof[a]]).max() > 0.01:
                 continue
@@ -729,6 +799,37 @@ class ShoeLacingSim:
         m.eq_data[eq, 6:10] = rq
         d.eq_active[eq] = 1
         self._held[a] = j
+
+    def _weld_force(self, eq: int) -> float:
+        """Norm of the translational force of an active weld (its first three constraint rows)."""
+        d = self.data
+        rows = np.nonzero((d.efc_type[: d.nefc] == 0) & (d.efc_id[: d.nefc] == eq))[0]
+        return float(np.linalg.norm(d.efc_force[rows[:3]])) if len(rows) >= 3 else 0.0
+
+    def _try_grasp_shoe(self, a: int) -> None:
+        """Weld gripper ``a`` to the shoe when its pinch point is between the
+        jaws' hold on the heel tab (inside the tab's box, a few mm of slack
+        along its faces)."""
+        d, mm, g = self.data, self.m, self.geom
+        if self._held_shoe[1 - a]:
+            return  # one hand on the shoe at a time
+        R = mm.v_xmat[mm.shoe_body].reshape(3, 3)
+        loc = (d.site_xpos[mm.ctrl.site[a]] - d.site_xpos[mm.tab_site]) @ R
+        hx, hy, hz = g.heel_tab_half
+        if abs(loc[0]) < hx and abs(loc[1]) < hy + 0.004 and abs(loc[2]) < hz + 0.004:
+            m, b1, b2, eq = self.model, mm.gripper_body[a], mm.shoe_body, mm.shoe_weld[a]
+            R1 = d.xmat[b1].reshape(3, 3)
+            m.eq_data[eq, 3:6] = R1.T @ (d.xpos[b2] - d.xpos[b1])
+            qi, rq = np.empty(4), np.empty(4)
+            mujoco.mju_negQuat(qi, d.xquat[b1])
+            mujoco.mju_mulQuat(rq, qi, d.xquat[b2])
+            m.eq_data[eq, 6:10] = rq
+            d.eq_active[eq] = 1
+            self._held_shoe[a] = True
+
+    def _release_shoe(self, a: int) -> None:
+        self.data.eq_active[self.m.shoe_weld[a]] = 0
+        self._held_shoe[a] = False
 
     def _release(self, a: int) -> None:
         self.data.eq_active[self.m.weld[a, self._held[a]]] = 0
@@ -873,7 +974,7 @@ class ShoeLacingSim:
         obs = self._observation()
         self._last_obs = obs
         terminated = bool(success or (self.failure and cfg.terminate_on_failure))
-        truncated = bool(not terminated and self.steps >= cfg.max_steps)
+        truncated = bool(not terminated and self.steps >= self.max_steps)
         if terminated or truncated:
             self._episode_ready = False
         return obs, float(success), terminated, truncated
@@ -984,6 +1085,7 @@ class ShoeLacingSim:
             "eq_data": m.eq_data.copy(),
             "time": float(d.time),
             "held": self._held.copy(),
+            "held_shoe": list(self._held_shoe),
             "grip_cmd": self._grip_cmd.copy(),
             "target_pos": self._target_pos.copy(),
             "target_R": self._target_R.copy(),
@@ -1016,6 +1118,7 @@ class ShoeLacingSim:
         m.eq_data[:] = state["eq_data"]
         d.time = state["time"]
         self._held = np.array(state["held"]).copy()
+        self._held_shoe = [bool(h) for h in state.get("held_shoe", (False, False))]
         self._grip_cmd = np.array(state["grip_cmd"]).copy()
         self._target_pos = np.array(state["target_pos"]).copy()
         self._target_R = np.array(state["target_R"]).copy()
@@ -1030,6 +1133,7 @@ class ShoeLacingSim:
         self.instruction = self.instruction_text(self.layout["target_end"], self.target_eyelet)
         self._target_onehots()
         self.steps = int(state["steps"])
+        self.max_steps = self._step_limit()
         self.stages = np.array(state["stages"]).copy()
         self.picker = int(state["picker"])
         self.failure = 0
@@ -1057,6 +1161,8 @@ class ShoeLacingSim:
             "ring_normals": self._ring_n.copy(),
             "shoe_R": d.xmat[mm.shoe_body].reshape(3, 3).copy(),
             "held": self._held.copy(),
+            "held_shoe": list(self._held_shoe),
+            "heel_tab": d.site_xpos[mm.tab_site].copy(),
             "end_counts": self._end_counts.copy(),
             "total_counts": self._total.copy(),
             "base_pose": mm.ctrl.base_pose(d, mm.ctrl.base_q),
@@ -1093,18 +1199,19 @@ def _dm_classes():
             self._obs = None
             self._reward = 0.0
             self._terminated = False
+            self._truncated = False
 
         def initialize_episode(self, physics):
             self._obs = self.sim.reset()
             if physics.data.ptr is not self.sim.data:  # another shoe size
                 physics._reload_from_data(self.sim.m.physics.data)
-            self._reward, self._terminated = 0.0, False
+            self._reward, self._terminated, self._truncated = 0.0, False, False
 
         def before_step(self, action, physics):
             self.sim.set_action(action)
 
         def after_step(self, physics):
-            self._obs, self._reward, self._terminated, _ = self.sim._after_step()
+            self._obs, self._reward, self._terminated, self._truncated = self.sim._after_step()
 
         def action_spec(self, physics):
             return specs.BoundedArray(
@@ -1125,7 +1232,11 @@ def _dm_classes():
             return self._reward
 
         def get_termination(self, physics):
-            return 0.0 if self._terminated else None
+            # a termination ends with discount 0, the step limit (truncation,
+            # the simulator's, which may depend on the layout) with discount 1
+            if self._terminated:
+                return 0.0
+            return 1.0 if self._truncated else None
 
     return LacingPhysics, ShoeLacingTask, control
 
@@ -1153,7 +1264,7 @@ def make_dm_env(*, config: TaskConfig | None = None, seed: int | None = None):
     env = control.Environment(
         physics,
         ShoeLacingTask(sim),
-        time_limit=sim.config.max_steps * POLICY_DT + 1e-9,
+        time_limit=float("inf"),  # the simulator truncates (see get_termination)
         n_sub_steps=sim.substeps,
         flat_observation=False,
     )

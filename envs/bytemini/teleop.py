@@ -3,9 +3,19 @@
 The planner reads privileged simulator facts (lace keypoints, eyelet poses,
 grasps) and completes the task the way a teleoperator would:
 
+0. a shoe the base cannot face (drawn only at difficulty > 0): one beyond
+   where the table edge lets the base bring it to ``shoe_at`` ahead, or
+   turned by more than ``turn_tol``. The base drives up (at most to
+   ``base_margin`` from the table edge, which stops the torso), the arm on
+   the heel tab's side grasps the tab top-down (jaws across it: the grasp
+   welds like a lace grasp) and carries the shoe as one piece with the hand:
+   a far one to ``shoe_pull_to`` ahead of the base, a turned one where it
+   lies, both straightened to face the base; it lets go and goes home. These
+   steps are labelled ``move_shoe``, an optimal code (``OPTIMAL_CODES``);
 1. turn the base to face the shoe if it is rotated (more than ``face_tol``),
    then drive the base closer if the shoe is far (closer still when crossed
-   ends lie in front of the toe, out of comfortable reach);
+   ends lie in front of the toe, or the ends of a shoe moved by hand trail
+   behind it, out of comfortable reach);
 2. the arm on the side where the instructed end lies (the *inserter*: the
    end's own side, the other one with crossed ends) picks it just behind its
    stiff tip, top-down, jaws across the lace, once the arm has arrived above
@@ -51,7 +61,7 @@ from .controller import mat_to_rotvec
 from .task import POLICY_DT
 from .torchrl_env import ShoeLacingEnv
 
-__all__ = ["TeleopNoise", "ScriptedTeleoperator", "collect_episode", "LABEL_CODES", "LABEL_KEY", "REASON_KEY"]
+__all__ = ["TeleopNoise", "ScriptedTeleoperator", "collect_episode", "LABEL_CODES", "OPTIMAL_CODES", "LABEL_KEY", "REASON_KEY"]
 
 #: per-step ground truth "this step is suboptimal" (bool ``[T, 1]``), the key
 #: ``torchrl_grrl.data.dataset`` stores as its ground-truth label column
@@ -71,7 +81,13 @@ LABEL_CODES = {
     7: "unrecoverable",
     8: "missed_grasp",
     9: "loose_pull",
+    10: "move_shoe",
 }
+#: Reason codes of optimal steps (``LABEL_KEY`` is False): plain progress, and
+#: the steps that pull a far shoe near or straighten a turned one (needed by
+#: the layout, not a mistake; a code of their own so that they can be found).
+OPTIMAL_CODES = (0, 10)
+_OPTIMAL = frozenset(OPTIMAL_CODES)
 
 
 @dataclass(frozen=True)
@@ -159,6 +175,13 @@ class ScriptedTeleoperator:
     pull_progress: float = 0.003  # slack decrease (m) per increment below which the lace has stopped shortening
     pull_drag: float = 0.06  # shoe displacement (m) that, with no progress, ends a pull as failed
     max_pull_attempts: int = 2  # pulls (with a re-grasp between) before giving up
+    shoe_at: float = 0.47  # where the shoe should sit ahead of the base (m)
+    shoe_pull_to: float = 0.36  # where a pulled shoe is put down ahead of the base (m)
+    base_margin: float = 0.02  # how close (m) the operator drives the base to the table edge
+    turn_tol: float = 0.9  # shoe yaw (rad) beyond which the operator straightens the shoe by hand
+    tab_reach: float = 0.42  # where the heel tab should sit ahead of the base for the grasp (m)
+    shoe_speed: float = 0.08  # speed (m/s) of a shoe pulled along the table
+    shoe_turn_rate: float = 0.8  # rate (rad/s) of a shoe turned on the table
 
     def __post_init__(self):
         self.rng = np.random.default_rng(self.seed)
@@ -177,6 +200,7 @@ class ScriptedTeleoperator:
         self._labels: list[int] = []
         self._retry_keyframes: list[int] = []
         self._done = False
+        self._shoe_moved = {"pull": False, "turn": False}
         self._jit = np.zeros((2, 3))
         self._base_cmd = np.zeros(3)
         sim = self.sim
@@ -199,7 +223,7 @@ class ScriptedTeleoperator:
             td["next", "done"][-1] = True
         reasons = torch.tensor(self._labels[:T], dtype=torch.int64).unsqueeze(-1)
         td.set(REASON_KEY, reasons)
-        td.set(LABEL_KEY, reasons > 0)
+        td.set(LABEL_KEY, ~torch.isin(reasons, torch.tensor(OPTIMAL_CODES)))
         success = bool(td["next", "reward"].sum() > 0)
         meta = {
             "success": success,
@@ -209,6 +233,8 @@ class ScriptedTeleoperator:
             "stage_reached": {n: bool(td["next", "stage_flags"][-1, i]) for i, n in enumerate(sim.stage_names)},
             "failure": sim.failure_codes[int(td["next", "failure_code"][-1].item())],
             "num_steps": T,
+            # the operator pulled the shoe near / straightened it (heel tab)
+            "shoe_moved": self._shoe_moved,
             "noise": self.noise,
             "label_codes": LABEL_CODES,
         }
@@ -232,7 +258,7 @@ class ScriptedTeleoperator:
         n = self.noise
         if n.jitter > 0:
             self._jit = 0.8 * self._jit + 0.6 * self.rng.normal(0, n.jitter, (2, 3))
-            if label == 0 and np.abs(self._jit).max() > n.jitter_label:
+            if label in _OPTIMAL and np.abs(self._jit).max() > n.jitter_label:
                 label = 2
         action = torch.as_tensor(self._action(), dtype=torch.float32)
         td = self.env.step(self._td.set("action", action))
@@ -248,7 +274,7 @@ class ScriptedTeleoperator:
         """Mark a retry keyframe here; the failed attempt's steps become ``code``."""
         k = len(self._steps)
         for i in range(attempt_start, k):
-            if self._labels[i] in (0, 2):
+            if self._labels[i] in (0, 2, 10):
                 self._labels[i] = code
         self._retry_keyframes.append(k)
 
@@ -315,8 +341,12 @@ class ScriptedTeleoperator:
         rec = 1 - ins
         T = sim.target_ring
         top = g.table_top
-        info = self._info()
-        c_T, n_T = info["ring_centres"][T], info["ring_normals"][T]
+        # 0. a shoe the base cannot face (beyond where the table edge stops the
+        # base, or turned across the table): pull it near / straighten it by
+        # its heel tab first
+        shoe_pull, shoe_turn = self._shoe_needs_moving()
+        if shoe_pull or shoe_turn:
+            self._move_shoe(shoe_pull, shoe_turn)
         # 1. turn to face a rotated shoe, then drive so that it sits at a
         # comfortable spot in front of the base
         shoe = sim.data.xpos[sim.m.shoe_body]
@@ -332,12 +362,15 @@ class ScriptedTeleoperator:
         p0, Rb = sim.m.ctrl.base_pose(sim.data, sim.m.ctrl.base_q)
         rel = Rb.T @ (shoe - p0)
         goal = np.array([0.47, 0.0])
-        if sim.layout.get("crossed_ends") is not None:
-            # crossed ends lie in front of the toe: come closer, until the
-            # grasp point is within comfortable reach of the arm
+        if sim.layout.get("crossed_ends") is not None or shoe_pull or shoe_turn:
+            # crossed ends lie in front of the toe (and the ends of a shoe
+            # moved by hand trail behind it): come closer, until the grasp
+            # point is within comfortable reach of the arm
             gp = Rb.T @ (self._grasp_point(e)[0] - p0)
             goal[0] -= max(0.0, gp[0] - (rel[0] - goal[0]) - self.reach_x)
         err = rel[:2] - goal
+        if shoe_pull or shoe_turn:  # by the table edge: no farther than it lets the base
+            err[0] = min(err[0], self._base_x_max() - p0[0])
         if np.linalg.norm(err) > 0.02:
             v = 0.15
             steps = int(np.ceil(np.linalg.norm(err) / (v * POLICY_DT)))
@@ -356,7 +389,7 @@ class ScriptedTeleoperator:
         # 5. pull tight, put down, let go
         self._pull_and_put_down(rec, ins, e, T)
 
-    def _ride_along(self, steps: int) -> None:
+    def _ride_along(self, steps: int, label: int = 0) -> None:
         """Steps of the base command with the hands holding their home pose in the base frame."""
         sim = self.sim
         for _ in range(steps):
@@ -365,7 +398,126 @@ class ScriptedTeleoperator:
             for a in range(2):
                 self.hands[a].pos = p0 + Rb @ self._home_base[a]
                 self.hands[a].yaw = base_yaw
-            self._emit(0)
+            self._emit(label)
+
+    # -- moving the shoe -------------------------------------------------------------
+    def _shoe_pose(self):
+        """World position and yaw of the shoe."""
+        sim = self.sim
+        R = sim.data.xmat[sim.m.shoe_body].reshape(3, 3)
+        return sim.data.xpos[sim.m.shoe_body].copy(), float(np.arctan2(R[1, 0], R[0, 0]))
+
+    def _base_x_max(self) -> float:
+        """The farthest base x the table edge lets the operator drive to (the torso front is the base origin)."""
+        return self.sim.geom.table_x[0] - self.base_margin
+
+    def _shoe_needs_moving(self) -> tuple[bool, bool]:
+        """(pull, turn): the shoe is beyond where the base can bring it to
+        ``shoe_at`` (after facing it), or turned by more than ``turn_tol``."""
+        sim = self.sim
+        shoe, yaw = self._shoe_pose()
+        base_yaw = float(sim.data.qpos[sim.m.ctrl.base_q][2])
+        turn = abs(_wrap(yaw - base_yaw)) > self.turn_tol
+        face = yaw if abs(_wrap(yaw - base_yaw)) > self.face_tol and not turn else base_yaw
+        pull = shoe[0] - self.shoe_at * np.cos(face) > self._base_x_max()
+        return bool(pull), bool(turn)
+
+    def _drive_to(self, goal_world: np.ndarray, label: int) -> None:
+        """Drive the base (no turn) to a world x-y position, x capped by the table edge."""
+        sim = self.sim
+        p0, Rb = sim.m.ctrl.base_pose(sim.data, sim.m.ctrl.base_q)
+        goal = np.array([min(goal_world[0], self._base_x_max()), goal_world[1], 0.0])
+        err = (Rb.T @ (goal - p0))[:2]
+        if np.linalg.norm(err) > 0.02:
+            v = 0.2
+            steps = int(np.ceil(np.linalg.norm(err) / (v * POLICY_DT)))
+            self._base_cmd = np.array([*(v * err / np.linalg.norm(err)), 0.0])
+            self._ride_along(steps, label)
+            self._base_cmd = np.zeros(3)
+            self._ride_along(8, label)
+
+    def _grasp_tab(self, arm: int, label: int) -> bool:
+        """Grasp the heel tab top-down, jaws across it (along the shoe's x axis)."""
+        sim = self.sim
+        base_yaw = float(sim.data.qpos[sim.m.ctrl.base_q][2])
+        side = 1.0 if arm == 0 else -1.0
+        for attempt in range(self.max_attempts):
+            t0 = len(self._steps)
+            tab = self._info()["heel_tab"]
+            _, yaw = self._shoe_pose()
+            # the gripper's jaws close along its y axis: its x axis across the
+            # shoe, the way that points away from the robot's midline (mirror-symmetric)
+            cands = (yaw + np.pi / 2, yaw - np.pi / 2)
+            psi = min(cands, key=lambda c: abs(_wrap(c - base_yaw - side * np.pi / 2)))
+            psi = base_yaw + _wrap(psi - base_yaw)
+            self._move({arm: (tab + np.array([0.0, 0.0, 0.06]), psi, self.approach_open)}, 1.3, label)
+            self._settle(arm, label)
+            tab = self._info()["heel_tab"]
+            self._move({arm: (tab, psi, self.approach_open)}, 0.6, label, hesitate=False)
+            self._settle(arm, label)
+            self._move({arm: (self.hands[arm].pos, psi, 0.0)}, 0.25, label, hesitate=False)
+            self._wait(6, label)
+            if self._info()["held_shoe"][arm]:
+                return True
+            self._retry(t0, 8)
+            self._let_go(arm, 6)
+            label = 6
+        return False
+
+    def _move_shoe(self, pull: bool, turn: bool) -> None:
+        """Pull a far shoe near and/or straighten a turned one by its heel tab.
+
+        The base drives up (as close as the table edge lets it) until the tab
+        is within reach; the arm on the tab's side grasps it and carries the
+        shoe, as one rigid piece with the hand, ahead of the
+        base on its midline (``shoe_pull_to``; a shoe only turned is turned
+        where it lies), straightened to face the base; then it lets go and
+        returns home. Labelled ``move_shoe`` (optimal).
+        """
+        sim, label = self.sim, 10
+        self._shoe_moved = {"pull": pull, "turn": turn}
+        shoe, yaw = self._shoe_pose()
+        p0, Rb = sim.m.ctrl.base_pose(sim.data, sim.m.ctrl.base_q)
+        tab = self._info()["heel_tab"]
+        # drive so that the tab sits tab_reach ahead of the base
+        self._drive_to(p0 + Rb @ np.array([(Rb.T @ (tab - p0))[0] - self.tab_reach, 0.0, 0.0]), label)
+        p0, Rb = sim.m.ctrl.base_pose(sim.data, sim.m.ctrl.base_q)
+        base_yaw = float(sim.data.qpos[sim.m.ctrl.base_q][2])
+        tab_rel = Rb.T @ (self._info()["heel_tab"] - p0)
+        arm = 0 if tab_rel[1] > 0 else 1
+        if not self._grasp_tab(arm, label):
+            self._give_up()
+        # carry: the hand keeps its pose relative to the shoe
+        shoe, yaw = self._shoe_pose()
+        h = self.hands[arm]
+        rel_p = _rotz(yaw).T @ (h.pos - shoe)
+        rel_yaw = _wrap(h.yaw - yaw)
+        # a far shoe comes closer than where the operator works, so that its
+        # lace ends, which trail behind it, come within reach
+        goal_p = p0 + Rb @ np.array([self.shoe_pull_to, 0.0, 0.0])
+        goal_yaw = base_yaw  # straightened too: by the table edge the base cannot turn to face it
+        if not pull:  # turned only: turn it where it is
+            goal_p = shoe.copy()
+        goal_p[2] = shoe[2]
+        ang = _wrap(goal_yaw - yaw)
+        dist = float(np.linalg.norm((goal_p - shoe)[:2]))
+        speed = self.rng.uniform(*self.noise.speed_range)
+        duration = max(1.0, dist / self.shoe_speed, abs(ang) / self.shoe_turn_rate)
+        steps = max(int(round(duration / POLICY_DT / speed)), 1)
+        for i in range(1, steps + 1):
+            u = i / steps
+            u = u * u * (3 - 2 * u)
+            sp, sy = shoe + u * (goal_p - shoe), yaw + u * ang
+            h.pos = sp + _rotz(sy) @ rel_p
+            h.yaw = sy + rel_yaw
+            self._emit(label)
+        self._wait(6, label)
+        # let go, lift, back home
+        self._move({arm: (h.pos, h.yaw, 1.0)}, 0.3, label, hesitate=False)
+        self._move({arm: (h.pos + np.array([0.0, 0.0, 0.08]), h.yaw, 1.0)}, 0.4, label, hesitate=False)
+        p0, Rb = sim.m.ctrl.base_pose(sim.data, sim.m.ctrl.base_q)
+        base_yaw = float(sim.data.qpos[sim.m.ctrl.base_q][2])
+        self._move({arm: (p0 + Rb @ self._home_base[arm], base_yaw, 1.0)}, 0.7, label, hesitate=False)
 
     def _grasp_point(self, e: int):
         pts = self._end_points(e)

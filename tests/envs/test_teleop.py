@@ -5,7 +5,7 @@ import torch
 
 from bytemini import ShoeLacingEnv, ShoeLacingSim, STAGE_NAMES
 from bytemini.symmetry import PhysicsMirror, make_symmetry
-from bytemini.teleop import LABEL_CODES, TeleopNoise, collect_episode
+from bytemini.teleop import LABEL_CODES, OPTIMAL_CODES, TeleopNoise, collect_episode
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +36,7 @@ def test_labels_match_retries_with_forced_misses():
     noise = TeleopNoise(miss_prob=1.0, hesitation_prob=0.0, drop_prob=0.0, fail_prob=0.0, jitter=0.0)
     td, meta = collect_episode(ShoeLacingEnv(), seed=2, noise=noise)
     reason = td["suboptimal_reason"][:, 0]
-    assert torch.equal(td["suboptimal_label"][:, 0], reason > 0)
+    assert torch.equal(td["suboptimal_label"][:, 0], ~torch.isin(reason, torch.tensor(OPTIMAL_CODES)))
     assert (reason == 3).any(), "a forced miss must be labelled missed_insertion"
     assert meta["retry_keyframes"], "a missed insertion must leave a retry keyframe"
     for k in meta["retry_keyframes"]:
