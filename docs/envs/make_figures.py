@@ -14,6 +14,7 @@ from bytemini.teleop import LABEL_CODES, REASON_KEY, TeleopNoise, collect_episod
 from bytemini.video import replay_frames, save_gif, save_strip  # noqa: E402
 
 HERE = Path(__file__).parent
+MOVE = next(k for k, v in LABEL_CODES.items() if v == "move_shoe")
 
 
 def first_true(flags, i):
@@ -21,8 +22,14 @@ def first_true(flags, i):
     return int(hit[0]) if len(hit) else None
 
 
-def strip(td, seed, steps, path, title, config=None, options=None):
-    frames = replay_frames(td["action"], seed=seed, size=(150, 200), config=config, options=options)
+#: a wider view than the close-up, for the shoe turn (it follows the shoe too)
+WIDE = {"distance": 0.95, "azimuth": 205.0, "elevation": -48.0}
+#: a fixed side view (the robot on the left, the table's far side on the right) for the pull
+SIDE = {"distance": 1.15, "azimuth": 90.0, "elevation": -40.0, "lookat": (0.62, 0.0, 0.78)}
+
+
+def strip(td, seed, steps, path, title, config=None, options=None, camera="closeup"):
+    frames = replay_frames(td["action"], seed=seed, size=(150, 200), config=config, options=options, camera=camera)
     reasons = td[REASON_KEY][:, 0]
     flags = td["next", "stage_flags"]
     caps = []
@@ -67,6 +74,21 @@ def main():
     st = [first_true(td["next", "stage_flags"], i) for i in range(len(STAGE_NAMES))]
     steps = [0, st[0] - 15, st[0], (st[0] + st[1]) // 2, st[1], st[2], st[4] - 20, td.shape[0] - 1]
     strip(td, 3, steps, HERE / "teleop_crossed.png", "crossed ends", config=config, options=options)
+    # a shoe out of the base's reach, pulled near by its heel tab; a shoe turned
+    # across the table, straightened (difficulty 0.5, the shoe pose fixed by layout options)
+    for name, pose, cam in (("teleop_shoe_pull.png", (0.86, 0.0, 0.05), SIDE), ("teleop_shoe_turn.png", (0.65, 0.0, 1.3), WIDE)):
+        options = {"shoe_pose": pose, "crossed_ends": None}
+        td, meta = collect_episode(ShoeLacingEnv(config=config), seed=2, noise=TeleopNoise.clean(), options=options)
+        assert meta["success"] and (meta["shoe_moved"]["pull"] or meta["shoe_moved"]["turn"]), meta
+        moving = torch.nonzero(td[REASON_KEY][:, 0] == MOVE)[:, 0]
+        # the jaws on the tab (12 mm: jaw opening ~0.2 of its travel) while the shoe moves
+        jaws = td["next", "observation", "state"][:, [26, 47]].min(-1).values
+        held = [int(t) for t in moving if 0.1 < jaws[t] < 0.3]
+        g0, g1 = held[0], held[-1]
+        st = [first_true(td["next", "stage_flags"], i) for i in range(len(STAGE_NAMES))]
+        steps = [0, g0 - 12, g0, (g0 + g1) // 2, g1, st[0], st[1], td.shape[0] - 1]
+        strip(td, 2, steps, HERE / name, name, config=config, options=options, camera=cam)
+        print(name, "moved", meta["shoe_moved"], "move_shoe steps", len(moving), "tab held", g0, g1, "stages", st)
 
 
 if __name__ == "__main__":

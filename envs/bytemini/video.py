@@ -52,7 +52,9 @@ def replay_frames(
         config (TaskConfig, optional): the task settings of the episode.
         camera (str or dict): a model camera (``head``, ``left_wrist``,
             ``right_wrist``) or ``"closeup"`` / a dict of free-camera
-            ``distance``, ``azimuth``, ``elevation`` looking at the shoe.
+            ``distance``, ``azimuth``, ``elevation`` looking at the shoe
+            (following it), or at a fixed world point ``lookat`` when the
+            dict has one.
         size ((H, W)): frame size.
         every (int): keep one frame in ``every`` steps.
         options (dict, optional): the layout fields the episode fixed at reset.
@@ -70,15 +72,18 @@ def replay_frames(
     renderer = mujoco.Renderer(sim.model, height=H, width=W)
     for f in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX):
         renderer.scene.flags[f] = 0
-    free = None
+    free, fixed = None, None
     if camera == "closeup" or isinstance(camera, dict):
         free = mujoco.MjvCamera()
         for k, v in (CLOSEUP if camera == "closeup" else camera).items():
-            setattr(free, k, v)
+            if k == "lookat":
+                fixed = np.asarray(v, dtype=float)
+            else:
+                setattr(free, k, v)
 
     def shot():
         if free is not None:
-            free.lookat[:] = sim.data.xpos[sim.m.shoe_body] + np.array([0.0, 0.0, 0.08])
+            free.lookat[:] = sim.data.xpos[sim.m.shoe_body] + np.array([0.0, 0.0, 0.08]) if fixed is None else fixed
             renderer.update_scene(sim.data, free)
         else:
             renderer.update_scene(sim.data, camera=camera)
