@@ -41,7 +41,7 @@ teleop:                 # bytemini.teleop.TeleopNoise: how human the scripted op
   fail_prob: 0.02       # chance of an unrecoverable fumble per episode (calibrated down from 0.05)
 
 collect_demos:
-  num_demos: 150        # teleoperated episodes to record (calibration runs, 20 fixed-seed episodes: plain BC picked the lace in 20% with 60 demos; with 150, 85% after 6000 BC steps, 0% after 4000 in the committed run)
+  num_demos: 300        # teleoperated episodes to record; calibrated (20 fixed-seed episodes per training, 8000 BC steps): 150 demos threaded 0-55% (mostly 0-30; 0% in both 8000-step trainings), 300 threaded 30/55/70% in three trainings
   workers: 2            # processes that run the simulator + operator in parallel
   checkpoint_every: 4   # episodes appended to the dataset per atomic write (resume granularity)
 
@@ -63,7 +63,7 @@ filter:
 
 train_policy:
   variants: [all, filtered, filtered_mirror]  # the paper's three offline rows (any subset, in this order)
-  steps: 4000           # gradient steps of flow-matching BC per variant (in-RAM batches: ~5 ms a step on one core)
+  steps: 8000           # gradient steps of flow-matching BC per variant (in-RAM batches: ~5 ms a step on one core); calibrated with 300 demos: 4000 steps threaded 0/30%, 8000 30/55/70%
   batch_size: 256       # chunks per batch
   lr: 0.001             # Adam learning rate
   lr_schedule: cosine   # constant | cosine (decay to 0 over `steps`)
