@@ -158,16 +158,17 @@ def _shoe_xml(geom: SceneGeometry, scale: float) -> str:
     # The heel tab (a pull loop, like a sneaker's) the robot grasps to pull the
     # shoe closer or turn it: a stiff plate standing up from the heel, across
     # the shoe's x axis, on a body of its own without mass or joints (fixed to
-    # the shoe, whose inertia and collision geometry stay what they were). It
-    # collides with the grippers only (contype 0, conaffinity 8), so nothing
-    # else ever touches it; a closed gripper pinching it welds to the shoe
-    # (see bytemini.task).
+    # the shoe, whose inertia and collision geometry stay what they were). Off
+    # as compiled (no collision, hidden, transparent): the simulator turns it
+    # on (conaffinity 8: the grippers alone touch it; group 1, opaque) only in
+    # episodes whose shoe the robot has to move, where a closed gripper
+    # pinching it welds to the shoe (see bytemini.task).
     tx, tz = heel_tab_pos(geom, s)
     hx, hy, hz = geom.heel_tab_half
     tab = (f'<body name="shoe_tab" pos="{_f((tx, 0.0, tz))}">'
            f'<inertial pos="0 0 0" mass="0" diaginertia="0 0 0"/>'
-           f'<geom name="heel_tab" type="box" size="{_f((hx, hy, hz))}" rgba="0.2 0.2 0.22 1" contype="0" '
-           f'conaffinity="8" group="1" friction="1.5 0.02 0.001" solref="0.004 1" solimp="0.95 0.99 0.001"/>'
+           f'<geom name="heel_tab" type="box" size="{_f((hx, hy, hz))}" rgba="0.2 0.2 0.22 0" contype="0" '
+           f'conaffinity="0" group="4" friction="1.5 0.02 0.001" solref="0.004 1" solimp="0.95 0.99 0.001"/>'
            f'<site name="heel_tab" pos="0 0 0" size="0.002" group="3"/></body>')
     return f"""
     <body name="shoe" pos="0.58 0 {geom.table_top}">

@@ -233,6 +233,7 @@ class _Model:
         self.weld = np.array([[m.equality(f"grasp_{s}_{b}").id for b in names] for s in SIDES])
         self.shoe_weld = [int(m.equality(f"grasp_{s}_shoe").id) for s in SIDES]
         self.tab_site = int(m.site("heel_tab").id)
+        self.tab_geom = int(m.geom("heel_tab").id)
         self.gripper_body = np.array([m.body(f"{s}_link7").id for s in SIDES])
         self.finger_q = np.array(
             [[m.jnt_qposadr[m.joint(f"{s}_finger_{f}").id] for f in ("pos", "neg")] for s in SIDES]
@@ -374,6 +375,7 @@ class ShoeLacingSim:
         for a in range(2):
             d.qpos[c.qadr[a]] = self.m.q_home[a]
         m.geom_rgba[self.m.upper_geoms] = np.asarray(SHOE_COLOURS[int(layout["colour_index"])])
+        self._enable_tab(self.shoe_out_of_reach(layout))
         # shoe pose
         sx, sy, syaw = layout["shoe_pose"]
         d.qpos[self.m.shoe_qadr : self.m.shoe_qadr + 3] = (sx, sy, self.geom.table_top)
@@ -806,13 +808,31 @@ class ShoeLacingSim:
         rows = np.nonzero((d.efc_type[: d.nefc] == 0) & (d.efc_id[: d.nefc] == eq))[0]
         return float(np.linalg.norm(d.efc_force[rows[:3]])) if len(rows) >= 3 else 0.0
 
+    def _enable_tab(self, on: bool) -> None:
+        """Make the heel tab a part of this episode (collides with the
+        grippers, graspable, rendered) or not (no collision, no grasp, hidden).
+
+        It is on only in episodes whose shoe the robot has to move
+        (:meth:`shoe_out_of_reach`, never at difficulty 0): a gripper that
+        brushes the tab changes the physics, and a visible tab the images, of
+        episodes that never need it (measured: 2 of 40 noisy difficulty-0
+        episodes touched it).
+        """
+        m, t = self.model, self.m.tab_geom
+        self._tab_on = bool(on)
+        # the broadphase filters bodies by the union of their geoms' bits
+        # (compiled), so the tab's own body gets the same switch
+        m.geom_conaffinity[t] = m.body_conaffinity[m.geom_bodyid[t]] = 8 if on else 0
+        m.geom_group[t] = 1 if on else 4  # the renderers show groups 0-2
+        m.geom_rgba[t, 3] = 1.0 if on else 0.0
+
     def _try_grasp_shoe(self, a: int) -> None:
         """Weld gripper ``a`` to the shoe when its pinch point is between the
         jaws' hold on the heel tab (inside the tab's box, a few mm of slack
         along its faces)."""
         d, mm, g = self.data, self.m, self.geom
-        if self._held_shoe[1 - a]:
-            return  # one hand on the shoe at a time
+        if self._held_shoe[1 - a] or not self._tab_on:
+            return  # one hand on the shoe at a time; no tab in this episode
         R = mm.v_xmat[mm.shoe_body].reshape(3, 3)
         loc = (d.site_xpos[mm.ctrl.site[a]] - d.site_xpos[mm.tab_site]) @ R
         hx, hy, hz = g.heel_tab_half
@@ -1109,6 +1129,7 @@ class ShoeLacingSim:
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         m.geom_rgba[self.m.upper_geoms] = np.asarray(SHOE_COLOURS[int(self.layout["colour_index"])])
+        self._enable_tab(self.shoe_out_of_reach(self.layout))
         d.qpos[:] = state["qpos"]
         d.qvel[:] = state["qvel"]
         d.act[:] = state["act"]
