@@ -54,9 +54,14 @@ def test_out_of_reach_episode_gets_more_steps():
     cfg = TaskConfig(difficulty=0.5)
     sim = ShoeLacingSim(seed=0, config=cfg)
     sim.reset(options={"shoe_pose": (0.86, 0.0, 0.0), "crossed_ends": None})
+    m, tab = sim.model, sim.m.tab_geom
     assert sim.max_steps == cfg.max_steps + cfg.shoe_move_steps
-    sim.reset(options={"shoe_pose": (0.55, 0.0, 0.2)})
+    # the heel tab is part of such an episode: it collides with the grippers and shows
+    assert m.geom_conaffinity[tab] == 8 and m.body_conaffinity[m.geom_bodyid[tab]] == 8 and m.geom_group[tab] == 1
+    sim.reset(options={"shoe_pose": (0.55, 0.0, 0.2), "size_index": sim.layout["size_index"]})
     assert sim.max_steps == cfg.max_steps
+    # elsewhere (always at difficulty 0) it is inert and hidden: the physics and images of the old scene
+    assert m.geom_conaffinity[tab] == 0 and m.body_conaffinity[m.geom_bodyid[tab]] == 0 and m.geom_group[tab] > 2
 
 
 def _assert_moved_and_succeeded(td, meta, kind):
