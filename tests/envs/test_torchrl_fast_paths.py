@@ -99,3 +99,28 @@ def test_lean_step_matches_torchrl():
     td["next"] = TensorDict({"extra": torch.ones(1)}, batch_size=[])
     out = env.step(td)
     assert out["next", "extra"].item() == 1.0 and "reward" in out["next"].keys()
+
+
+def test_step_and_maybe_reset_matches_torchrl_across_episode_ends():
+    # the override resets exactly where EnvBase's any-done check would: a 3-step episode limit
+    # makes steps 3 and 6 end episodes; both paths see the same actions and seeds
+    from bytemini import TaskConfig
+
+    runs = []
+    for generic in (False, True):
+        env = ShoeLacingEnv(seed=5, config=TaskConfig(difficulty=0.0, max_steps=3))
+        td = env.reset()
+        g = torch.Generator().manual_seed(0)
+        lo, hi = env.action_spec.low, env.action_spec.high
+        outs = []
+        for _ in range(7):
+            a = lo + (hi - lo) * torch.rand(lo.shape, generator=g)
+            step = EnvBase._step_and_maybe_reset if generic else type(env).step_and_maybe_reset
+            out, td = step(env, td.set("action", a))
+            outs.append((out["next", "done"].clone(), out["next", "observation", "state"].clone(),
+                         td["observation", "state"].clone()))
+        runs.append(outs)
+    fast, ref = runs
+    assert [bool(d) for d, _, _ in ref] == [False, False, True, False, False, True, False]
+    for (d1, s1, n1), (d2, s2, n2) in zip(fast, ref):
+        assert torch.equal(d1, d2) and torch.equal(s1, s2) and torch.equal(n1, n2)
