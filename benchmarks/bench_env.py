@@ -13,12 +13,22 @@ task logic, observations, ``step_mdp``) over that raw cost; the goal is
 Usage::
 
     python benchmarks/bench_env.py [--steps 400] [--image-size 64] [--profile] [--clock wall|cpu]
+                                   [--tick auto|native|python] [--repeats 1]
+
+``--tick``: the controller loop of the env step: ``native`` (compiled,
+:mod:`bytemini.native`), ``python`` (the reference implementation), ``auto``
+(what the env picks, see ``BYTEMINI_NATIVE``) or ``both`` (alternating
+python / native runs, ``--repeats`` of each, same actions; the JSON line
+reports the native runs, plus each run's ratio). Trajectories are bitwise the
+same either way. The printout and the JSON say which ran (``tick``).
 
 ``--profile`` adds a breakdown of the state-only env step (a second, timed
 rollout with wrapped methods, so its total is a little above the figures of
 the main run): TorchRL around ``_step``, the TorchRL ``_step`` wrapper, action
 latching, controller ticks (IK + grasp logic), task checks + observation, and
-the env's own ``mj_step`` calls against the raw replay.
+the env's own ``mj_step`` calls against the raw replay. With the native tick
+the controller ticks and ``mj_step`` calls of a policy step run in one C call:
+they show together as ``advance``.
 
 Ends with one JSON line: ``steps_per_s_state``, ``steps_per_s_pixels``,
 ``env_over_raw_mjstep_state`` (+ details).
@@ -116,7 +126,7 @@ def profile_breakdown(env, actions):
     wrap(sim, "step", "sim_step")
     wrap(sim, "set_action", "set_action")
     wrap(sim, "advance", "advance")
-    wrap(sim, "_control_tick", "ticks")
+    wrap(sim, "_control_tick", "ticks")  # the Python path only
     wrap(sim, "_after_step", "task_obs")
 
     class _TimedMujoco:  # the module's mujoco, with mj_step timed
@@ -164,17 +174,39 @@ def profile_breakdown(env, actions):
     n = len(r_t)
     us = {k: v / n * 1e6 for k, v in acc.items()}
     raw = float(np.mean(r_t)) * 1e6
-    return {
+    out = {
         "total": us["total"],
         "torchrl_outside_step": us["total"] - us["env_step"],
         "env_step_wrapper": us["env_step"] - us["sim_step"],
         "set_action": us["set_action"],
-        "controller_ticks": us["ticks"],
-        "task_checks_and_observation": us["task_obs"],
-        "mj_step_in_env": us["mj_step"],
-        "mj_step_raw_replay": raw,
-        "other_sim": us["sim_step"] - us["set_action"] - us["advance"] - us["task_obs"] + (us["advance"] - us["ticks"] - us["mj_step"]),
     }
+    if sim.use_native:
+        # controller ticks + mj_step in C (and the Python grasp ticks, if any)
+        out["advance_native"] = us["advance"]
+        out["advance_over_raw_replay"] = us["advance"] - raw
+    else:
+        out["controller_ticks"] = us["ticks"]
+        out["mj_step_in_env"] = us["mj_step"]
+    out.update({
+        "task_checks_and_observation": us["task_obs"],
+        "mj_step_raw_replay": raw,
+        "other_sim": us["sim_step"] - us["set_action"] - us["advance"] - us["task_obs"]
+        + (0.0 if sim.use_native else us["advance"] - us["ticks"] - us["mj_step"]),
+    })
+    return out
+
+
+def _set_tick(env, tick):
+    """Pick the env's controller loop (``auto`` leaves the env's choice); returns its name."""
+    from bytemini import native
+
+    if tick == "native":
+        if native.load() is None:
+            raise SystemExit("--tick native: the native tick is unavailable (see the warning above)")
+        env.sim.use_native = True
+    elif tick == "python":
+        env.sim.use_native = False
+    return "native" if env.sim.use_native else "python"
 
 
 def main():
@@ -185,6 +217,9 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--profile", action="store_true", help="print a breakdown of the state-only step")
     p.add_argument("--clock", choices=sorted(CLOCKS), default="wall", help="wall time or this thread's CPU time")
+    p.add_argument("--tick", choices=("auto", "native", "python", "both"), default="auto",
+                   help="controller loop: compiled, Python, the env's choice, or alternating python/native runs")
+    p.add_argument("--repeats", type=int, default=1, help="with --tick both: runs of each")
     args = p.parse_args()
     global _clock
     _clock = CLOCKS[args.clock]
@@ -192,11 +227,32 @@ def main():
 
     env = ShoeLacingEnv(seed=args.seed)
     actions = _actions(env, args.steps, args.seed)
-    env.rollout(5)  # warm-up
+
+    def fresh():  # every run from the same seeded start: the episode the timed rollout resets to
+        env.set_seed(args.seed)
+        env.rollout(5)  # warm-up
+
+    runs = []
+    if args.tick == "both":
+        for r in range(args.repeats):
+            for tick in ("python", "native"):
+                _set_tick(env, tick)
+                fresh()
+                e_t, r_t = run_paired(env, actions)
+                runs.append({"tick": tick, "env_over_raw_mjstep_state": round(float(e_t.sum() / r_t.sum()), 4),
+                             "steps_per_s_state": round(float(1.0 / e_t.mean()), 2)})
+                print(f"run {r} {tick:6s}: env/raw = {runs[-1]['env_over_raw_mjstep_state']:.3f}, "
+                      f"{runs[-1]['steps_per_s_state']:.1f} steps/s", flush=True)
+        tick = "native"  # the figures below: a last native run
+    else:
+        tick = args.tick
+    tick = _set_tick(env, tick)
+    fresh()
     e_t, r_t = run_paired(env, actions)
     ratio = float(e_t.sum() / r_t.sum())
     ratio_median = float(np.median(e_t / r_t))
     penv = ShoeLacingEnv(seed=args.seed, pixels=True, image_size=args.image_size)
+    _set_tick(penv, tick)
     penv.rollout(3)
     pix_steps = args.steps  # same actions as the state-only run
     p_t, pr_t = run_paired(penv, actions[:pix_steps])
@@ -207,7 +263,7 @@ def main():
     per_cam_ms = (p_t.sum() / pr_t.sum() - ratio) * r_t.mean() / len(penv.cameras) * 1e3
     env_s, raw_s = e_t.sum(), r_t.sum()
     print(f"raw mj_step x{env.sim.substeps}:   {sps_raw:8.1f} policy steps/s  (baseline, 1.00)")
-    print(f"env state-only:      {sps_state:8.1f} steps/s  env/raw = {ratio:.3f} (per-step median {ratio_median:.3f})")
+    print(f"env state-only:      {sps_state:8.1f} steps/s  env/raw = {ratio:.3f} (per-step median {ratio_median:.3f}), tick: {tick}")
     print(f"env 3 cameras {args.image_size}px: {sps_pix:8.1f} steps/s  = {sps_pix / sps_state:.3f} x state-only, "
           f"~{per_cam_ms:.2f} ms per camera")
     breakdown = None
@@ -226,6 +282,8 @@ def main():
         "image_size": args.image_size,
         "steps": args.steps,
         "clock": args.clock,
+        "tick": tick,
+        **({"runs": runs} if runs else {}),
         "timed_steps_state": int(len(e_t)),
         **({"breakdown_us": {k: round(v, 1) for k, v in breakdown.items()}} if breakdown else {}),
     }))

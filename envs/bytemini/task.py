@@ -63,6 +63,7 @@ import numpy as np
 # headless by default: dm_control picks its GL backend at import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from . import native as _native
 from .controller import DiffIKController, mat_to_rotvec, rotvec_to_mat, rotvec_to_quat, two_rows
 from .robot import ARM_JOINTS, SIDES
 from .scene import SHOE_COLOURS, SHOE_SCALES, SceneGeometry, lace_body_names, scene_xml
@@ -270,6 +271,7 @@ class _Model:
         self.nb = nb
         self.q_home = self._home_posture()
         self.ctrl.q_home = self.q_home.copy()
+        self.native = None  # the NativeTick of ``data`` (built at first use)
 
     def _home_posture(self) -> np.ndarray:
         """IK solution for both grippers pointing down above the table."""
@@ -333,6 +335,12 @@ class ShoeLacingSim:
         self._episode_ready = False
         self._others, self._others_for = None, None
         self._rv = np.empty((3, 3))  # rotation-vector scratch of the observation
+        #: run the controller ticks, grasp fast path and physics steps of
+        #: :meth:`advance` in compiled code (:mod:`bytemini.native`; bitwise
+        #: the same trajectories). From ``BYTEMINI_NATIVE`` (unset / ``auto``:
+        #: when a C compiler is there, ``0``: never, ``1``: required); may be
+        #: set to ``False`` to force the Python path.
+        self.use_native = _native.load() is not None
 
     # -- models ----------------------------------------------------------------
     def _get_model(self, size_index: int) -> _Model:
@@ -396,9 +404,13 @@ class ShoeLacingSim:
         self._base_vel = np.zeros(3)
         # settle the lace with the robot holding still
         self._hold_schedule()
-        for _ in range(self.config.settle_steps // CONTROL_EVERY):
-            self._control_tick(0)
-            mujoco.mj_step(m, d, CONTROL_EVERY)
+        nt = self._native_tick()
+        if nt is None:
+            for _ in range(self.config.settle_steps // CONTROL_EVERY):
+                self._control_tick(0)
+                mujoco.mj_step(m, d, CONTROL_EVERY)
+        else:  # the same ticks (all on schedule row 0), in one call
+            self._run_native(nt, self.config.settle_steps // CONTROL_EVERY, _native.FIXED_TICK | _native.NO_KINEMATICS)
         d.time = 0.0
         mujoco.mj_kinematics(m, d)
         self.target_end = SIDES.index(layout["target_end"])
@@ -717,6 +729,11 @@ class ShoeLacingSim:
         """Run ``nstep`` physics steps, with a controller tick every 5 (100 Hz)."""
         if nstep % CONTROL_EVERY:
             raise ValueError(f"ShoeLacingSim.advance: nstep must be a multiple of {CONTROL_EVERY}, got {nstep}.")
+        nt = self._native_tick()
+        if nt is not None:
+            self._run_native(nt, nstep // CONTROL_EVERY, 0)
+            return
+        # the reference implementation (bytemini.native/tick.c mirrors it)
         m, d = self.model, self.data
         ticks = self.substeps // CONTROL_EVERY
         for _ in range(nstep // CONTROL_EVERY):
@@ -724,6 +741,55 @@ class ShoeLacingSim:
             self._tick += 1
             mujoco.mj_step(m, d, CONTROL_EVERY)
         mujoco.mj_kinematics(m, d)
+
+    def _native_tick(self):
+        """The :class:`bytemini.native.NativeTick` of the current model, or ``None`` (Python path)."""
+        if not self.use_native:
+            return None
+        mm = self.m
+        nt = mm.native
+        if nt is None or not nt.matches(mm.ctrl, mm.data):
+            lib = _native.load()
+            if lib is None:
+                return None
+            g = self.geom
+            lr, tab = g.lace_radius, 2 * g.heel_tab_half[0]
+            # the jaw gaps at which _update_grasps acts (its expressions)
+            windows = (2 * lr - 0.002, 2 * lr + 0.0015, tab - 0.002, tab + 0.002)
+            nt = mm.native = _native.NativeTick(
+                lib, mm.ctrl, mm.data, windows, mm.finger_q[:, 0].tolist(), self.substeps // CONTROL_EVERY, CONTROL_EVERY
+            )
+        return nt
+
+    def _run_native(self, nt, n: int, flags: int) -> None:
+        """``n`` ticks of :meth:`advance` (``flags``: :mod:`bytemini.native`'s) in compiled code.
+
+        A tick whose grasp logic has something to do (a grasp held, or a
+        gripper closed on something lace- or tab-thick) gets its controller
+        tick in C, then :meth:`_update_grasps` and its physics steps here.
+        """
+        nt.load_schedule(self._sched_pos, self._sched_R, self._grip_cmd, self._base_vel)
+        fixed = flags & _native.FIXED_TICK
+        holding_flag = _native.HOLDING
+        while True:
+            held, hs = self._held.tolist(), self._held_shoe
+            holding = held[0] >= 0 or held[1] >= 0 or hs[0] or hs[1]
+            k = nt.advance(0 if fixed else self._tick, n, flags | holding_flag if holding else flags)
+            if not fixed:
+                self._tick += k
+            n -= k
+            if not n:  # all done, mj_kinematics included
+                return
+            # tick k: controller done, grasp logic and physics here
+            self._update_grasps()
+            if not fixed:
+                self._tick += 1
+            mujoco.mj_step(self.model, self.data, CONTROL_EVERY)
+            n -= 1
+            if not n:
+                if not flags & _native.NO_KINEMATICS:
+                    mujoco.mj_kinematics(self.model, self.data)
+                return
 
     def _control_tick(self, tick: int) -> None:
         mm = self.m

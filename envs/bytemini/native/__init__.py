@@ -1,0 +1,253 @@
+"""The native control loop: ``tick.c`` compiled at first use, loaded with ctypes.
+
+:meth:`bytemini.task.ShoeLacingSim.advance` runs its 100 Hz controller ticks
+(:meth:`bytemini.controller.DiffIKController.apply_fast`), the grasp fast path
+and the physics steps of a policy step in one call of ``bm_advance`` in
+``tick.c``: a transliteration that calls the same MuJoCo functions in the same
+order, with the same element-wise arithmetic, so trajectories are bitwise the
+same as the Python path's (which stays the reference implementation). Ticks
+that need the grasp logic (a gripper holding something, or closed on something
+lace- or tab-thick) hand back to Python for that tick.
+
+The C source is compiled once per source / MuJoCo version / compiler / flags
+into a cache directory (``$BYTEMINI_NATIVE_CACHE``, else
+``$XDG_CACHE_HOME/bytemini`` or ``~/.cache/bytemini``), written under a temporary
+name and renamed into place (processes compiling at the same time are safe),
+and linked against the very ``libmujoco`` the Python bindings loaded.
+
+``BYTEMINI_NATIVE``: unset or ``auto``: native when it builds, else the Python
+path with one warning saying why; ``0``: the Python path; ``1``: native, an
+error when it cannot be built. The compiler is ``$CC`` when set, else ``cc`` or
+``gcc``.
+"""
+from __future__ import annotations
+
+import ctypes
+import glob
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
+
+import mujoco
+import numpy as np
+
+__all__ = ["NativeTick", "load", "mode", "status", "NativeUnavailable", "FLAGS"]
+
+SOURCE = os.path.join(os.path.dirname(__file__), "tick.c")
+#: compiler flags: no FMA contraction, no sin/cos builtins (a fused sincos
+#: could round differently from the libm calls of the Python path)
+FLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math",
+         "-fno-builtin-sin", "-fno-builtin-cos")
+
+# flags of bm_advance (tick.c)
+HOLDING, FIXED_TICK, NO_KINEMATICS = 1, 2, 4
+
+
+class NativeUnavailable(RuntimeError):
+    """The native tick could not be built or loaded (``BYTEMINI_NATIVE=1``)."""
+
+
+_lib = None  # the loaded library, False once it failed
+_reason = ""  # why it is not used
+_warned = False
+
+
+def mode() -> str:
+    """``BYTEMINI_NATIVE`` as ``"auto"``, ``"0"`` or ``"1"``."""
+    v = os.environ.get("BYTEMINI_NATIVE", "auto").strip().lower() or "auto"
+    if v not in ("auto", "0", "1"):
+        raise ValueError(f"BYTEMINI_NATIVE must be unset, 'auto', '0' or '1', got {v!r}.")
+    return v
+
+
+def cache_dir() -> str:
+    d = os.environ.get("BYTEMINI_NATIVE_CACHE")
+    if d:
+        return d
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "bytemini")
+
+
+def find_compiler() -> str | None:
+    """``$CC``, else ``cc``, else ``gcc`` (a path), or ``None``."""
+    for c in (os.environ.get("CC"), "cc", "gcc"):
+        if c:
+            p = shutil.which(c)
+            if p:
+                return p
+    return None
+
+
+def _mujoco_lib() -> str:
+    d = os.path.dirname(mujoco.__file__)
+    exact = os.path.join(d, f"libmujoco.so.{mujoco.__version__}")
+    if os.path.exists(exact):
+        return exact
+    libs = sorted(glob.glob(os.path.join(d, "libmujoco.so*")))
+    if not libs:
+        raise NativeUnavailable(f"no libmujoco.so* next to the mujoco bindings in {d}")
+    return libs[0]
+
+
+def build(cache: str | None = None) -> str:
+    """Compile ``tick.c`` into the cache (if not there yet) and return the library path."""
+    cc = find_compiler()
+    if cc is None:
+        raise NativeUnavailable("no C compiler found ($CC, cc, gcc)")
+    lib = _mujoco_lib()
+    inc = os.path.join(os.path.dirname(mujoco.__file__), "include")
+    with open(SOURCE, "rb") as f:
+        src = f.read()
+    h = hashlib.sha256()
+    for part in (src, mujoco.__version__.encode(), lib.encode(), cc.encode(), " ".join(FLAGS).encode()):
+        h.update(part)
+        h.update(b"\0")
+    cache = cache or cache_dir()
+    out = os.path.join(cache, f"tick-{h.hexdigest()[:16]}.so")
+    if os.path.exists(out):
+        return out
+    try:
+        os.makedirs(cache, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=cache, prefix=".tick-", suffix=".so.tmp")
+        os.close(fd)
+    except OSError as e:
+        raise NativeUnavailable(f"cannot write the cache directory {cache!r}: {e}") from e
+    libdir = os.path.dirname(lib)
+    cmd = [cc, *FLAGS, "-I", inc, SOURCE, "-o", tmp, lib, f"-Wl,-rpath,{libdir}", "-lm"]
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode != 0:
+            raise NativeUnavailable(f"compiling {SOURCE} failed ({' '.join(cmd)}):\n{r.stderr.strip()}")
+        os.replace(tmp, out)  # atomic: a reader sees the old name absent or the whole file
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out
+
+
+def _load_lib(path: str):
+    lib = ctypes.CDLL(path)
+    vp, ci = ctypes.c_void_p, ctypes.c_int
+    lib.bm_advance.argtypes = [vp, vp, vp, vp, vp, ci, ci, ci]
+    lib.bm_advance.restype = ci
+    lib.bm_layout.argtypes = [ci]
+    lib.bm_layout.restype = ci
+    if (lib.bm_layout(0), lib.bm_layout(1)) != (_CI_N, _CF_N):
+        raise NativeUnavailable(f"{path}: argument layout {lib.bm_layout(0), lib.bm_layout(1)} != {(_CI_N, _CF_N)}")
+    return lib
+
+
+def load():
+    """The native library, or ``None`` for the Python path (see the module doc)."""
+    global _lib, _reason, _warned
+    md = mode()
+    if md == "0":
+        return None
+    if _lib is None:
+        try:
+            _lib = _load_lib(build())
+            _reason = ""
+        except (NativeUnavailable, OSError) as e:
+            _lib, _reason = False, str(e)
+    if _lib is False:
+        if md == "1":
+            raise NativeUnavailable(f"BYTEMINI_NATIVE=1 but the native tick is unavailable: {_reason}")
+        if not _warned:
+            _warned = True
+            warnings.warn(
+                f"bytemini: native control tick unavailable ({_reason}); using the Python path "
+                "(same trajectories, slower). Set BYTEMINI_NATIVE=0 to silence this.",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        return None
+    return _lib
+
+
+def status() -> str:
+    """``"native"`` or ``"python"``: the path :func:`load` picks now."""
+    try:
+        return "native" if load() is not None else "python"
+    except NativeUnavailable:
+        return "python"
+
+
+def _reset_for_tests() -> None:
+    """Forget the loaded library and the warning (tests only)."""
+    global _lib, _reason, _warned
+    _lib, _reason, _warned = None, "", False
+
+
+# layout of the ci / cf arguments (tick.c's CI_* / CF_*)
+_CI_N, _CF_N = 17, 87
+_CF_GH, _CF_LO, _CF_HI, _CF_DAMP = 9, 23, 37, 51
+
+
+class NativeTick:
+    """The arguments of ``bm_advance`` for one controller and one ``MjData``.
+
+    Args:
+        lib: :func:`load`'s library.
+        ctrl (DiffIKController): its model addresses and parameters are copied
+            (:meth:`matches` tells whether they still hold).
+        data (mujoco.MjData): the data the calls step.
+        grasp_windows: ``(lace_lo, lace_hi, tab_lo, tab_hi)``, the jaw gaps
+            (open intervals) at which :meth:`ShoeLacingSim._update_grasps` acts.
+        finger_q0: the qpos address of each gripper's first finger joint (the
+            second follows it).
+        ticks, substeps: controller ticks per policy step (schedule rows),
+            physics steps per tick.
+    """
+
+    def __init__(self, lib, ctrl, data, grasp_windows, finger_q0, ticks: int, substeps: int):
+        self.lib = lib
+        self.ctrl, self.data = ctrl, data
+        self.key = self._key(ctrl)
+        m = ctrl.model
+        ci = np.zeros(_CI_N, dtype=np.intc)
+        ci[:] = [
+            m.nv, ctrl.site[0], ctrl.site[1], ctrl._q0[0], ctrl._q0[1], ctrl._d0[0], ctrl._d0[1], ctrl._bq0,
+            ctrl.act[0, 0], ctrl.act[1, 0], ctrl.finger_act[0, 0], ctrl.finger_act[1, 0], ctrl.base_act[0],
+            finger_q0[0], finger_q0[1], ticks, substeps,
+        ]
+        cf = np.zeros(_CF_N)
+        cf[0:9] = [ctrl._inv_w, ctrl.rotation_weight, -ctrl.nullspace_gain, ctrl.max_joint_step, ctrl.finger_travel,
+                   *grasp_windows]
+        cf[_CF_GH:_CF_LO] = ctrl._gain_home.reshape(-1)
+        cf[_CF_LO:_CF_HI] = ctrl.lo.reshape(-1)
+        cf[_CF_HI:_CF_DAMP] = ctrl.hi.reshape(-1)
+        cf[_CF_DAMP:] = ctrl._damp_eye6.reshape(-1)
+        self.ci, self.cf = ci, cf
+        self.io = np.zeros(24 * ticks + 5)
+        self.io_pos = self.io[: 6 * ticks].reshape(ticks, 2, 3)
+        self.io_R = self.io[6 * ticks : 24 * ticks].reshape(ticks, 2, 3, 3)
+        self.io_grip = self.io[24 * ticks : 24 * ticks + 2]
+        self.io_base = self.io[24 * ticks + 2 :]
+        self._args = (m._address, data._address, ci.ctypes.data, cf.ctypes.data, self.io.ctypes.data)
+        self._fn = lib.bm_advance
+
+    @staticmethod
+    def _key(ctrl):
+        """What the copied parameters depend on (compared per call, cheap)."""
+        return (ctrl.model, ctrl._gain_home, ctrl._inv_w, ctrl.rotation_weight, ctrl.nullspace_gain,
+                ctrl.max_joint_step, ctrl.finger_travel, ctrl._damp_eye6, ctrl.lo, ctrl.hi)
+
+    def matches(self, ctrl, data) -> bool:
+        if data is not self.data or ctrl is not self.ctrl:
+            return False
+        k = self._key(ctrl)
+        return all(a is b or (type(a) is float and a == b) for a, b in zip(k, self.key))
+
+    def load_schedule(self, sched_pos, sched_R, grip, base_vel) -> None:
+        np.copyto(self.io_pos, sched_pos)
+        np.copyto(self.io_R, sched_R)
+        np.copyto(self.io_grip, grip)
+        np.copyto(self.io_base, base_vel)
+
+    def advance(self, tick: int, n: int, flags: int) -> int:
+        """``bm_advance`` (see tick.c): the number of ticks completed."""
+        mp, dp, cip, cfp, iop = self._args
+        return self._fn(mp, dp, cip, cfp, iop, tick, n, flags)

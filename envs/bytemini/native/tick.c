@@ -1,0 +1,162 @@
+/* Native control loop of the ByteMini-v2 shoe-lacing simulator.
+ *
+ * A transliteration of DiffIKController.apply_fast (controller.py), of the
+ * grasp fast path of ShoeLacingSim._update_grasps and of the physics loop of
+ * ShoeLacingSim.advance (task.py). It calls the same MuJoCo functions in the
+ * same order on the same operands as the Python path and does the element-wise
+ * arithmetic in the same order; built with -O2 -ffp-contract=off (no FMA
+ * contraction) and without the sin/cos builtins (no sincos fusion), it gives
+ * bitwise the same ctrl, and hence the same trajectories, as the Python path
+ * (tests/envs/test_native_tick.py checks that over whole teleoperated
+ * episodes). Change the two together.
+ *
+ * Layout of the arguments (filled by bytemini/native/__init__.py):
+ *   ci (int):    see the CI_* indices below
+ *   cf (double): see the CF_* indices below
+ *   io (double): the tick schedule of the current policy step:
+ *                [T][2][3] pinch targets, [T][2][3][3] rotation targets,
+ *                [2] gripper commands, [3] base velocity (T = ci[CI_TICKS])
+ */
+#include <math.h>
+
+#include <mujoco/mujoco.h>
+
+enum {
+  CI_NV, CI_SITE0, CI_SITE1, CI_Q0, CI_Q1, CI_D0, CI_D1, CI_BQ0,
+  CI_ACT0, CI_ACT1, CI_FACT0, CI_FACT1, CI_BACT0, CI_FQ0, CI_FQ1,
+  CI_TICKS, CI_SUBSTEPS, CI_N
+};
+
+enum {
+  CF_INV_W, CF_W, CF_NEG_KN, CF_MAXSTEP, CF_FT,
+  CF_LACE_LO, CF_LACE_HI, CF_TAB_LO, CF_TAB_HI,
+  CF_GH = 9,         /* [2][7] nullspace_gain * q_home */
+  CF_LO = 23,        /* [2][7] joint lower limits */
+  CF_HI = 37,        /* [2][7] joint upper limits */
+  CF_DAMP = 51,      /* [6][6] damping^2 * I */
+  CF_N = 87
+};
+
+/* flags of bm_advance */
+#define BM_HOLDING 1   /* a grasp is held: _update_grasps runs in Python every tick */
+#define BM_FIXED_TICK 2 /* every tick uses schedule row `tick` (the reset's settling) */
+#define BM_NO_KINEMATICS 4 /* no mj_kinematics after the last tick */
+
+int bm_layout(int which) {
+  return which == 0 ? CI_N : CF_N;
+}
+
+/* np.maximum / np.minimum of float64: NaN in the first operand propagates */
+static inline double np_max(double a, double b) { return (a >= b || isnan(a)) ? a : b; }
+static inline double np_min(double a, double b) { return (a <= b || isnan(a)) ? a : b; }
+
+/* One controller tick (DiffIKController.apply_fast): writes d->ctrl. */
+static void ctrl_tick(const mjModel* m, mjData* d, const int* ci, const double* cf,
+                      const double* tpos, const double* tR, const double* grip, const double* bv) {
+  const int nv = ci[CI_NV];
+  const int bq0 = ci[CI_BQ0];
+  const int site[2] = {ci[CI_SITE0], ci[CI_SITE1]};
+  const int q0[2] = {ci[CI_Q0], ci[CI_Q1]};
+  const int d0[2] = {ci[CI_D0], ci[CI_D1]};
+  const int act[2] = {ci[CI_ACT0], ci[CI_ACT1]};
+  const int fact[2] = {ci[CI_FACT0], ci[CI_FACT1]};
+  const double inv_w = cf[CF_INV_W], w = cf[CF_W], neg_kn = cf[CF_NEG_KN], mjs = cf[CF_MAXSTEP];
+
+  const double x = d->qpos[bq0], y = d->qpos[bq0 + 1], yaw = d->qpos[bq0 + 2];
+  const double c = cos(yaw), s = sin(yaw);
+  const double Rb[9] = {c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0};
+  const double p0[3] = {x, y, 0.0};
+  double e[2][6], J[2][6][7];
+  double jac[6 * nv];
+  double WR[9], Rerr[9], q[4];
+
+  for (int a = 0; a < 2; a++) {
+    double* ea = e[a];
+    mju_mulMatVec3(ea, Rb, tpos + 3 * a);
+    mju_addTo3(ea, p0);
+    mju_subFrom3(ea, d->site_xpos + 3 * site[a]);
+    mju_mulMatMat(WR, Rb, tR + 9 * a, 3, 3, 3);
+    mju_mulMatMatT(Rerr, WR, d->site_xmat + 9 * site[a], 3, 3, 3);
+    mju_mat2Quat(q, Rerr);
+    if (q[0] < 0) {
+      for (int i = 0; i < 4; i++) q[i] = -q[i];
+    }
+    mju_quat2Vel(ea + 3, q, inv_w);
+    mj_jacSite(m, d, jac, jac + 3 * nv, site[a]);
+    mju_scl(jac + 3 * nv, jac + 3 * nv, w, 3 * nv);
+    for (int r = 0; r < 6; r++) {
+      for (int j = 0; j < 7; j++) J[a][r][j] = jac[r * nv + d0[a] + j];
+    }
+  }
+  for (int a = 0; a < 2; a++) {
+    double n[7], A[36], tmp[6], rhs[6], sol[6], dq[7];
+    const double* Ja = &J[a][0][0];
+    const double* qa = d->qpos + q0[a];
+    mju_addScl(n, cf + CF_GH + 7 * a, qa, neg_kn, 7);
+    mju_mulMatMatT(A, Ja, Ja, 6, 7, 6);
+    mju_addTo(A, cf + CF_DAMP, 36);
+    mju_mulMatVec(tmp, Ja, n, 6, 7);
+    mju_sub(rhs, e[a], tmp, 6);
+    mju_cholFactor(A, 6, 0.0);
+    mju_cholSolve(sol, A, rhs, 6);
+    mju_mulMatTVec(dq, Ja, sol, 6, 7);
+    mju_addTo(dq, n, 7);
+    double* ctrl = d->ctrl + act[a];
+    for (int j = 0; j < 7; j++) {
+      double v = np_max(dq[j], -mjs);
+      v = np_min(v, mjs);
+      v = v + qa[j];
+      v = np_max(v, cf[CF_LO + 7 * a + j]);
+      ctrl[j] = np_min(v, cf[CF_HI + 7 * a + j]);
+    }
+  }
+  /* grippers: 0 closed (a small negative target squeezes), 1 open */
+  const double k = cf[CF_FT] + 0.004;
+  for (int a = 0; a < 2; a++) {
+    double g = np_min(np_max(grip[a], 0.0), 1.0);
+    double gc = -0.004 + k * g;
+    d->ctrl[fact[a]] = gc;
+    d->ctrl[fact[a] + 1] = gc;
+  }
+  /* base: body-frame velocity to world-frame joint velocity targets */
+  double* cb = d->ctrl + ci[CI_BACT0];
+  const double vx = bv[0], vy = bv[1], wz = bv[2];
+  cb[0] = c * vx - s * vy;
+  cb[1] = s * vx + c * vy;
+  cb[2] = wz;
+}
+
+/* Would _update_grasps do anything this tick (nothing held)? A closed gripper
+ * whose jaws stopped on something lace- or tab-thick needs the Python logic. */
+static int grasp_needs_python(const mjData* d, const int* ci, const double* cf, const double* grip) {
+  const int fq[2] = {ci[CI_FQ0], ci[CI_FQ1]};
+  for (int a = 0; a < 2; a++) {
+    if (grip[a] >= 0.5) continue;
+    const double gap = d->qpos[fq[a]] + d->qpos[fq[a] + 1];
+    if (cf[CF_LACE_LO] < gap && gap < cf[CF_LACE_HI]) return 1;
+    if (cf[CF_TAB_LO] < gap && gap < cf[CF_TAB_HI]) return 1;
+  }
+  return 0;
+}
+
+/* Up to n controller ticks, each followed by ci[CI_SUBSTEPS] mj_step calls,
+ * from schedule row `tick` on (clamped to the last row); then mj_kinematics.
+ *
+ * Returns the number k of ticks completed. k < n: tick k has had its
+ * controller tick but needs the Python grasp logic, then its physics steps
+ * (and no mj_kinematics has run). */
+int bm_advance(const mjModel* m, mjData* d, const int* ci, const double* cf, const double* io,
+               int tick, int n, int flags) {
+  const int T = ci[CI_TICKS], sub = ci[CI_SUBSTEPS];
+  const double* grip = io + 24 * T;
+  const double* bv = grip + 2;
+  for (int k = 0; k < n; k++) {
+    int t = (flags & BM_FIXED_TICK) ? tick : tick + k;
+    if (t > T - 1) t = T - 1;
+    ctrl_tick(m, d, ci, cf, io + 6 * t, io + 6 * T + 18 * t, grip, bv);
+    if ((flags & BM_HOLDING) || grasp_needs_python(d, ci, cf, grip)) return k;
+    for (int i = 0; i < sub; i++) mj_step(m, d);
+  }
+  if (!(flags & BM_NO_KINEMATICS)) mj_kinematics(m, d);
+  return n;
+}
