@@ -756,8 +756,11 @@ class ShoeLacingSim:
             lr, tab = g.lace_radius, 2 * g.heel_tab_half[0]
             # the jaw gaps at which _update_grasps acts (its expressions)
             windows = (2 * lr - 0.002, 2 * lr + 0.0015, tab - 0.002, tab + 0.002)
+            if not np.all(mm.finger_dof[:, 1] == mm.finger_dof[:, 0] + 1):
+                raise RuntimeError(f"bytemini: expected consecutive finger dofs, got {mm.finger_dof.tolist()}.")
             nt = mm.native = _native.NativeTick(
-                lib, mm.ctrl, mm.data, windows, mm.finger_q[:, 0].tolist(), self.substeps // CONTROL_EVERY, CONTROL_EVERY
+                lib, mm.ctrl, mm.data, windows, mm.finger_q[:, 0].tolist(), mm.finger_dof[:, 0].tolist(),
+                self.substeps // CONTROL_EVERY, CONTROL_EVERY,
             )
         return nt
 
@@ -771,6 +774,8 @@ class ShoeLacingSim:
         nt.load_schedule(self._sched_pos, self._sched_R, self._grip_cmd, self._base_vel)
         fixed = flags & _native.FIXED_TICK
         holding_flag = _native.HOLDING
+        if self._tab_on:
+            flags |= _native.TAB_ON
         while True:
             held, hs = self._held.tolist(), self._held_shoe
             holding = held[0] >= 0 or held[1] >= 0 or hs[0] or hs[1]

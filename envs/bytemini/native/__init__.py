@@ -43,7 +43,7 @@ FLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-
          "-fno-builtin-sin", "-fno-builtin-cos")
 
 # flags of bm_advance (tick.c)
-HOLDING, FIXED_TICK, NO_KINEMATICS = 1, 2, 4
+HOLDING, FIXED_TICK, NO_KINEMATICS, TAB_ON = 1, 2, 4, 8
 
 
 class NativeUnavailable(RuntimeError):
@@ -182,7 +182,7 @@ def _reset_for_tests() -> None:
 
 
 # layout of the ci / cf arguments (tick.c's CI_* / CF_*)
-_CI_N, _CF_N = 17, 87
+_CI_N, _CF_N = 19, 87
 _CF_GH, _CF_LO, _CF_HI, _CF_DAMP = 9, 23, 37, 51
 
 
@@ -196,13 +196,13 @@ class NativeTick:
         data (mujoco.MjData): the data the calls step.
         grasp_windows: ``(lace_lo, lace_hi, tab_lo, tab_hi)``, the jaw gaps
             (open intervals) at which :meth:`ShoeLacingSim._update_grasps` acts.
-        finger_q0: the qpos address of each gripper's first finger joint (the
-            second follows it).
+        finger_q0, finger_d0: the qpos / dof address of each gripper's first
+            finger joint (the second follows it).
         ticks, substeps: controller ticks per policy step (schedule rows),
             physics steps per tick.
     """
 
-    def __init__(self, lib, ctrl, data, grasp_windows, finger_q0, ticks: int, substeps: int):
+    def __init__(self, lib, ctrl, data, grasp_windows, finger_q0, finger_d0, ticks: int, substeps: int):
         self.lib = lib
         self.ctrl, self.data = ctrl, data
         self.key = self._key(ctrl)
@@ -211,7 +211,7 @@ class NativeTick:
         ci[:] = [
             m.nv, ctrl.site[0], ctrl.site[1], ctrl._q0[0], ctrl._q0[1], ctrl._d0[0], ctrl._d0[1], ctrl._bq0,
             ctrl.act[0, 0], ctrl.act[1, 0], ctrl.finger_act[0, 0], ctrl.finger_act[1, 0], ctrl.base_act[0],
-            finger_q0[0], finger_q0[1], ticks, substeps,
+            finger_q0[0], finger_q0[1], ticks, substeps, finger_d0[0], finger_d0[1],
         ]
         cf = np.zeros(_CF_N)
         cf[0:9] = [ctrl._inv_w, ctrl.rotation_weight, -ctrl.nullspace_gain, ctrl.max_joint_step, ctrl.finger_travel,

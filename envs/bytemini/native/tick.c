@@ -24,7 +24,7 @@
 enum {
   CI_NV, CI_SITE0, CI_SITE1, CI_Q0, CI_Q1, CI_D0, CI_D1, CI_BQ0,
   CI_ACT0, CI_ACT1, CI_FACT0, CI_FACT1, CI_BACT0, CI_FQ0, CI_FQ1,
-  CI_TICKS, CI_SUBSTEPS, CI_N
+  CI_TICKS, CI_SUBSTEPS, CI_FD0, CI_FD1, CI_N
 };
 
 enum {
@@ -41,6 +41,7 @@ enum {
 #define BM_HOLDING 1   /* a grasp is held: _update_grasps runs in Python every tick */
 #define BM_FIXED_TICK 2 /* every tick uses schedule row `tick` (the reset's settling) */
 #define BM_NO_KINEMATICS 4 /* no mj_kinematics after the last tick */
+#define BM_TAB_ON 8    /* the heel tab is graspable in this episode (ShoeLacingSim._tab_on) */
 
 int bm_layout(int which) {
   return which == 0 ? CI_N : CF_N;
@@ -126,15 +127,26 @@ static void ctrl_tick(const mjModel* m, mjData* d, const int* ci, const double* 
   cb[2] = wz;
 }
 
-/* Would _update_grasps do anything this tick (nothing held)? A closed gripper
- * whose jaws stopped on something lace- or tab-thick needs the Python logic. */
-static int grasp_needs_python(const mjData* d, const int* ci, const double* cf, const double* grip) {
+/* Would _update_grasps do anything this tick (nothing held)? Its checks for
+ * a closed gripper, up to the point where it acts or looks at the lace: the
+ * jaws stopped (finger speeds <= 0.01) on something lace-thick, or tab-thick
+ * in an episode with a tab (jaw gap in an open window; _try_grasp_shoe returns
+ * at once without a tab) need the Python logic; so does a non-finite finger
+ * speed (numpy's max propagates NaN: the Python logic decides). */
+static int grasp_needs_python(const mjData* d, const int* ci, const double* cf, const double* grip, int tab_on) {
   const int fq[2] = {ci[CI_FQ0], ci[CI_FQ1]};
+  const int fd[2] = {ci[CI_FD0], ci[CI_FD1]};
   for (int a = 0; a < 2; a++) {
     if (grip[a] >= 0.5) continue;
     const double gap = d->qpos[fq[a]] + d->qpos[fq[a] + 1];
-    if (cf[CF_LACE_LO] < gap && gap < cf[CF_LACE_HI]) return 1;
-    if (cf[CF_TAB_LO] < gap && gap < cf[CF_TAB_HI]) return 1;
+    const int lace = cf[CF_LACE_LO] < gap && gap < cf[CF_LACE_HI];
+    const int tab = cf[CF_TAB_LO] < gap && gap < cf[CF_TAB_HI];
+    if (!lace && !tab) continue;
+    const double v0 = d->qvel[fd[a]], v1 = d->qvel[fd[a] + 1];
+    if (isnan(v0) || isnan(v1)) return 1;
+    /* abs(qvel[finger_dof[a]]).max() > 0.01: still moving, nothing to do */
+    if (fabs(v0) > 0.01 || fabs(v1) > 0.01) continue;
+    if (lace || tab_on) return 1;
   }
   return 0;
 }
@@ -154,7 +166,7 @@ int bm_advance(const mjModel* m, mjData* d, const int* ci, const double* cf, con
     int t = (flags & BM_FIXED_TICK) ? tick : tick + k;
     if (t > T - 1) t = T - 1;
     ctrl_tick(m, d, ci, cf, io + 6 * t, io + 6 * T + 18 * t, grip, bv);
-    if ((flags & BM_HOLDING) || grasp_needs_python(d, ci, cf, grip)) return k;
+    if ((flags & BM_HOLDING) || grasp_needs_python(d, ci, cf, grip, flags & BM_TAB_ON)) return k;
     for (int i = 0; i < sub; i++) mj_step(m, d);
   }
   if (!(flags & BM_NO_KINEMATICS)) mj_kinematics(m, d);
