@@ -92,14 +92,14 @@ def _mujoco_lib() -> str:
     return libs[0]
 
 
-def build(cache: str | None = None) -> str:
-    """Compile ``tick.c`` into the cache (if not there yet) and return the library path."""
+def build(cache: str | None = None, source: str = SOURCE) -> str:
+    """Compile ``source`` (``tick.c``) into the cache (if not there yet) and return the library path."""
     cc = find_compiler()
     if cc is None:
         raise NativeUnavailable("no C compiler found ($CC, cc, gcc)")
     lib = _mujoco_lib()
     inc = os.path.join(os.path.dirname(mujoco.__file__), "include")
-    with open(SOURCE, "rb") as f:
+    with open(source, "rb") as f:
         src = f.read()
     h = hashlib.sha256()
     for part in (src, mujoco.__version__.encode(), lib.encode(), cc.encode(), " ".join(FLAGS).encode()):
@@ -116,11 +116,11 @@ def build(cache: str | None = None) -> str:
     except OSError as e:
         raise NativeUnavailable(f"cannot write the cache directory {cache!r}: {e}") from e
     libdir = os.path.dirname(lib)
-    cmd = [cc, *FLAGS, "-I", inc, SOURCE, "-o", tmp, lib, f"-Wl,-rpath,{libdir}", "-lm"]
+    cmd = [cc, *FLAGS, "-I", inc, source, "-o", tmp, lib, f"-Wl,-rpath,{libdir}", "-lm"]
     try:
         r = subprocess.run(cmd, capture_output=True, text=True)
         if r.returncode != 0:
-            raise NativeUnavailable(f"compiling {SOURCE} failed ({' '.join(cmd)}):\n{r.stderr.strip()}")
+            raise NativeUnavailable(f"compiling {source} failed ({' '.join(cmd)}):\n{r.stderr.strip()}")
         os.replace(tmp, out)  # atomic: a reader sees the old name absent or the whole file
     finally:
         if os.path.exists(tmp):

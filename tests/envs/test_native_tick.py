@@ -1,0 +1,228 @@
+"""The native control loop (bytemini.native, tick.c) against the Python path.
+
+The compiled loop must give bitwise the same trajectories as the Python
+reference implementation: whole teleoperated episodes (grasps, hand-overs,
+releases, a shoe pulled by its heel tab) are compared step by step on the
+physics state, the controls and the observations. Also: the fallback without
+a compiler (one warning, the Python path), ``BYTEMINI_NATIVE=1`` without one
+(an error), ``BYTEMINI_NATIVE=0``, and the atomic cache write.
+"""
+import os
+import threading
+import warnings
+
+import numpy as np
+import pytest
+
+from bytemini import ShoeLacingEnv, ShoeLacingSim, TaskConfig, native
+from bytemini.teleop import TeleopNoise, collect_episode
+
+needs_cc = pytest.mark.skipif(native.find_compiler() is None, reason="no C compiler")
+
+
+@pytest.fixture
+def fresh_native(monkeypatch, tmp_path):
+    """A clean loader state (no library loaded, no warning given), restored afterwards."""
+    monkeypatch.delenv("BYTEMINI_NATIVE", raising=False)
+    native._reset_for_tests()
+    yield tmp_path
+    monkeypatch.undo()
+    native._reset_for_tests()
+
+
+def _record(env, native_on, **kw):
+    """A teleoperated episode with the native loop on or off; per step the action,
+    the physics state, the controls, the welds and the observation."""
+    sim = env.sim
+    sim.use_native = native_on
+    rows, calls = [], {"native": 0, "grasp_ticks": 0}
+    step, reset, ug = sim.step, sim.reset, sim._update_grasps
+
+    def rec(obs):
+        d = sim.data
+        rows.append([d.qpos.copy(), d.qvel.copy(), d.ctrl.copy(), d.act.copy(), d.qacc_warmstart.copy(),
+                     d.eq_active.copy(), sim.model.eq_data.copy(), obs["state"].copy(), obs["privileged"].copy(),
+                     obs["stage_flags"].copy(), np.array([d.time])])
+
+    def rec_step(a):
+        out = step(a)
+        rec(out[0])
+        rows[-1] += [np.asarray(a, dtype=float).copy(), np.array(out[1:], dtype=float)]
+        return out
+
+    def rec_reset(**k):
+        obs = reset(**k)
+        rec(obs)
+        return obs
+
+    def counted_grasps():
+        calls["grasp_ticks"] += 1
+        return ug()
+
+    sim.step, sim.reset, sim._update_grasps = rec_step, rec_reset, counted_grasps
+    nt_cls_advance = native.NativeTick.advance
+
+    def counted_advance(self, *a):
+        calls["native"] += 1
+        return nt_cls_advance(self, *a)
+
+    native.NativeTick.advance = counted_advance
+    try:
+        td, meta = collect_episode(env, **kw)
+    finally:
+        native.NativeTick.advance = nt_cls_advance
+        del sim.step, sim.reset, sim._update_grasps
+    return rows, calls, meta
+
+
+def _assert_same(a, b):
+    assert len(a) == len(b), f"episode lengths differ: {len(a)} vs {len(b)}"
+    for t, (ra, rb) in enumerate(zip(a, b)):
+        for k, (x, y) in enumerate(zip(ra, rb)):
+            assert np.array_equal(x, y), f"step {t - 1}: entry {k} differs (max |d| {np.abs(x - y).max()})"
+
+
+EPISODES = {
+    "clean-d0": dict(difficulty=0.0, seed=2, noise=TeleopNoise.clean(), options=None),
+    "noisy-d0": dict(difficulty=0.0, seed=7, noise=TeleopNoise(), options=None),
+    "noisy-d0.5": dict(difficulty=0.5, seed=3, noise=TeleopNoise(), options=None),
+    # a shoe out of reach: pulled near by its heel tab (tab grasp, release)
+    "shoe-pull-d0.5": dict(difficulty=0.5, seed=2, noise=TeleopNoise.clean(),
+                           options={"shoe_pose": (0.86, 0.0, 0.05), "crossed_ends": None}),
+}
+
+
+@needs_cc
+@pytest.mark.parametrize("name", sorted(EPISODES))
+def test_native_tick_is_bitwise_the_python_path_over_teleop_episodes(name, fresh_native):
+    e = EPISODES[name]
+    cfg = TaskConfig(difficulty=e["difficulty"])
+    kw = dict(seed=e["seed"], noise=e["noise"], options=e["options"])
+    py, py_calls, py_meta = _record(ShoeLacingEnv(config=cfg), False, **kw)
+    nat, nat_calls, nat_meta = _record(ShoeLacingEnv(config=cfg), True, **kw)
+    assert py_calls["native"] == 0 and nat_calls["native"] > len(nat)  # each path ran what it should
+    assert py_meta["success"] and nat_meta["success"]
+    # the episode exercised the grasp logic: both grippers held something at
+    # once (hand-over), and the native loop handed those ticks to Python
+    assert max(r[5].sum() for r in py) >= 2
+    assert 0 < nat_calls["grasp_ticks"] < py_calls["grasp_ticks"]
+    _assert_same(py, nat)
+
+
+def _random_rollout(sim, steps=40, seed=5):
+    rng = np.random.default_rng(seed)
+    out = [sim.reset()["state"].copy()]
+    for _ in range(steps):
+        a = 0.5 * (sim.hold_action() + rng.uniform(sim.action_low, sim.action_high))
+        a[[6, 13]] = rng.uniform(0.0, 1.0, 2)
+        obs, _, term, trunc = sim.step(a)
+        out.append(np.concatenate([obs["state"], sim.data.qpos, sim.data.qvel, sim.data.ctrl]))
+        if term or trunc:
+            break
+    return out
+
+
+@needs_cc
+def test_the_comparison_catches_a_changed_operation_order(fresh_native, monkeypatch):
+    """tick.c with the position error summed in another order (p* - p + p0
+    instead of p* + p0 - p) is a different trajectory: the bitwise checks above
+    would fail on such a change."""
+    with open(native.SOURCE) as f:
+        src = f.read()
+    old = "    mju_addTo3(ea, p0);\n    mju_subFrom3(ea, d->site_xpos + 3 * site[a]);\n"
+    assert old in src
+    mutated = fresh_native / "tick_mutated.c"
+    mutated.write_text(src.replace(old, "    mju_subFrom3(ea, d->site_xpos + 3 * site[a]);\n    mju_addTo3(ea, p0);\n"))
+    lib = native._load_lib(native.build(str(fresh_native / "cache"), source=str(mutated)))
+    ref = ShoeLacingSim(seed=5)
+    ref.use_native = False
+    want = _random_rollout(ref)
+    good = ShoeLacingSim(seed=5)
+    assert good.use_native
+    assert all(np.array_equal(x, y) for x, y in zip(_random_rollout(good), want))
+    monkeypatch.setattr(native, "_lib", lib)
+    bad = ShoeLacingSim(seed=5)
+    got = _random_rollout(bad)
+    assert bad.m.native.lib is lib
+    assert not all(np.array_equal(x, y) for x, y in zip(got, want))
+
+
+def test_without_a_compiler_it_warns_once_and_runs_the_python_path(fresh_native, monkeypatch):
+    monkeypatch.setattr(native, "find_compiler", lambda: None)
+    with pytest.warns(RuntimeWarning, match="native control tick unavailable.*no C compiler"):
+        a = ShoeLacingSim(seed=1)
+    assert not a.use_native and native.status() == "python"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the second sim: no second warning
+        b = ShoeLacingSim(seed=1)
+        b.reset()
+        obs, *_ = b.step(b.hold_action())
+    assert not b.use_native and b.m.native is None
+    assert np.isfinite(obs["state"]).all()
+
+
+def test_native_1_without_a_compiler_raises(fresh_native, monkeypatch):
+    monkeypatch.setattr(native, "find_compiler", lambda: None)
+    monkeypatch.setenv("BYTEMINI_NATIVE", "1")
+    with pytest.raises(native.NativeUnavailable, match="BYTEMINI_NATIVE=1.*no C compiler"):
+        ShoeLacingSim(seed=1)
+
+
+def test_native_0_is_the_python_path_without_a_build(fresh_native, monkeypatch):
+    def no_build(*a, **k):
+        raise AssertionError("BYTEMINI_NATIVE=0 must not build")
+
+    monkeypatch.setattr(native, "build", no_build)
+    monkeypatch.setenv("BYTEMINI_NATIVE", "0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sim = ShoeLacingSim(seed=1)
+    assert not sim.use_native
+    sim.reset()
+    sim.step(sim.hold_action())
+    assert sim.m.native is None
+    monkeypatch.setenv("BYTEMINI_NATIVE", "yes")
+    with pytest.raises(ValueError, match="BYTEMINI_NATIVE"):
+        native.load()
+
+
+@needs_cc
+def test_cache_write_is_atomic(fresh_native, monkeypatch):
+    cache = fresh_native / "cache"
+    renames = []
+    real_replace = os.replace
+
+    def replace(src, dst):
+        renames.append((src, dst))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    # two builds at once into an empty cache: both get the whole library
+    paths, errors = [], []
+
+    def build():
+        try:
+            paths.append(native.build(str(cache)))
+        except Exception as e:  # pragma: no cover - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=build) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors and len(set(paths)) == 1
+    final = paths[0]
+    assert os.listdir(cache) == [os.path.basename(final)]  # no temporary left behind
+    # written under a temporary name in the cache directory, then renamed
+    assert renames and all(dst == final and os.path.dirname(src) == str(cache) and src != dst for src, dst in renames)
+    native._load_lib(final)
+    # cached: no second compile
+    renames.clear()
+    assert native.build(str(cache)) == final and not renames
+    # a failing compile leaves neither the library nor a temporary
+    bad_cache = fresh_native / "bad"
+    monkeypatch.setenv("CC", "false")
+    with pytest.raises(native.NativeUnavailable, match="failed"):
+        native.build(str(bad_cache))
+    assert os.listdir(bad_cache) == []
