@@ -726,7 +726,13 @@ class ShoeLacingSim:
     _alpha_flat = _alpha[:, :, 0]
 
     def advance(self, nstep: int) -> None:
-        """Run ``nstep`` physics steps, with a controller tick every 5 (100 Hz)."""
+        """Run ``nstep`` physics steps, with a controller tick every 5 (100 Hz).
+
+        With :attr:`use_native` the ticks, the grasp fast path and the physics
+        steps run in one call of the compiled loop (:mod:`bytemini.native`),
+        bitwise the same as the Python loop below (``BYTEMINI_NATIVE=0``
+        selects that one).
+        """
         if nstep % CONTROL_EVERY:
             raise ValueError(f"ShoeLacingSim.advance: nstep must be a multiple of {CONTROL_EVERY}, got {nstep}.")
         nt = self._native_tick()
