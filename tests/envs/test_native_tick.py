@@ -226,3 +226,23 @@ def test_cache_write_is_atomic(fresh_native, monkeypatch):
     with pytest.raises(native.NativeUnavailable, match="failed"):
         native.build(str(bad_cache))
     assert os.listdir(bad_cache) == []
+
+
+@needs_cc
+def test_controller_parameter_changes_reach_the_native_tick(fresh_native):
+    """The native tick copies the controller's parameters; a change (new value
+    or new array) is picked up at the next policy step, like the Python path."""
+
+    def run(use_native):
+        sim = ShoeLacingSim(seed=4)
+        sim.use_native = use_native
+        out = _random_rollout(sim, steps=8)
+        c = sim.m.ctrl
+        c.max_joint_step = 0.05
+        c.q_home = c.q_home + 0.02
+        c.hi = np.minimum(c.hi, 1.0)
+        out += _random_rollout(sim, steps=8, seed=6)
+        return out
+
+    a, b = run(False), run(True)
+    assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))

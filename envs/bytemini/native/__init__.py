@@ -236,10 +236,13 @@ class NativeTick:
                 ctrl.max_joint_step, ctrl.finger_travel, ctrl._damp_eye6, ctrl.lo, ctrl.hi)
 
     def matches(self, ctrl, data) -> bool:
+        """Are ``ctrl``'s parameters and ``data`` still the ones copied?"""
         if data is not self.data or ctrl is not self.ctrl:
             return False
-        k = self._key(ctrl)
-        return all(a is b or (type(a) is float and a == b) for a, b in zip(k, self.key))
+        try:  # the same objects (the common case) compare equal without __eq__
+            return self._key(ctrl) == self.key
+        except ValueError:  # an array was replaced: its == is element-wise
+            return False
 
     def load_schedule(self, sched_pos, sched_R, grip, base_vel) -> None:
         np.copyto(self.io_pos, sched_pos)
