@@ -109,9 +109,9 @@ def test_native_tick_is_bitwise_the_python_path_over_teleop_episodes(name, fresh
     _assert_same(py, nat)
 
 
-def _random_rollout(sim, steps=40, seed=5):
+def _random_rollout(sim, steps=40, seed=5, reset=True):
     rng = np.random.default_rng(seed)
-    out = [sim.reset()["state"].copy()]
+    out = [sim.reset()["state"].copy()] if reset else []
     for _ in range(steps):
         a = 0.5 * (sim.hold_action() + rng.uniform(sim.action_low, sim.action_high))
         a[[6, 13]] = rng.uniform(0.0, 1.0, 2)
@@ -241,7 +241,7 @@ def test_controller_parameter_changes_reach_the_native_tick(fresh_native):
         c.max_joint_step = 0.05
         c.q_home = c.q_home + 0.02
         c.hi = np.minimum(c.hi, 1.0)
-        out += _random_rollout(sim, steps=8, seed=6)
+        out += _random_rollout(sim, steps=8, seed=6, reset=False)  # same episode, same model
         return out
 
     a, b = run(False), run(True)
