@@ -133,6 +133,12 @@ class TaskConfig:
             never at difficulty 0).
         grasp_force_cap (float): weld force (N) above which a grasp slips.
         shoe_grasp_force_cap (float): the same for a grasp of the shoe's heel tab.
+        grasp_capture (float): how forgiving a lace grasp is (m). 0: the jaws
+            must close *onto* the lace (stopped by it, the squeezed segment
+            between the pads). > 0: jaws that close (onto the lace or fully)
+            with a lace segment within this distance of the pinch point take
+            it -- a grasp that tolerates a pinch a little above or beside the
+            lace, a difficulty knob of cloned policies' precision.
         terminate_on_failure (bool): end the episode on a detected failure.
         settle_steps (int): physics steps run after the lace is laid out.
         geometry (SceneGeometry): scene dimensions.
@@ -145,6 +151,7 @@ class TaskConfig:
     shoe_move_steps: int = 200
     grasp_force_cap: float = 25.0
     shoe_grasp_force_cap: float = 60.0
+    grasp_capture: float = 0.0
     terminate_on_failure: bool = True
     settle_steps: int = 150
     geometry: SceneGeometry = field(default_factory=SceneGeometry)
@@ -159,6 +166,8 @@ class TaskConfig:
             raise ValueError(f"TaskConfig.target_ends must be a non-empty subset of {SIDES}, got {self.target_ends}.")
         if int(self.max_steps) < 1:
             raise ValueError(f"TaskConfig.max_steps must be >= 1, got {self.max_steps}.")
+        if not 0.0 <= float(self.grasp_capture) <= 0.03:
+            raise ValueError(f"TaskConfig.grasp_capture must be in [0, 0.03] m, got {self.grasp_capture}.")
         if int(self.shoe_move_steps) < 0:
             raise ValueError(f"TaskConfig.shoe_move_steps must be >= 0, got {self.shoe_move_steps}.")
 
@@ -845,7 +854,9 @@ class ShoeLacingSim:
             gap = f0 + f1  # = the two-element sum, bitwise
             # the jaws must have closed *onto* the lace (stopped by it), so that
             # the squeezed segment lies aligned between the pads when welded
-            if not (2 * g.lace_radius - 0.002 < gap < 2 * g.lace_radius + 0.0015):
+            capture = self.config.grasp_capture
+            onto = 2 * g.lace_radius - 0.002 < gap < 2 * g.lace_radius + 0.0015
+            if not onto and not (capture > 0 and gap <= 2 * g.lace_radius - 0.002):
                 # or onto the heel tab, which is twice as thick as the lace
                 tab = 2 * g.heel_tab_half[0]
                 if tab - 0.002 < gap < tab + 0.002 and abs(d.qvel[mm.finger_dof[a]]).max() <= 0.01:
@@ -860,7 +871,7 @@ class ShoeLacingSim:
             t = np.clip(np.einsum("ij,ij->i", p - seg_a, ab) / np.einsum("ij,ij->i", ab, ab), 0.0, 1.0)
             dist = np.linalg.norm(seg_a + t[:, None] * ab - p, axis=1)
             j = int(np.argmin(dist))
-            if dist[j] > g.lace_radius + 0.006:
+            if dist[j] > g.lace_radius + (0.006 if onto else capture):
                 continue
             # polyline piece j is carried by lace body j (both ordered from the left tip)
             self._attach(a, j)

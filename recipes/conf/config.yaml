@@ -29,6 +29,7 @@ task:                   # bytemini.TaskConfig: the task-difficulty knobs (calibr
   max_steps: 500        # policy steps (25 Hz) before an episode is truncated
   eyelet_radius: 0.011  # ring centre-line radius (m): the clearance knob (lace radius 3 mm, ring rod 1.5 mm)
   eyelet_pitch: 0.03    # distance between neighbouring eyelets (m), before the shoe-size scale
+  grasp_capture: 0.0    # how forgiving a lace grasp is (m): 0 = the jaws must close onto the lace; > 0 = closed jaws take a segment within this distance of the pinch point
 
 teleop:                 # bytemini.teleop.TeleopNoise: how human the scripted operator is
   hesitation_prob: 0.05 # chance per motion segment of a pause (calibrated down from 0.25: a pause in the demos becomes a fixed point BC stalls in)

@@ -401,7 +401,8 @@ def task_config(cfg):
     t = cfg.task
     geometry = SceneGeometry(eyelet_radius=float(t.eyelet_radius), eyelet_pitch=float(t.eyelet_pitch))
     return TaskConfig(difficulty=float(t.difficulty), target_eyelets=tuple(t.target_eyelets),
-                      target_ends=tuple(t.target_ends), max_steps=int(t.max_steps), geometry=geometry)
+                      target_ends=tuple(t.target_ends), max_steps=int(t.max_steps), geometry=geometry,
+                      grasp_capture=float(t.grasp_capture))
 
 
 def teleop_noise(cfg):
