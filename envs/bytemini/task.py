@@ -763,20 +763,23 @@ class ShoeLacingSim:
             return None
         mm = self.m
         nt = mm.native
-        if nt is None or not nt.matches(mm.ctrl, mm.data):
+        g = self.geom
+        lr, tab = g.lace_radius, 2 * g.heel_tab_half[0]
+        # the jaw gaps at which _update_grasps acts (its expressions); with a
+        # grasp capture any closed gap below the lace window's top does
+        lace_lo = -math.inf if self.config.grasp_capture > 0 else 2 * lr - 0.002
+        windows = (lace_lo, 2 * lr + 0.0015, tab - 0.002, tab + 0.002)
+        if nt is None or not nt.matches(mm.ctrl, mm.data) or nt.windows != windows:
             lib = _native.load()
             if lib is None:
                 return None
-            g = self.geom
-            lr, tab = g.lace_radius, 2 * g.heel_tab_half[0]
-            # the jaw gaps at which _update_grasps acts (its expressions)
-            windows = (2 * lr - 0.002, 2 * lr + 0.0015, tab - 0.002, tab + 0.002)
             if not np.all(mm.finger_dof[:, 1] == mm.finger_dof[:, 0] + 1):
                 raise RuntimeError(f"bytemini: expected consecutive finger dofs, got {mm.finger_dof.tolist()}.")
             nt = mm.native = _native.NativeTick(
                 lib, mm.ctrl, mm.data, windows, mm.finger_q[:, 0].tolist(), mm.finger_dof[:, 0].tolist(),
                 self.substeps // CONTROL_EVERY, CONTROL_EVERY,
             )
+            nt.windows = windows
         return nt
 
     def _run_native(self, nt, n: int, flags: int) -> None:

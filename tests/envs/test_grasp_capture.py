@@ -18,9 +18,13 @@ class _HighPick(ScriptedTeleoperator):
         self._pick(e if self.sim.layout.get("crossed_ends") is None else 1 - e, e)
 
 
+@pytest.mark.parametrize("native", [True, False])
 @pytest.mark.parametrize("capture, picked", [(0.0, False), (0.01, False), (0.025, True)])
-def test_closed_jaws_above_the_lace_take_it_only_within_the_capture_distance(capture, picked):
+def test_closed_jaws_above_the_lace_take_it_only_within_the_capture_distance(capture, picked, native):
     env = ShoeLacingEnv(config=TaskConfig(difficulty=0.0, grasp_capture=capture))
+    if native and not env.sim.use_native:
+        pytest.skip("no native tick here (no C compiler)")
+    env.sim.use_native = native  # the compiled loop's grasp fast path must hand capture cases back
     op = _HighPick(noise=TeleopNoise.clean(), seed=3, max_attempts=1)
     td, meta = op.run(env, seed=3)
     # the pinch point closes ~2.3 cm above the lace's centre line: the jaws shut
