@@ -172,6 +172,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     _int(cfg, "task.max_steps", 1)
     radius = _float(cfg, "task.eyelet_radius", 0.0, lo_open=True)
     pitch = _float(cfg, "task.eyelet_pitch", 0.0, lo_open=True)
+    _float(cfg, "task.grasp_capture", 0.0, 0.03)  # TaskConfig's range
     from bytemini.scene import SceneGeometry
 
     try:  # the scene knows which rings fit (lace through them, no overlap)

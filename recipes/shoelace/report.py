@@ -259,7 +259,8 @@ def build_report(cfg) -> tuple[str, dict]:
     L.append("## Calibration\n")
     t, n = cfg.task, cfg.teleop
     L.append(f"Task: `difficulty={t.difficulty}`, `target_eyelets={list(t.target_eyelets)}`, "
-             f"`target_ends={list(t.target_ends)}`, `max_steps={t.max_steps}`. Teleoperator noise: "
+             f"`target_ends={list(t.target_ends)}`, `max_steps={t.max_steps}`, "
+             f"`eyelet_radius={t.eyelet_radius}`, `grasp_capture={t.grasp_capture}`. Teleoperator noise: "
              f"hesitation {n.hesitation_prob}, speed {list(n.speed_range)}, jitter {n.jitter} m, miss "
              f"{n.miss_prob} (offset {n.miss_offset} m), drop {n.drop_prob}, unrecoverable {n.fail_prob}.\n")
     L.append(f"Demonstrations: {demos['demos']} episodes, {_pct(demos['demo_success'])}% successful, "

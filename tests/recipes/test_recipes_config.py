@@ -48,6 +48,7 @@ def test_full_preset_composes_validates_and_builds_the_grrl_model():
     ("executor.kind=ensemble", "executor.kind"),
     ("task.eyelet_radius=0.004", "task.eyelet_radius"),
     ("task.eyelet_radius=0.016", "task.eyelet_radius"),  # overlaps its neighbours at the default pitch
+    ("task.grasp_capture=0.05", "task.grasp_capture"),
     ("executor.ensemble_decay=fast", "executor.ensemble_decay"),
     ("train_policy.variants=[filtered,all]", "train_policy.variants"),
     ("train_policy.variants=[mirror]", "train_policy.variants"),
@@ -245,9 +246,10 @@ def test_eyelet_clearance_reaches_the_simulated_scene():
 
     from recipes.shoelace.common import task_config
 
-    cfg = validate(load_config(["task.eyelet_radius=0.014", "task.eyelet_pitch=0.036"]))
+    cfg = validate(load_config(["task.eyelet_radius=0.014", "task.eyelet_pitch=0.036", "task.grasp_capture=0.02"]))
     config = task_config(cfg)
     assert (config.geometry.eyelet_radius, config.geometry.eyelet_pitch) == (0.014, 0.036)
+    assert config.grasp_capture == 0.02
     env = make_env(config=config)
     env.set_seed(0)
     env.reset()
