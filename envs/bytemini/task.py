@@ -775,9 +775,12 @@ class ShoeLacingSim:
                 return None
             if not np.all(mm.finger_dof[:, 1] == mm.finger_dof[:, 0] + 1):
                 raise RuntimeError(f"bytemini: expected consecutive finger dofs, got {mm.finger_dof.tolist()}.")
+            nk = mm.nb + 1
+            cp = [nk, len(mm.eyelet_site), mm.tip_site[0], mm.tip_site[1], mm.shoe_body,
+                  _BAD_WARNING_SLICE.start, _BAD_WARNING_SLICE.stop, *mm.poly_body, *mm.eyelet_site]
             nt = mm.native = _native.NativeTick(
                 lib, mm.ctrl, mm.data, windows, mm.finger_q[:, 0].tolist(), mm.finger_dof[:, 0].tolist(),
-                self.substeps // CONTROL_EVERY, CONTROL_EVERY,
+                self.substeps // CONTROL_EVERY, CONTROL_EVERY, (cp, mm.ring_sign[:, 0]),
             )
             nt.windows = windows
         return nt
@@ -1016,15 +1019,31 @@ class ShoeLacingSim:
     def _after_step(self):
         d, mm, g, cfg = self.data, self.m, self.geom, self.config
         self.steps += 1
-        # MuJoCo resets a state it finds non-finite and counts a warning: any of
-        # them, a non-finite state or a runaway velocity ends the episode as an
-        # instability (max |x| is NaN or inf exactly when an entry is)
-        bad = mm.v_bad_warnings.any()
-        if bad or not (np.abs(mm.v_qpos).max() < np.inf and np.abs(mm.v_qvel).max() <= 200.0):
-            self.failure = 3
-            self._episode_ready = False
-            return self._last_obs, 0.0, True, False
-        self._keypoints_world()
+        nt = self._native_tick()
+        if nt is not None:
+            # the bad-state check, _keypoints_world and the keypoint speed and
+            # height below in one C call (bytemini.native: the same values)
+            buf = np.empty(nt.post_size)
+            if nt.post(buf, self._prev_kp):
+                self.failure = 3
+                self._episode_ready = False
+                return self._last_obs, 0.0, True, False
+            nk, nw = mm.nb + 1, nt.post_rows
+            W = self._world_pts = buf[: 3 * nw].reshape(nw, 3)
+            self._kp, self._ring_c = W[:nk], W[nk:-1]
+            self._ring_n = buf[3 * nw :].reshape(-1, 3)
+            kp_step, kz_min = nt.post_out.tolist()
+        else:
+            # MuJoCo resets a state it finds non-finite and counts a warning: any of
+            # them, a non-finite state or a runaway velocity ends the episode as an
+            # instability (max |x| is NaN or inf exactly when an entry is)
+            bad = mm.v_bad_warnings.any()
+            if bad or not (np.abs(mm.v_qpos).max() < np.inf and np.abs(mm.v_qvel).max() <= 200.0):
+                self.failure = 3
+                self._episode_ready = False
+                return self._last_obs, 0.0, True, False
+            self._keypoints_world()
+            kp_step = None
         kp = self._kp
         sigma = self._crossings(kp)
         total = sigma.sum(1)
@@ -1065,9 +1084,12 @@ class ShoeLacingSim:
             self.stages[2] = True
         if threaded and self._taut():
             self.stages[3] = True
-        speed = np.abs(kp - self._prev_kp).max() / POLICY_DT
+        if kp_step is None:
+            speed = np.abs(kp - self._prev_kp).max() / POLICY_DT
+            kz_min = kp[:, 2].min()  # all above / any below a height
+        else:
+            speed = kp_step / POLICY_DT
         self._prev_kp = kp  # a fresh array every step, never written in place
-        kz_min = kp[:, 2].min()  # all above / any below a height
         on_table = bool(kz_min > g.table_top - 0.01)
         resting = bool(speed < 0.05 and held[0] < 0 and held[1] < 0)
         success = threaded and resting and on_table

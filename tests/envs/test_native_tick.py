@@ -11,6 +11,7 @@ import os
 import threading
 import warnings
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -246,3 +247,37 @@ def test_controller_parameter_changes_reach_the_native_tick(fresh_native):
 
     a, b = run(False), run(True)
     assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+@needs_cc
+@pytest.mark.parametrize("how", ["qvel", "qpos_nan", "qpos_inf", "warning", "fine"])
+def test_bad_state_check_matches_the_python_path(fresh_native, how):
+    """The native post-step check (bm_post) ends the episode as an instability
+    exactly where the Python check does, and otherwise gives the same step."""
+
+    def run(use_native):
+        sim = ShoeLacingSim(seed=3)
+        sim.use_native = use_native
+        sim.reset()
+        for _ in range(3):
+            sim.step(sim.hold_action())
+        sim.set_action(sim.hold_action())
+        sim.advance(sim.substeps)
+        d = sim.data
+        if how == "qvel":
+            d.qvel[5] = -200.5
+        elif how == "qpos_nan":
+            d.qpos[7] = np.nan
+        elif how == "qpos_inf":
+            d.qpos[2] = np.inf
+        elif how == "warning":
+            d.warning.number[int(mujoco.mjtWarning.mjWARN_BADQACC)] = 1
+        else:
+            d.qvel[5] = 200.0  # at the limit: fine
+        obs, reward, term, trunc = sim._after_step()
+        return sim.failure, term, trunc, obs["state"].copy(), obs["privileged"].copy(), sim._kp.copy()
+
+    a, b = run(False), run(True)
+    assert a[:3] == b[:3] and (a[0] == 3) == (how != "fine")
+    for x, y in zip(a[3:], b[3:]):
+        assert np.array_equal(x, y)

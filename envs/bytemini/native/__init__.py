@@ -7,7 +7,9 @@ and the physics steps of a policy step in one call of ``bm_advance`` in
 order, with the same element-wise arithmetic, so trajectories are bitwise the
 same as the Python path's (which stays the reference implementation). Ticks
 that need the grasp logic (a gripper holding something, or closed on something
-lace- or tab-thick) hand back to Python for that tick.
+lace- or tab-thick) hand back to Python for that tick. ``bm_post`` does the
+start of :meth:`~bytemini.task.ShoeLacingSim._after_step` (bad-state check,
+lace keypoints, their speed and lowest height) the same way.
 
 The C source is compiled once per source / MuJoCo version / compiler / flags
 into a cache directory (``$BYTEMINI_NATIVE_CACHE``, else
@@ -133,6 +135,8 @@ def _load_lib(path: str):
     vp, ci = ctypes.c_void_p, ctypes.c_int
     lib.bm_advance.argtypes = [vp, vp, vp, vp, vp, ci, ci, ci]
     lib.bm_advance.restype = ci
+    lib.bm_post.argtypes = [vp, vp, vp, vp, vp, vp, vp]
+    lib.bm_post.restype = ci
     lib.bm_layout.argtypes = [ci]
     lib.bm_layout.restype = ci
     if (lib.bm_layout(0), lib.bm_layout(1)) != (_CI_N, _CF_N):
@@ -200,9 +204,11 @@ class NativeTick:
             finger joint (the second follows it).
         ticks, substeps: controller ticks per policy step (schedule rows),
             physics steps per tick.
+        post: ``(cp, ring_sign)`` of :meth:`post` (int and float64 arrays,
+            see ``bm_post`` in tick.c).
     """
 
-    def __init__(self, lib, ctrl, data, grasp_windows, finger_q0, finger_d0, ticks: int, substeps: int):
+    def __init__(self, lib, ctrl, data, grasp_windows, finger_q0, finger_d0, ticks: int, substeps: int, post):
         self.lib = lib
         self.ctrl, self.data = ctrl, data
         self.key = self._key(ctrl)
@@ -228,6 +234,16 @@ class NativeTick:
         self.io_base = self.io[24 * ticks + 2 :]
         self._args = (m._address, data._address, ci.ctypes.data, cf.ctypes.data, self.io.ctypes.data)
         self._fn = lib.bm_advance
+        cp, ring_sign = post
+        self.post_cp = np.ascontiguousarray(cp, dtype=np.intc)
+        self.post_ring_sign = np.ascontiguousarray(ring_sign, dtype=float)
+        nk, ne2 = int(cp[0]), int(cp[1])
+        self.post_rows = nk + ne2 + 1
+        self.post_size = 3 * (self.post_rows + ne2)
+        self.post_out = np.empty(2)
+        self._post_args = (m._address, data._address, self.post_cp.ctypes.data, self.post_ring_sign.ctypes.data)
+        self._post_out_p = self.post_out.ctypes.data
+        self._post_fn = lib.bm_post
 
     @staticmethod
     def _key(ctrl):
@@ -249,6 +265,13 @@ class NativeTick:
         np.copyto(self.io_R, sched_R)
         np.copyto(self.io_grip, grip)
         np.copyto(self.io_base, base_vel)
+
+    def post(self, buf: np.ndarray, prev_kp: np.ndarray) -> int:
+        """``bm_post`` (see tick.c) into ``buf`` (C-contiguous float64 ``[post_size]``)
+        against ``prev_kp`` (C-contiguous float64 ``[nk, 3]``); 1 for a bad state."""
+        mp, dp, cpp, rsp = self._post_args
+        return self._post_fn(mp, dp, cpp, rsp, buf.__array_interface__["data"][0],
+                             prev_kp.__array_interface__["data"][0], self._post_out_p)
 
     def advance(self, tick: int, n: int, flags: int) -> int:
         """``bm_advance`` (see tick.c): the number of ticks completed."""

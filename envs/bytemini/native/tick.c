@@ -2,7 +2,8 @@
  *
  * A transliteration of DiffIKController.apply_fast (controller.py), of the
  * grasp fast path of ShoeLacingSim._update_grasps and of the physics loop of
- * ShoeLacingSim.advance (task.py). It calls the same MuJoCo functions in the
+ * ShoeLacingSim.advance (task.py), and the start of ShoeLacingSim._after_step
+ * (bm_post). It calls the same MuJoCo functions in the
  * same order on the same operands as the Python path and does the element-wise
  * arithmetic in the same order; built with -O2 -ffp-contract=off (no FMA
  * contraction) and without the sin/cos builtins (no sincos fusion), it gives
@@ -171,4 +172,63 @@ int bm_advance(const mjModel* m, mjData* d, const int* ci, const double* cf, con
   }
   if (!(flags & BM_NO_KINEMATICS)) mj_kinematics(m, d);
   return n;
+}
+
+/* The start of ShoeLacingSim._after_step: the bad-state check, then
+ * _keypoints_world and the speed / height figures of the lace keypoints.
+ *
+ * cp: [nk, ne2, tip0, tip1, shoe_body, warn_lo, warn_hi, poly_body[nk - 2],
+ * eyelet_site[ne2]]; ring_sign: [ne2]. Returns 1 for a bad state (a bad-state
+ * warning counted, a non-finite qpos, |qvel| > 200 or NaN), leaving buf alone.
+ * Else 0, with buf = [nk + ne2 + 1][3] world points (lace keypoints left tip
+ * to right tip, eyelet centres, shoe origin) then [ne2][3] ring inward axes,
+ * out[0] = max |kp - prev_kp| and out[1] = min keypoint z (NaN if any is:
+ * numpy's max / min propagate NaN). */
+int bm_post(const mjModel* m, const mjData* d, const int* cp, const double* ring_sign,
+            double* buf, const double* prev_kp, double* out) {
+  const int nk = cp[0], ne2 = cp[1], tip0 = cp[2], tip1 = cp[3], shoe = cp[4];
+  const int* poly = cp + 7;
+  const int* eyelet = poly + (nk - 2);
+  for (int w = cp[5]; w < cp[6]; w++) {
+    if (d->warning[w].number) return 1;
+  }
+  for (int i = 0; i < m->nq; i++) {
+    if (!isfinite(d->qpos[i])) return 1;
+  }
+  for (int i = 0; i < m->nv; i++) {
+    const double v = d->qvel[i];
+    if (isnan(v) || fabs(v) > 200.0) return 1;
+  }
+  double* W = buf;
+  for (int k = 0; k < 3; k++) {
+    W[k] = d->site_xpos[3 * tip0 + k];
+    W[3 * (nk - 1) + k] = d->site_xpos[3 * tip1 + k];
+    W[3 * (nk + ne2) + k] = d->xpos[3 * shoe + k];
+  }
+  for (int i = 0; i < nk - 2; i++) {
+    for (int k = 0; k < 3; k++) W[3 * (i + 1) + k] = d->xpos[3 * poly[i] + k];
+  }
+  for (int j = 0; j < ne2; j++) {
+    for (int k = 0; k < 3; k++) W[3 * (nk + j) + k] = d->site_xpos[3 * eyelet[j] + k];
+  }
+  double* rn = buf + 3 * (nk + ne2 + 1);
+  const double* xm = d->xmat + 9 * shoe;
+  for (int j = 0; j < ne2; j++) {
+    for (int k = 0; k < 3; k++) rn[3 * j + k] = ring_sign[j] * xm[3 * k + 1];  /* the shoe's y axis */
+  }
+  int nan_speed = 0, nan_z = 0;
+  double mx = 0.0, zmin = INFINITY;
+  for (int i = 0; i < nk; i++) {
+    for (int k = 0; k < 3; k++) {
+      const double v = fabs(W[3 * i + k] - prev_kp[3 * i + k]);
+      if (isnan(v)) nan_speed = 1;
+      else if (v > mx) mx = v;
+    }
+    const double z = W[3 * i + 2];
+    if (isnan(z)) nan_z = 1;
+    else if (z < zmin) zmin = z;
+  }
+  out[0] = nan_speed ? NAN : mx;
+  out[1] = nan_z ? NAN : zmin;
+  return 0;
 }
