@@ -286,7 +286,12 @@ class DiffIKController:
         )
 
     def apply_fast(self, data: mujoco.MjData, target_pos: np.ndarray, target_rot: np.ndarray, gripper: np.ndarray, base_vel: np.ndarray) -> None:
-        """:meth:`apply` for C-contiguous float64 arrays (no conversion or checks)."""
+        """:meth:`apply` for C-contiguous float64 arrays (no conversion or checks).
+
+        The reference implementation of the tick: ``bytemini/native/tick.c``
+        (``ctrl_tick``) mirrors it operation by operation, and the simulator
+        runs that one by default (:mod:`bytemini.native`); change the two together.
+        """
         # Hot path (4 calls per policy step). The small per-arm products and
         # the 6x6 solve are MuJoCo's mju_* routines on preallocated buffers
         # (a call costs less than a numpy ufunc on arrays this small); the
