@@ -29,7 +29,7 @@ task:                   # bytemini.TaskConfig: the task-difficulty knobs (calibr
   max_steps: 500        # policy steps (25 Hz) before an episode is truncated
   eyelet_radius: 0.011  # ring centre-line radius (m): the clearance knob (lace radius 3 mm, ring rod 1.5 mm)
   eyelet_pitch: 0.03    # distance between neighbouring eyelets (m), before the shoe-size scale
-  grasp_capture: 0.0    # how forgiving a lace grasp is (m): 0 = the jaws must close onto the lace; > 0 = closed jaws take a segment within this distance of the pinch point
+  grasp_capture: 0.015  # closed jaws take a lace segment within this distance (m) of the pinch point (0 = only a lace they close onto); calibrated: 0 left BC's hand-over receiver shut 1-2 cm above the end (success 0-15% in five trainings), 0.015 gave 0-70% (30-70% in four of five trainings)
 
 teleop:                 # bytemini.teleop.TeleopNoise: how human the scripted operator is
   hesitation_prob: 0.05 # chance per motion segment of a pause (calibrated down from 0.25: a pause in the demos becomes a fixed point BC stalls in)
@@ -42,7 +42,7 @@ teleop:                 # bytemini.teleop.TeleopNoise: how human the scripted op
   fail_prob: 0.02       # chance of an unrecoverable fumble per episode (calibrated down from 0.05)
 
 collect_demos:
-  num_demos: 300        # teleoperated episodes to record; calibrated (20 fixed-seed episodes per training, 8000 BC steps): 150 demos threaded 0-55% (mostly 0-30; 0% in both 8000-step trainings), 300 threaded 30/55/70% in three trainings
+  num_demos: 150        # teleoperated episodes to record; calibrated with grasp_capture 0.015 (20 fixed-seed episodes per training, 8000 BC steps): 150 demos succeeded 30/60%, 300 demos 0/40/70% -- no better, twice the time
   workers: 2            # processes that run the simulator + operator in parallel
   checkpoint_every: 4   # episodes appended to the dataset per atomic write (resume granularity)
 
@@ -64,7 +64,7 @@ filter:
 
 train_policy:
   variants: [all, filtered, filtered_mirror]  # the paper's three offline rows (any subset, in this order)
-  steps: 8000           # gradient steps of flow-matching BC per variant (in-RAM batches: ~5 ms a step on one core); calibrated with 300 demos: 4000 steps threaded 0/30%, 8000 30/55/70%
+  steps: 8000           # gradient steps of flow-matching BC per variant (in-RAM batches: ~5 ms a step on one idle core); calibrated with 150 demos: 4000 steps succeeded 20% (threaded 20%), 8000 30/60% (threaded 85/90%)
   batch_size: 256       # chunks per batch
   lr: 0.001             # Adam learning rate
   lr_schedule: cosine   # constant | cosine (decay to 0 over `steps`)
