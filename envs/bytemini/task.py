@@ -974,10 +974,19 @@ class ShoeLacingSim:
         # inward axes: -y of the shoe on the left row, +y on the right row
         self._ring_n = mm.ring_sign * mm.v_shoe_y
 
-    def _crossings(self, kp: np.ndarray) -> np.ndarray:
-        """Signed crossings ``[rings, pieces]`` of the polyline (oriented left tip -> right tip)."""
+    def _ring_sides(self, kp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The polyline points relative to every ring centre ``[R, P+1, 3]`` and
+        their signed distances from the ring planes ``[R, P+1]`` (C-contiguous)."""
         rel = kp[None] - self._ring_c[:, None]  # [R, P+1, 3]
-        s = (rel @ self._ring_n[:, :, None])[..., 0]
+        return rel, (rel @ self._ring_n[:, :, None])[..., 0]
+
+    def _crossings(self, kp: np.ndarray, rel: np.ndarray | None = None, s: np.ndarray | None = None) -> np.ndarray:
+        """Signed crossings ``[rings, pieces]`` of the polyline (oriented left tip -> right tip).
+
+        ``rel``, ``s``: :meth:`_ring_sides` of ``kp`` when the caller has them.
+        """
+        if rel is None:
+            rel, s = self._ring_sides(kp)
         sa, sb = s[:, :-1], s[:, 1:]
         # +1 from the back (< 0) to the front (>= 0) of the plane, -1 the other
         # way, else 0 (the state is finite here: no NaN sides)
@@ -1045,20 +1054,37 @@ class ShoeLacingSim:
             self._keypoints_world()
             kp_step = None
         kp = self._kp
-        sigma = self._crossings(kp)
-        total = sigma.sum(1)
-        # A legitimate change of a ring's total count comes from a tip piece
-        # passing through it (the tip went through the ring) or is zero (the
-        # crossing slid along the lace); anything else is the lace passing
-        # through the ring's rod: tunnelling.
-        tip_pieces = sigma[:, 0] + sigma[:, -1]  # = the two-column sum, bitwise
-        d_total = total - self._total
-        d_tip = tip_pieces - self._tip_pieces
-        tunnel = bool(((d_total != 0) & (d_total != d_tip)).any())
+        ne = g.num_eyelets
+        rel, s = self._ring_sides(kp)
+        cr = -1
+        if nt is not None:
+            # the rest of _crossings, the tip pieces, the tunnelling check
+            # below and _count_ends in one C call (bytemini.native: the same
+            # values; -1: an entry on a ring's rim for the numpy code)
+            R, P = s.shape
+            P -= 1
+            cb = np.empty(R * P + 4 * R)
+            cr = nt.cross(rel, s, ne, g.eyelet_radius, self._total, self._tip_pieces, cb)
+        if cr >= 0:
+            i = R * P
+            sigma, total, tip_pieces = cb[:i].reshape(R, P), cb[i : i + R], cb[i + R : i + 2 * R]
+            self._end_counts = cb[i + 2 * R :].reshape(2, R)
+            self._lower_piece = nt.cross_lower.tolist()
+            tunnel = bool(cr)
+        else:
+            sigma = self._crossings(kp, rel, s)
+            total = sigma.sum(1)
+            # A legitimate change of a ring's total count comes from a tip piece
+            # passing through it (the tip went through the ring) or is zero (the
+            # crossing slid along the lace); anything else is the lace passing
+            # through the ring's rod: tunnelling.
+            tip_pieces = sigma[:, 0] + sigma[:, -1]  # = the two-column sum, bitwise
+            d_total = total - self._total
+            d_tip = tip_pieces - self._tip_pieces
+            tunnel = bool(((d_total != 0) & (d_total != d_tip)).any())
+            self._end_counts = self._count_ends(sigma)
         self._tip_pieces = tip_pieces
         self._sigma, self._total = sigma, total
-        self._end_counts = self._count_ends(sigma)
-        ne = g.num_eyelets
         e, T = self.target_end, self.target_ring
         lower = (0, ne)
         laced = total[0] == self._laced_total[0] and total[ne] == self._laced_total[1]

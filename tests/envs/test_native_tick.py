@@ -7,6 +7,7 @@ physics state, the controls and the observations. Also: the fallback without
 a compiler (one warning, the Python path), ``BYTEMINI_NATIVE=1`` without one
 (an error), ``BYTEMINI_NATIVE=0``, and the atomic cache write.
 """
+import math
 import os
 import threading
 import warnings
@@ -281,3 +282,149 @@ def test_bad_state_check_matches_the_python_path(fresh_native, how):
     assert a[:3] == b[:3] and (a[0] == 3) == (how != "fine")
     for x, y in zip(a[3:], b[3:]):
         assert np.array_equal(x, y)
+
+
+def _bits(x):
+    return np.ascontiguousarray(x, dtype=float).tobytes()  # -0.0 and +0.0 differ
+
+
+def _numpy_cross(sim, kp, prev_total, prev_tip):
+    """The numpy code of _after_step's crossing counts (the Python path)."""
+    sigma = sim._crossings(kp)
+    total = sigma.sum(1)
+    tip = sigma[:, 0] + sigma[:, -1]
+    d_total, d_tip = total - prev_total, tip - prev_tip
+    tunnel = bool(((d_total != 0) & (d_total != d_tip)).any())
+    ends = sim._count_ends(sigma)
+    return sigma, total, tip, ends, list(sim._lower_piece), tunnel
+
+
+def _native_cross(sim, nt, kp, prev_total, prev_tip):
+    rel, s = sim._ring_sides(kp)
+    R, P = s.shape[0], s.shape[1] - 1
+    cb = np.empty(R * P + 4 * R)
+    r = nt.cross(rel, s, sim.geom.num_eyelets, sim.geom.eyelet_radius, prev_total, prev_tip, cb)
+    if r < 0:
+        return None
+    i = R * P
+    return (cb[:i].reshape(R, P), cb[i : i + R], cb[i + R : i + 2 * R], cb[i + 2 * R :].reshape(2, R),
+            nt.cross_lower.tolist(), bool(r))
+
+
+def _cross_cases(sim, n, seed=0):
+    """Lace polylines around the rings: the real one jittered, pieces through
+    ring centres, near the rims, on the ring planes (sides exactly 0), every
+    keypoint on a plane; previous counts in {-1, -0.0, 0, 1}."""
+    rng = np.random.default_rng(seed)
+    kp0, c, nrm = sim._kp.copy(), sim._ring_c, sim._ring_n
+    rad = sim.geom.eyelet_radius
+    R = len(c)
+    for k in range(n):
+        kp = kp0 + rng.normal(0.0, [0.0, 0.002, 0.01, 0.03][k % 4], kp0.shape)
+        for _ in range(rng.integers(0, 6)):  # pieces threaded through rings, at random radii
+            j, i = int(rng.integers(R)), int(rng.integers(len(kp) - 1))
+            u = rng.normal(size=3)
+            u -= (u @ nrm[j]) * nrm[j]
+            u /= np.linalg.norm(u)
+            off = c[j] + u * rad * rng.choice([0.0, 0.5, 0.999999, 1.0, 1.000001, 2.0])
+            h = rng.choice([1e-3, 1e-9, 0.0])
+            kp[i], kp[i + 1] = off - h * nrm[j], off + rng.choice([-1.0, 1.0]) * h * nrm[j]
+        if k % 7 == 3:  # everything on one ring's plane
+            j = int(rng.integers(R))
+            kp = kp - ((kp - c[j]) @ nrm[j])[:, None] * nrm[j]
+        prev = rng.choice([-1.0, -0.0, 0.0, 1.0], size=(2, R))
+        yield kp, prev[0].copy(), prev[1].copy()
+
+
+@needs_cc
+def test_native_crossing_counts_are_bitwise_the_numpy_ones(fresh_native):
+    """bm_cross (tick.c) against _crossings / _count_ends and the tunnelling
+    check: the same sigma (-0.0 included), totals, tip pieces, end counts,
+    lower pieces and tunnel flag over many polylines."""
+    sim = ShoeLacingSim(seed=3)
+    sim.reset()
+    nt = sim._native_tick()
+    assert nt is not None
+    done = crossing = minus_zero = 0
+    for kp, pt, pp in _cross_cases(sim, 600):
+        got = _native_cross(sim, nt, kp, pt, pp)
+        want = _numpy_cross(sim, kp, pt, pp)
+        if got is None:  # a rim entry for the numpy code: rare
+            continue
+        done += 1
+        for g, w in zip(got[:4], want[:4]):
+            assert _bits(g) == _bits(w)
+        assert got[4:] == want[4:]
+        crossing += bool(np.any(want[0]))
+        minus_zero += bool(np.any(np.signbit(want[0]) & (want[0] == 0)))
+    assert done > 550 and crossing > 300 and minus_zero > 100  # the cases exercise what they should
+
+
+@needs_cc
+def test_native_crossing_rim_entries_go_to_numpy(fresh_native, monkeypatch):
+    """A crossing point whose in-ring test depends on the order of the 3-term
+    sum is left to the numpy code (bm_cross returns -1), and _after_step's
+    numpy branch gives the same steps as the C one."""
+    sim = ShoeLacingSim(seed=3)
+    sim.reset()
+    nt = sim._native_tick()
+    rad = sim.geom.eyelet_radius
+    rng = np.random.default_rng(0)
+    for _ in range(100000):  # a point on the rim where the orders disagree
+        x = rng.normal(size=3)
+        x *= rad / np.linalg.norm(x) * (1.0 + float(rng.integers(-4, 5)) * 2.0 ** -52)
+        q = [float(v) * float(v) for v in x]
+        ins = {math.sqrt((q[0] + q[1]) + q[2]) < rad, math.sqrt(q[0] + (q[1] + q[2])) < rad,
+               math.sqrt((q[0] + q[2]) + q[1]) < rad}
+        if len(ins) == 2:
+            break
+    else:
+        pytest.fail("no rim point found")
+    R, P1 = len(sim._ring_c), len(sim._kp)
+    rel = np.zeros((R, P1, 3))
+    rel[:, :, 2] = 1.0
+    rel[2, 4] = rel[2, 5] = x  # piece 4 crosses ring 2's plane at x
+    s = np.ones((R, P1))
+    s[2, :5] = -1.0
+    out = np.empty(R * (P1 - 1) + 4 * R)
+    assert nt.cross(rel, s, sim.geom.num_eyelets, rad, np.zeros(R), np.zeros(R), out) == -1
+    s[2, 4] = -2.0  # the same point, but not a crossing of the rim: decided in C
+    rel[2, 4] = 2 * x
+    assert nt.cross(rel, s, sim.geom.num_eyelets, rad, np.zeros(R), np.zeros(R), out) >= 0
+
+    calls = []
+    real = native.NativeTick.cross
+
+    def to_numpy(self, *args):
+        calls.append(real(self, *args))
+        return -1
+
+    x = _random_rollout(ShoeLacingSim(seed=5), steps=25)
+    monkeypatch.setattr(native.NativeTick, "cross", to_numpy)
+    y = _random_rollout(ShoeLacingSim(seed=5), steps=25)
+    assert len(calls) == len(y) - 1 > 20 and all(c >= 0 for c in calls)
+    assert len(x) == len(y) and all(_bits(u) == _bits(v) for u, v in zip(x, y))
+
+
+@needs_cc
+def test_the_crossing_comparison_catches_a_lost_minus_zero(fresh_native, monkeypatch):
+    """tick.c writing +0.0 where numpy's sign * inside is -0.0 fails the
+    bitwise comparison above (the end counts and totals would not show it)."""
+    with open(native.SOURCE) as f:
+        src = f.read()
+    old = "      g[p] = sign * inside;\n"
+    assert old in src
+    mutated = fresh_native / "tick_mutated.c"
+    mutated.write_text(src.replace(old, "      g[p] = inside != 0.0 ? sign : 0.0;\n"))
+    lib = native._load_lib(native.build(str(fresh_native / "cache"), source=str(mutated)))
+    monkeypatch.setattr(native, "_lib", lib)
+    sim = ShoeLacingSim(seed=3)
+    sim.reset()
+    nt = sim._native_tick()
+    assert nt.lib is lib
+    differ = 0
+    for kp, pt, pp in _cross_cases(sim, 60):
+        got, want = _native_cross(sim, nt, kp, pt, pp), _numpy_cross(sim, kp, pt, pp)
+        if got is not None:
+            differ += _bits(got[0]) != _bits(want[0])
+    assert differ > 0

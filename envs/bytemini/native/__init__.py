@@ -9,7 +9,11 @@ same as the Python path's (which stays the reference implementation). Ticks
 that need the grasp logic (a gripper holding something, or closed on something
 lace- or tab-thick) hand back to Python for that tick. ``bm_post`` does the
 start of :meth:`~bytemini.task.ShoeLacingSim._after_step` (bad-state check,
-lace keypoints, their speed and lowest height) the same way.
+lace keypoints, their speed and lowest height) the same way, and ``bm_cross``
+its crossing counts after the ring-plane sides (numpy's matmul): the in-ring
+test, the tip pieces, the tunnelling check and the end counts, the same values
+(an entry on a ring's rim to an ulp, where the order of numpy's 3-term sum
+could decide, hands back to the numpy code).
 
 The C source is compiled once per source / MuJoCo version / compiler / flags
 into a cache directory (``$BYTEMINI_NATIVE_CACHE``, else
@@ -137,6 +141,8 @@ def _load_lib(path: str):
     lib.bm_advance.restype = ci
     lib.bm_post.argtypes = [vp, vp, vp, vp, vp, vp, vp]
     lib.bm_post.restype = ci
+    lib.bm_cross.argtypes = [vp, vp, ci, ci, ci, ctypes.c_double, vp, vp, vp, vp]
+    lib.bm_cross.restype = ci
     lib.bm_layout.argtypes = [ci]
     lib.bm_layout.restype = ci
     if (lib.bm_layout(0), lib.bm_layout(1)) != (_CI_N, _CF_N):
@@ -244,6 +250,9 @@ class NativeTick:
         self._post_args = (m._address, data._address, self.post_cp.ctypes.data, self.post_ring_sign.ctypes.data)
         self._post_out_p = self.post_out.ctypes.data
         self._post_fn = lib.bm_post
+        self._cross_fn = lib.bm_cross
+        self.cross_lower = np.empty(2, dtype=np.intc)
+        self._cross_lower_p = self.cross_lower.ctypes.data
 
     @staticmethod
     def _key(ctrl):
@@ -272,6 +281,18 @@ class NativeTick:
         mp, dp, cpp, rsp = self._post_args
         return self._post_fn(mp, dp, cpp, rsp, buf.__array_interface__["data"][0],
                              prev_kp.__array_interface__["data"][0], self._post_out_p)
+
+    def cross(self, rel: np.ndarray, s: np.ndarray, ne: int, radius: float, prev_total: np.ndarray,
+              prev_tip: np.ndarray, out: np.ndarray) -> int:
+        """``bm_cross`` (see tick.c): ``rel`` ``[R, P + 1, 3]``, ``s`` ``[R, P + 1(, 1)]``,
+        ``prev_total`` / ``prev_tip`` ``[R]`` and ``out`` (``[R * P + 4 * R]``), all
+        C-contiguous float64; the lower pieces go to :attr:`cross_lower`. Returns
+        1 for tunnelling, 0, or -1 (an entry for the numpy code)."""
+        R, P1 = rel.shape[0], rel.shape[1]
+        return self._cross_fn(rel.__array_interface__["data"][0], s.__array_interface__["data"][0], R, P1, ne,
+                              radius, prev_total.__array_interface__["data"][0],
+                              prev_tip.__array_interface__["data"][0], out.__array_interface__["data"][0],
+                              self._cross_lower_p)
 
     def advance(self, tick: int, n: int, flags: int) -> int:
         """``bm_advance`` (see tick.c): the number of ticks completed."""

@@ -232,3 +232,95 @@ int bm_post(const mjModel* m, const mjData* d, const int* cp, const double* ring
   out[1] = nan_z ? NAN : zmin;
   return 0;
 }
+
+/* The crossing counts of ShoeLacingSim._after_step after the ring-plane
+ * sides: the rest of _crossings, then the tip pieces, the tunnelling check
+ * and _count_ends, the same values as numpy.
+ *
+ * rel: [R][P1][3] keypoints relative to each ring centre, s: [R][P1] their
+ * sides (numpy computed both: s comes from a matmul); P = P1 - 1 pieces.
+ * prev_total, prev_tip: [R] the last step's totals and tip-piece sums. out: [R][P] sigma
+ * (sign * inside, -0.0 where numpy has it), [R] totals, [R] tip pieces
+ * (sigma[:, 0] + sigma[:, -1]), [2][R] end counts; lower: the two lower
+ * pieces (-1: none).
+ *
+ * The in-ring test is numpy's sqrt(add.reduce(x * x, axis=-1)) < radius,
+ * with the element-wise arithmetic of _crossings; the three possible orders
+ * of the 3-term sum are all tried and an entry where they decide differently
+ * (on the ring's rim to an ulp) returns -1: the caller runs the numpy code.
+ * The sums of sigma are exact (entries -1, +-0, 1): numpy's are the same
+ * integers, a zero sum +0.0, as here (summed from +0.0). Returns bit 0:
+ * tunnelling. */
+int bm_cross(const double* rel, const double* s, int R, int P1, int ne, double radius,
+             const double* prev_total, const double* prev_tip, double* out, int* lower) {
+  const int P = P1 - 1;
+  double* sigma = out;
+  double* total = out + R * P;
+  double* tip = total + R;
+  double* ends = tip + R;
+  for (int r = 0; r < R; r++) {
+    const double* sr = s + r * P1;
+    double* g = sigma + r * P;
+    for (int p = 0; p < P; p++) {
+      const double sa = sr[p], sb = sr[p + 1];
+      const double sign = (double)(sb >= 0) - (double)(sa >= 0);
+      double inside = 0.0;
+      if (sign != 0.0) {
+        const double t = sa / (sa - sb);
+        const double* ra = rel + 3 * (r * P1 + p);
+        const double* rb = ra + 3;
+        double q[3];
+        for (int k = 0; k < 3; k++) {
+          const double dk = rb[k] - ra[k];
+          const double mk = t * dk;
+          const double xk = ra[k] + mk;
+          q[k] = xk * xk;
+        }
+        const int i1 = sqrt((q[0] + q[1]) + q[2]) < radius;
+        const int i2 = sqrt(q[0] + (q[1] + q[2])) < radius;
+        const int i3 = sqrt((q[0] + q[2]) + q[1]) < radius;
+        if (i1 != i2 || i1 != i3) return -1;
+        inside = (double)i1;
+      }
+      g[p] = sign * inside;
+    }
+  }
+  int tunnel = 0;
+  for (int r = 0; r < R; r++) {
+    const double* g = sigma + r * P;
+    double sum = 0.0;
+    for (int p = 0; p < P; p++) sum += g[p];
+    total[r] = sum;
+    tip[r] = g[0] + g[P - 1];
+    const double dt = sum - prev_total[r], dp = tip[r] - prev_tip[r];
+    if (dt != 0.0 && dt != dp) tunnel = 1;
+  }
+  /* _count_ends: the left end's pieces before the first crossing of ring 0
+   * (counted toward the tip: negated), the right end's after the last of ring ne */
+  int iL = -1, iR = -1;
+  for (int p = 0; p < P; p++) {
+    if (sigma[p] != 0.0) { iL = p; break; }
+  }
+  for (int p = P - 1; p >= 0; p--) {
+    if (sigma[ne * P + p] != 0.0) { iR = p; break; }
+  }
+  lower[0] = iL;
+  lower[1] = iR;
+  for (int r = 0; r < R; r++) {
+    const double* g = sigma + r * P;
+    double a = 0.0, b = 0.0;
+    if (iL >= 0) {
+      for (int p = 0; p < iL; p++) a += g[p];
+      ends[r] = -a;
+    } else {
+      ends[r] = 0.0;
+    }
+    if (iR >= 0) {
+      for (int p = iR + 1; p < P; p++) b += g[p];
+      ends[R + r] = b;
+    } else {
+      ends[R + r] = 0.0;
+    }
+  }
+  return tunnel;
+}
