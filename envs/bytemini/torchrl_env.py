@@ -105,6 +105,9 @@ class _LeanStepMDP:
         self.generic = generic
         self.drop = frozenset(generic.exclude_from_root)
         self.tree = generic.keys_from_next
+        # root entries that the placement from "next" replaces whole (a leaf
+        # there): not copied, only set to hold their place in the key order
+        self.replaced = frozenset(k for k, v in self.tree.items() if v is None)
         # a nested exclusion (or keep_other=False) needs the generic tree walk
         self.enabled = generic.keep_other and all(v is None for v in generic.exclude_from_root.values())
 
@@ -113,9 +116,13 @@ class _LeanStepMDP:
         if not self.enabled or type(nxt) is not TensorDict:
             return self.generic(tensordict)
         out = tensordict.empty()
-        drop = self.drop
+        drop, replaced, dst = self.drop, self.replaced, out._tensordict
         for key, val in tensordict._tensordict.items():
-            if key not in drop:
+            if key in drop:
+                continue
+            if key in replaced:
+                dst[key] = val  # a placeholder: _place sets the entry from "next" (or fails)
+            else:
                 if _is_tensor_collection(type(val)):
                     val = val.copy()
                 out._set_str(key, val, validated=True, inplace=False, non_blocking=False)
@@ -280,10 +287,10 @@ class ShoeLacingEnv(EnvBase):
         }
         if step is not None:
             reward, terminated, truncated = step
-            # one buffer for the three flags, one [1] view (own element) each
-            flags = torch.from_numpy(np.array([[terminated], [truncated], [terminated or truncated]]))
             entries["reward"] = torch.from_numpy(np.array([reward], dtype=np.float32))
-            entries["terminated"], entries["truncated"], entries["done"] = flags.unbind(0)
+            entries["terminated"] = torch.from_numpy(np.array([terminated]))
+            entries["truncated"] = torch.from_numpy(np.array([truncated]))
+            entries["done"] = torch.from_numpy(np.array([terminated or truncated]))
         return TensorDict._new_unsafe(entries, batch_size=_NO_BATCH, device=dev)
 
     def _reset(self, tensordict: TensorDictBase | None = None, *, options: dict | None = None, **kwargs) -> TensorDictBase:
