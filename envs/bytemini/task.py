@@ -1198,6 +1198,9 @@ class ShoeLacingSim:
         st = np.empty(STATE_DIM, dtype=np.float32)
         vx, vy, wz = qvel[bd0 : bd0 + 3].tolist()
         st[0:6] = (x, y, yaw, cy * vx + sy * vy, cy * vy - sy * vx, wz)
+        nt = self._native_tick()
+        if nt is not None:  # the same entries, the matmuls' in numpy, the rest in C
+            return self._observation_native(nt, mm, p0, Rb, st)
         arms = st[6:].reshape(2, 21)  # per arm: q, qd, pinch position, rotation vector, jaw
         arms[:, 0:7] = mm.v_arm_q
         arms[:, 7:14] = mm.v_arm_qd
@@ -1227,6 +1230,28 @@ class ShoeLacingSim:
         pr[i : i + 2 + ne2] = self._onehots  # target end, target ring
         i += 2 + ne2
         pr[i:] = self.stages
+        return OrderedDict(state=st, privileged=pr, stage_flags=self.stages.copy())
+
+    def _observation_native(self, nt, mm, p0, Rb, st) -> OrderedDict:
+        """The rest of :meth:`_observation` with ``bm_obs`` (:mod:`bytemini.native`) for
+        the entries between the matmuls: the same float32 values."""
+        W = self._world_pts  # lace keypoints, eyelet centres, shoe origin
+        i = 3 * len(W)
+        if nt._obs_args is None or nt.obs_oi[6] != i:
+            c = mm.ctrl
+            nt.obs_layout(c.qadr[:, 0].tolist(), c.dadr[:, 0].tolist(), mm.finger_q[:, 0].tolist(), i, mm.nb,
+                          2 * self.geom.num_eyelets, 2 * c.finger_travel)
+        arms = st[6:].reshape(2, 21)
+        np.matmul(mm.v_pinch_xpos - p0, Rb, out=arms[:, 14:17])
+        R = np.matmul(Rb.T, mm.v_pinch_xmat)  # [2, 3, 3], base frame
+        pr = np.empty(self.privileged_dim, dtype=np.float32)
+        np.matmul(W - p0, Rb, out=pr[:i].reshape(-1, 3))
+        h0, h1 = self._held.tolist()
+        nt.obs(R, Rb.T @ mm.v_shoe_xmat, int(h0), int(h1), self._end_counts, st, pr)
+        i += 7 + 2 * len(mm.eyelet_site)
+        j = i + len(self._onehots)
+        pr[i:j] = self._onehots  # target end, target ring
+        pr[j:] = self.stages
         return OrderedDict(state=st, privileged=pr, stage_flags=self.stages.copy())
 
     # -- full state (for mirroring and exact replays) -------------------------------

@@ -13,7 +13,8 @@ lace keypoints, their speed and lowest height) the same way, and ``bm_cross``
 its crossing counts after the ring-plane sides (numpy's matmul): the in-ring
 test, the tip pieces, the tunnelling check and the end counts, the same values
 (an entry on a ring's rim to an ulp, where the order of numpy's 3-term sum
-could decide, hands back to the numpy code).
+could decide, hands back to the numpy code). ``bm_obs`` fills the entries of
+:meth:`~bytemini.task.ShoeLacingSim._observation` between its matmuls.
 
 The C source is compiled once per source / MuJoCo version / compiler / flags
 into a cache directory (``$BYTEMINI_NATIVE_CACHE``, else
@@ -136,17 +137,26 @@ def build(cache: str | None = None, source: str = SOURCE) -> str:
 
 def _load_lib(path: str):
     lib = ctypes.CDLL(path)
-    vp, ci = ctypes.c_void_p, ctypes.c_int
+    vp, ci, po = ctypes.c_void_p, ctypes.c_int, ctypes.py_object
     lib.bm_advance.argtypes = [vp, vp, vp, vp, vp, ci, ci, ci]
     lib.bm_advance.restype = ci
-    lib.bm_post.argtypes = [vp, vp, vp, vp, vp, vp, vp]
+    lib.bm_post.argtypes = [vp, vp, vp, vp, po, po, vp]
     lib.bm_post.restype = ci
-    lib.bm_cross.argtypes = [vp, vp, ci, ci, ci, ctypes.c_double, vp, vp, vp, vp]
+    lib.bm_cross.argtypes = [po, po, ci, ci, ci, ctypes.c_double, po, po, po, vp]
     lib.bm_cross.restype = ci
+    lib.bm_obs.argtypes = [vp, vp, ctypes.c_double, po, po, ci, ci, po, po, po]
+    lib.bm_obs.restype = None
     lib.bm_layout.argtypes = [ci]
     lib.bm_layout.restype = ci
     if (lib.bm_layout(0), lib.bm_layout(1)) != (_CI_N, _CF_N):
         raise NativeUnavailable(f"{path}: argument layout {lib.bm_layout(0), lib.bm_layout(1)} != {(_CI_N, _CF_N)}")
+    # arrays go to bm_post / bm_cross / bm_obs as objects: tick.c reads their
+    # data pointer from numpy's array struct (checked here)
+    lib.bm_array_data.argtypes = [po]
+    lib.bm_array_data.restype = vp
+    for a in (np.zeros(3), np.zeros((2, 5), dtype=np.float32)[1], np.empty(0)):
+        if lib.bm_array_data(a) != a.ctypes.data:
+            raise NativeUnavailable("numpy's array struct is not the one tick.c expects (data pointer)")
     return lib
 
 
@@ -251,6 +261,8 @@ class NativeTick:
         self._post_out_p = self.post_out.ctypes.data
         self._post_fn = lib.bm_post
         self._cross_fn = lib.bm_cross
+        self._obs_fn = lib.bm_obs
+        self._obs_args = None  # (d, oi pointer, jaw divisor) once obs_layout is set
         self.cross_lower = np.empty(2, dtype=np.intc)
         self._cross_lower_p = self.cross_lower.ctypes.data
 
@@ -279,8 +291,7 @@ class NativeTick:
         """``bm_post`` (see tick.c) into ``buf`` (C-contiguous float64 ``[post_size]``)
         against ``prev_kp`` (C-contiguous float64 ``[nk, 3]``); 1 for a bad state."""
         mp, dp, cpp, rsp = self._post_args
-        return self._post_fn(mp, dp, cpp, rsp, buf.__array_interface__["data"][0],
-                             prev_kp.__array_interface__["data"][0], self._post_out_p)
+        return self._post_fn(mp, dp, cpp, rsp, buf, prev_kp, self._post_out_p)
 
     def cross(self, rel: np.ndarray, s: np.ndarray, ne: int, radius: float, prev_total: np.ndarray,
               prev_tip: np.ndarray, out: np.ndarray) -> int:
@@ -289,10 +300,19 @@ class NativeTick:
         C-contiguous float64; the lower pieces go to :attr:`cross_lower`. Returns
         1 for tunnelling, 0, or -1 (an entry for the numpy code)."""
         R, P1 = rel.shape[0], rel.shape[1]
-        return self._cross_fn(rel.__array_interface__["data"][0], s.__array_interface__["data"][0], R, P1, ne,
-                              radius, prev_total.__array_interface__["data"][0],
-                              prev_tip.__array_interface__["data"][0], out.__array_interface__["data"][0],
-                              self._cross_lower_p)
+        return self._cross_fn(rel, s, R, P1, ne, radius, prev_total, prev_tip, out, self._cross_lower_p)
+
+    def obs_layout(self, arm_q0, arm_d0, finger_q0, i_shoe_rv: int, nb: int, ne2: int, jaw_div: float) -> None:
+        """The fixed arguments of :meth:`obs` (see ``bm_obs`` in tick.c)."""
+        self.obs_oi = np.array([*arm_q0, *arm_d0, *finger_q0, i_shoe_rv, nb, ne2], dtype=np.intc)
+        self._obs_args = (self.data._address, self.obs_oi.ctypes.data, float(jaw_div))
+
+    def obs(self, Rp: np.ndarray, Rs: np.ndarray, h0: int, h1: int, ec: np.ndarray, st: np.ndarray,
+            pr: np.ndarray) -> None:
+        """``bm_obs`` (see tick.c): ``Rp`` ``[2, 3, 3]``, ``Rs`` ``[3, 3]``, ``ec`` ``[2, ne2]``
+        (C-contiguous float64), ``st``, ``pr`` (C-contiguous float32) written."""
+        dp, oip, jd = self._obs_args
+        self._obs_fn(dp, oip, jd, Rp, Rs, h0, h1, ec, st, pr)
 
     def advance(self, tick: int, n: int, flags: int) -> int:
         """``bm_advance`` (see tick.c): the number of ticks completed."""

@@ -48,6 +48,17 @@ int bm_layout(int which) {
   return which == 0 ? CI_N : CF_N;
 }
 
+/* The data pointer of a numpy array passed as a Python object: the field
+ * after PyObject_HEAD in numpy's PyArrayObject (the loader checks it against
+ * ndarray.ctypes.data before any use). Cheaper from Python than
+ * __array_interface__; every such argument is a C-contiguous array of the
+ * documented dtype. */
+#define ND_DATA(obj) (*(void**)((char*)(obj) + 2 * sizeof(void*)))
+
+void* bm_array_data(void* obj) {
+  return ND_DATA(obj);
+}
+
 /* np.maximum / np.minimum of float64: NaN in the first operand propagates */
 static inline double np_max(double a, double b) { return (a >= b || isnan(a)) ? a : b; }
 static inline double np_min(double a, double b) { return (a <= b || isnan(a)) ? a : b; }
@@ -185,7 +196,9 @@ int bm_advance(const mjModel* m, mjData* d, const int* ci, const double* cf, con
  * out[0] = max |kp - prev_kp| and out[1] = min keypoint z (NaN if any is:
  * numpy's max / min propagate NaN). */
 int bm_post(const mjModel* m, const mjData* d, const int* cp, const double* ring_sign,
-            double* buf, const double* prev_kp, double* out) {
+            void* buf_o, void* prev_kp_o, double* out) {
+  double* buf = ND_DATA(buf_o);
+  const double* prev_kp = ND_DATA(prev_kp_o);
   const int nk = cp[0], ne2 = cp[1], tip0 = cp[2], tip1 = cp[3], shoe = cp[4];
   const int* poly = cp + 7;
   const int* eyelet = poly + (nk - 2);
@@ -251,8 +264,13 @@ int bm_post(const mjModel* m, const mjData* d, const int* cp, const double* ring
  * The sums of sigma are exact (entries -1, +-0, 1): numpy's are the same
  * integers, a zero sum +0.0, as here (summed from +0.0). Returns bit 0:
  * tunnelling. */
-int bm_cross(const double* rel, const double* s, int R, int P1, int ne, double radius,
-             const double* prev_total, const double* prev_tip, double* out, int* lower) {
+int bm_cross(void* rel_o, void* s_o, int R, int P1, int ne, double radius,
+             void* prev_total_o, void* prev_tip_o, void* out_o, int* lower) {
+  const double* rel = ND_DATA(rel_o);
+  const double* s = ND_DATA(s_o);
+  const double* prev_total = ND_DATA(prev_total_o);
+  const double* prev_tip = ND_DATA(prev_tip_o);
+  double* out = ND_DATA(out_o);
   const int P = P1 - 1;
   double* sigma = out;
   double* total = out + R * P;
@@ -323,4 +341,59 @@ int bm_cross(const double* rel, const double* s, int R, int P1, int ne, double r
     }
   }
   return tunnel;
+}
+
+/* mat_to_rotvec (controller.py) of a row-major 3x3 matrix */
+static void rotvec(const double* R, double* v) {
+  double q[4];
+  mju_mat2Quat(q, R);
+  if (q[0] < 0) {
+    for (int i = 0; i < 4; i++) q[i] = -q[i];
+  }
+  mju_quat2Vel(v, q, 1.0);
+}
+
+/* The part of ShoeLacingSim._observation between its matmuls (numpy's) and
+ * the target / stage entries, the same float32 values: per arm the joint
+ * angles and speeds, the pinch rotation vector (of Rp[a], base frame) and
+ * the jaw opening; the shoe's rotation vector (of Rs), the two grasp entries
+ * (held piece h0 / h1, -1: none) and the end counts ec [2][ne2].
+ *
+ * oi: [q0 arm 0, q0 arm 1, dof0 arm 0, dof0 arm 1, finger q arm 0, finger q
+ * arm 1, index of the shoe rotation vector in pr, lace bodies nb, rings ne2];
+ * jaw_div: 2 * finger_travel. */
+void bm_obs(const mjData* d, const int* oi, double jaw_div, void* Rp_o, void* Rs_o,
+            int h0, int h1, void* ec_o, void* st_o, void* pr_o) {
+  const double* Rp = ND_DATA(Rp_o);
+  const double* Rs = ND_DATA(Rs_o);
+  const double* ec = ND_DATA(ec_o);
+  float* st = ND_DATA(st_o);
+  float* pr = ND_DATA(pr_o);
+  double v[3];
+  for (int a = 0; a < 2; a++) {
+    float* arm = st + 6 + 21 * a;
+    const double* q = d->qpos + oi[a];
+    const double* qd = d->qvel + oi[2 + a];
+    for (int j = 0; j < 7; j++) {
+      arm[j] = (float)q[j];
+      arm[7 + j] = (float)qd[j];
+    }
+    rotvec(Rp + 9 * a, v);
+    for (int k = 0; k < 3; k++) arm[17 + k] = (float)v[k];
+    const double* f = d->qpos + oi[4 + a];
+    arm[20] = (float)((f[0] + f[1]) / jaw_div);
+  }
+  float* p = pr + oi[6];
+  rotvec(Rs, v);
+  for (int k = 0; k < 3; k++) p[k] = (float)v[k];
+  p += 3;
+  const int nb = oi[7], ne2 = oi[8];
+  const int held[2] = {h0, h1};
+  for (int a = 0; a < 2; a++) {
+    const int h = held[a];
+    p[2 * a] = h >= 0 ? 1.0f : 0.0f;
+    p[2 * a + 1] = h >= 0 ? (float)(2.0 * (double)h / (double)(nb - 1) - 1.0) : 0.0f;
+  }
+  p += 4;
+  for (int k = 0; k < 2 * ne2; k++) p[k] = (float)ec[k];
 }
