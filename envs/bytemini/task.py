@@ -1087,15 +1087,17 @@ class ShoeLacingSim:
         self._sigma, self._total = sigma, total
         e, T = self.target_end, self.target_ring
         lower = (0, ne)
-        laced = total[0] == self._laced_total[0] and total[ne] == self._laced_total[1]
+        # Python values of the (small) counts: the same comparisons as numpy's
+        tl = total.tolist()
+        laced = tl[0] == self._laced_total[0] and tl[ne] == self._laced_total[1]
         others = self._others
         if others is None or self._others_for != (ne, T):
-            others = self._others = np.array([r for r in range(2 * ne) if r not in lower and r != T])
+            others = self._others = [r for r in range(2 * ne) if r not in lower and r != T]
             self._others_for = (ne, T)
-        others_crossed = bool(total[others].any())
-        ec = self._end_counts
-        threaded = bool(laced and ec[e, T] == 1 and ec[1 - e, T] == 0 and not others_crossed)
-        wrong = bool(others_crossed or ec[1 - e, T] != 0)
+        others_crossed = any(tl[r] != 0 for r in others)  # = total[others].any()
+        ec_e, ec_o = self._end_counts[e, T].item(), self._end_counts[1 - e, T].item()
+        threaded = bool(laced and ec_e == 1 and ec_o == 0 and not others_crossed)
+        wrong = bool(others_crossed or ec_o != 0)
         # stages
         n = g.lace_segments_per_side
         end_lo = 0 if e == 0 else 2 * n + 1 - 5  # the 5 lace bodies at the end
@@ -1130,7 +1132,7 @@ class ShoeLacingSim:
             self.failure = 1
         elif wrong:
             self.failure = 2
-        obs = self._observation()
+        obs = self._observation(nt)
         self._last_obs = obs
         terminated = bool(success or (self.failure and cfg.terminate_on_failure))
         truncated = bool(not terminated and self.steps >= self.max_steps)
@@ -1187,7 +1189,8 @@ class ShoeLacingSim:
         return i + sa / (sa - sb)
 
     # -- observations --------------------------------------------------------------
-    def _observation(self) -> OrderedDict:
+    def _observation(self, nt=False) -> OrderedDict:
+        # nt: the caller's _native_tick() (False: looked up here)
         # Written straight into float32 arrays (float64 math, one rounding).
         mm, c = self.m, self.m.ctrl
         qpos, qvel = mm.v_qpos, mm.v_qvel
@@ -1198,7 +1201,8 @@ class ShoeLacingSim:
         st = np.empty(STATE_DIM, dtype=np.float32)
         vx, vy, wz = qvel[bd0 : bd0 + 3].tolist()
         st[0:6] = (x, y, yaw, cy * vx + sy * vy, cy * vy - sy * vx, wz)
-        nt = self._native_tick()
+        if nt is False:
+            nt = self._native_tick()
         if nt is not None:  # the same entries, the matmuls' in numpy, the rest in C
             return self._observation_native(nt, mm, p0, Rb, st)
         arms = st[6:].reshape(2, 21)  # per arm: q, qd, pinch position, rotation vector, jaw
