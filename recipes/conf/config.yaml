@@ -88,6 +88,7 @@ warmup:
   episodes: 8           # rollouts of the best offline policy into the off-policy buffer
   realign_updates: 200  # critic re-alignment updates (backbone frozen, predictor untouched)
   workers: 2            # collector env workers
+  sigma: 1.0            # exploration std in noise space of these rollouts (1: the offline policy's own N(0, I))
 
 steer:
   rounds: 6             # update rounds (each after `episodes_per_round` new episodes)

@@ -254,6 +254,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     _int(cfg, "warmup.episodes", 1)
     _int(cfg, "warmup.realign_updates", 0)
     _int(cfg, "warmup.workers", 1)
+    _float(cfg, "warmup.sigma", 0.0, lo_open=True)
     _int(cfg, "steer.rounds", 1)
     _int(cfg, "steer.episodes_per_round", 1)
     _int(cfg, "steer.updates_per_round", 1)

@@ -2,8 +2,9 @@
 
     python -m recipes.shoelace.warmup [key=value ...]
 
-The best offline policy (by evaluation success) runs with ``N(0, I)`` noise (the steered policy
-with a zero noise predictor and exploration scale 1, i.e. exactly the offline policy) in a TorchRL
+The best offline policy (by evaluation success) runs with ``N(0, warmup.sigma^2 I)`` noise (the
+steered policy with a zero noise predictor and exploration scale ``warmup.sigma``; 1 is exactly the
+offline policy, less stays nearer its ε = 0 mode, where evaluation runs it) in a TorchRL
 ``Collector`` over ``warmup.workers`` parallel simulators. Its rollouts warm-start the off-policy
 buffer of :class:`torchrl_grrl.data.DualReplayBuffer`; then the action and noise critics are
 re-aligned on them (``SteeringUpdater.round(..., update_actor=False)``; backbone frozen, noise
@@ -40,8 +41,9 @@ def run(cfg) -> dict:
     out = stage_dir(cfg, "warmup")
     rollouts = out / "rollouts"
     rollouts.mkdir(exist_ok=True)
-    agent = build_agent(cfg, sigma_init=1.0, sigma_end=1.0, annealing_frames=1)
     w = cfg.warmup
+    sigma = float(w.sigma)  # 1: the offline policy's own N(0, I)
+    agent = build_agent(cfg, sigma_init=sigma, sigma_end=sigma, annealing_frames=1)
     saved = load_batches(rollouts)  # resume: batches already collected
     records = [r for b in saved for r in b["episodes"]]
     if len(records) < int(w.episodes):
