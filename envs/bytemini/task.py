@@ -974,10 +974,14 @@ class ShoeLacingSim:
         # inward axes: -y of the shoe on the left row, +y on the right row
         self._ring_n = mm.ring_sign * mm.v_shoe_y
 
-    def _ring_sides(self, kp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _ring_sides(self, kp: np.ndarray, rel: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The polyline points relative to every ring centre ``[R, P+1, 3]`` and
-        their signed distances from the ring planes ``[R, P+1]`` (C-contiguous)."""
-        rel = kp[None] - self._ring_c[:, None]  # [R, P+1, 3]
+        their signed distances from the ring planes ``[R, P+1]`` (C-contiguous).
+
+        ``rel``: the first when the caller has it (``bm_post``'s, the same values).
+        """
+        if rel is None:
+            rel = kp[None] - self._ring_c[:, None]  # [R, P+1, 3]
         return rel, (rel @ self._ring_n[:, :, None])[..., 0]
 
     def _crossings(self, kp: np.ndarray, rel: np.ndarray | None = None, s: np.ndarray | None = None) -> np.ndarray:
@@ -1033,7 +1037,8 @@ class ShoeLacingSim:
             # the bad-state check, _keypoints_world and the keypoint speed and
             # height below in one C call (bytemini.native: the same values)
             buf = np.empty(nt.post_size)
-            if nt.post(buf, self._prev_kp):
+            rel = np.empty(nt.rel_shape)  # fresh, as numpy's subtraction would give it
+            if nt.post(buf, self._prev_kp, rel):
                 self.failure = 3
                 self._episode_ready = False
                 return self._last_obs, 0.0, True, False
@@ -1053,9 +1058,10 @@ class ShoeLacingSim:
                 return self._last_obs, 0.0, True, False
             self._keypoints_world()
             kp_step = None
+            rel = None
         kp = self._kp
         ne = g.num_eyelets
-        rel, s = self._ring_sides(kp)
+        rel, s = self._ring_sides(kp, rel)
         cr = -1
         if nt is not None:
             # the rest of _crossings, the tip pieces, the tunnelling check

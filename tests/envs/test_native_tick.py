@@ -428,3 +428,17 @@ def test_the_crossing_comparison_catches_a_lost_minus_zero(fresh_native, monkeyp
         if got is not None:
             differ += _bits(got[0]) != _bits(want[0])
     assert differ > 0
+
+
+@needs_cc
+def test_post_gives_numpys_relative_keypoints(fresh_native):
+    """bm_post's keypoints relative to the eyelet centres (the matmul input of
+    _ring_sides) are numpy's kp[None] - ring_c[:, None], bitwise."""
+    sim = ShoeLacingSim(seed=3)
+    _random_rollout(sim, steps=10)
+    nt = sim._native_tick()
+    buf, rel = np.empty(nt.post_size), np.empty(nt.rel_shape)
+    assert nt.post(buf, sim._prev_kp, rel) == 0
+    nk = sim.m.nb + 1
+    W = buf[: 3 * nt.post_rows].reshape(-1, 3)
+    assert np.any(rel != 0) and _bits(rel) == _bits(W[:nk][None] - W[nk:-1][:, None])

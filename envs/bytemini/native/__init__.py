@@ -140,7 +140,7 @@ def _load_lib(path: str):
     vp, ci, po = ctypes.c_void_p, ctypes.c_int, ctypes.py_object
     lib.bm_advance.argtypes = [vp, vp, vp, vp, vp, ci, ci, ci]
     lib.bm_advance.restype = ci
-    lib.bm_post.argtypes = [vp, vp, vp, vp, po, po, vp]
+    lib.bm_post.argtypes = [vp, vp, vp, vp, po, po, vp, po]
     lib.bm_post.restype = ci
     lib.bm_cross.argtypes = [po, po, ci, ci, ci, ctypes.c_double, po, po, po, vp]
     lib.bm_cross.restype = ci
@@ -256,6 +256,7 @@ class NativeTick:
         nk, ne2 = int(cp[0]), int(cp[1])
         self.post_rows = nk + ne2 + 1
         self.post_size = 3 * (self.post_rows + ne2)
+        self.rel_shape = (ne2, nk, 3)
         self.post_out = np.empty(2)
         self._post_args = (m._address, data._address, self.post_cp.ctypes.data, self.post_ring_sign.ctypes.data)
         self._post_out_p = self.post_out.ctypes.data
@@ -287,11 +288,12 @@ class NativeTick:
         np.copyto(self.io_grip, grip)
         np.copyto(self.io_base, base_vel)
 
-    def post(self, buf: np.ndarray, prev_kp: np.ndarray) -> int:
+    def post(self, buf: np.ndarray, prev_kp: np.ndarray, rel: np.ndarray) -> int:
         """``bm_post`` (see tick.c) into ``buf`` (C-contiguous float64 ``[post_size]``)
-        against ``prev_kp`` (C-contiguous float64 ``[nk, 3]``); 1 for a bad state."""
+        and ``rel`` (``[ne2, nk, 3]``, likewise) against ``prev_kp`` (C-contiguous
+        float64 ``[nk, 3]``); 1 for a bad state."""
         mp, dp, cpp, rsp = self._post_args
-        return self._post_fn(mp, dp, cpp, rsp, buf, prev_kp, self._post_out_p)
+        return self._post_fn(mp, dp, cpp, rsp, buf, prev_kp, self._post_out_p, rel)
 
     def cross(self, rel: np.ndarray, s: np.ndarray, ne: int, radius: float, prev_total: np.ndarray,
               prev_tip: np.ndarray, out: np.ndarray) -> int:

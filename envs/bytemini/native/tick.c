@@ -194,11 +194,13 @@ int bm_advance(const mjModel* m, mjData* d, const int* ci, const double* cf, con
  * Else 0, with buf = [nk + ne2 + 1][3] world points (lace keypoints left tip
  * to right tip, eyelet centres, shoe origin) then [ne2][3] ring inward axes,
  * out[0] = max |kp - prev_kp| and out[1] = min keypoint z (NaN if any is:
- * numpy's max / min propagate NaN). */
+ * numpy's max / min propagate NaN), and rel = [ne2][nk][3] the keypoints
+ * relative to each eyelet centre (the first array of _ring_sides). */
 int bm_post(const mjModel* m, const mjData* d, const int* cp, const double* ring_sign,
-            void* buf_o, void* prev_kp_o, double* out) {
+            void* buf_o, void* prev_kp_o, double* out, void* rel_o) {
   double* buf = ND_DATA(buf_o);
   const double* prev_kp = ND_DATA(prev_kp_o);
+  double* rel = ND_DATA(rel_o);
   const int nk = cp[0], ne2 = cp[1], tip0 = cp[2], tip1 = cp[3], shoe = cp[4];
   const int* poly = cp + 7;
   const int* eyelet = poly + (nk - 2);
@@ -243,6 +245,13 @@ int bm_post(const mjModel* m, const mjData* d, const int* cp, const double* ring
   }
   out[0] = nan_speed ? NAN : mx;
   out[1] = nan_z ? NAN : zmin;
+  /* _ring_sides' kp[None] - ring_c[:, None] */
+  for (int j = 0; j < ne2; j++) {
+    const double* c = W + 3 * (nk + j);
+    for (int i = 0; i < nk; i++) {
+      for (int k = 0; k < 3; k++) rel[3 * (j * nk + i) + k] = W[3 * i + k] - c[k];
+    }
+  }
   return 0;
 }
 
