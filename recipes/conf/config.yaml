@@ -88,7 +88,7 @@ warmup:
   episodes: 8           # rollouts of the best offline policy into the off-policy buffer
   realign_updates: 200  # critic re-alignment updates (backbone frozen, predictor untouched)
   workers: 2            # collector env workers
-  sigma: 1.0            # exploration std in noise space of these rollouts (1: the offline policy's own N(0, I))
+  sigma: 1.0            # exploration std in noise space of these rollouts (1: the offline policy's own N(0, I)); tried: 0.3 (with steer.sigma 0.3 -> 0.1) made 2 of 8 warm-up rollouts succeed (0 at 1.0), steering still ended at 0%
 
 steer:
   rounds: 6             # update rounds (each after `episodes_per_round` new episodes)
