@@ -124,18 +124,23 @@ def _random_rollout(sim, steps=40, seed=5, reset=True):
     return out
 
 
+def _mutated_lib(fresh_native, old: str, new: str):
+    """tick.c with ``old`` (which must occur) replaced by ``new``, built into a fresh cache and loaded."""
+    with open(native.SOURCE) as f:
+        src = f.read()
+    assert old in src
+    mutated = fresh_native / "tick_mutated.c"
+    mutated.write_text(src.replace(old, new))
+    return native._load_lib(native.build(str(fresh_native / "cache"), source=str(mutated)))
+
+
 @needs_cc
 def test_the_comparison_catches_a_changed_operation_order(fresh_native, monkeypatch):
     """tick.c with the position error summed in another order (p* - p + p0
     instead of p* + p0 - p) is a different trajectory: the bitwise checks above
     would fail on such a change."""
-    with open(native.SOURCE) as f:
-        src = f.read()
-    old = "    mju_addTo3(ea, p0);\n    mju_subFrom3(ea, d->site_xpos + 3 * site[a]);\n"
-    assert old in src
-    mutated = fresh_native / "tick_mutated.c"
-    mutated.write_text(src.replace(old, "    mju_subFrom3(ea, d->site_xpos + 3 * site[a]);\n    mju_addTo3(ea, p0);\n"))
-    lib = native._load_lib(native.build(str(fresh_native / "cache"), source=str(mutated)))
+    lib = _mutated_lib(fresh_native, "    mju_addTo3(ea, p0);\n    mju_subFrom3(ea, d->site_xpos + 3 * site[a]);\n",
+                       "    mju_subFrom3(ea, d->site_xpos + 3 * site[a]);\n    mju_addTo3(ea, p0);\n")
     ref = ShoeLacingSim(seed=5)
     ref.use_native = False
     want = _random_rollout(ref)
@@ -410,13 +415,7 @@ def test_native_crossing_rim_entries_go_to_numpy(fresh_native, monkeypatch):
 def test_the_crossing_comparison_catches_a_lost_minus_zero(fresh_native, monkeypatch):
     """tick.c writing +0.0 where numpy's sign * inside is -0.0 fails the
     bitwise comparison above (the end counts and totals would not show it)."""
-    with open(native.SOURCE) as f:
-        src = f.read()
-    old = "      g[p] = sign * inside;\n"
-    assert old in src
-    mutated = fresh_native / "tick_mutated.c"
-    mutated.write_text(src.replace(old, "      g[p] = inside != 0.0 ? sign : 0.0;\n"))
-    lib = native._load_lib(native.build(str(fresh_native / "cache"), source=str(mutated)))
+    lib = _mutated_lib(fresh_native, "      g[p] = sign * inside;\n", "      g[p] = inside != 0.0 ? sign : 0.0;\n")
     monkeypatch.setattr(native, "_lib", lib)
     sim = ShoeLacingSim(seed=3)
     sim.reset()
