@@ -1,5 +1,5 @@
 # @package _global_
 # quick (default): config.yaml's values as they are -- state observations, MLP chunk models,
-# sizes that finish on a 2-core CPU in about 20 minutes (20.4 measured on an idle machine; 150 demos
+# sizes that finish on a 2-core CPU in about 18 minutes (17.8 measured on an idle machine; 150 demos
 # with the forgiving grasp). Nothing to override.
 preset_name: quick      # names the run directory (runs/quick)
