@@ -344,6 +344,16 @@ class ShoeLacingSim:
         self._episode_ready = False
         self._others, self._others_for = None, None
         self._rv = np.empty((3, 3))  # rotation-vector scratch of the observation
+        # the jaw gaps (m) at which a closed gripper grasps: onto the lace, onto
+        # the heel tab (twice as thick); _update_grasps and the native fast path
+        # (which hands such ticks back) both read them from here
+        lr, tab = self.geom.lace_radius, 2 * self.geom.heel_tab_half[0]
+        self._lace_gap = (2 * lr - 0.002, 2 * lr + 0.0015)
+        self._tab_gap = (tab - 0.002, tab + 0.002)
+        # what the native fast path hands back: with a grasp capture any closed
+        # gap below the lace window's top
+        self._native_windows = (-math.inf if self.config.grasp_capture > 0 else self._lace_gap[0],
+                                self._lace_gap[1], *self._tab_gap)
         #: run the controller ticks, grasp fast path and physics steps of
         #: :meth:`advance` in compiled code (:mod:`bytemini.native`; bitwise
         #: the same trajectories). From ``BYTEMINI_NATIVE`` (unset / ``auto``:
@@ -763,12 +773,7 @@ class ShoeLacingSim:
             return None
         mm = self.m
         nt = mm.native
-        g = self.geom
-        lr, tab = g.lace_radius, 2 * g.heel_tab_half[0]
-        # the jaw gaps at which _update_grasps acts (its expressions); with a
-        # grasp capture any closed gap below the lace window's top does
-        lace_lo = -math.inf if self.config.grasp_capture > 0 else 2 * lr - 0.002
-        windows = (lace_lo, 2 * lr + 0.0015, tab - 0.002, tab + 0.002)
+        windows = self._native_windows
         if nt is None or not nt.matches(mm.ctrl, mm.data) or nt.windows != windows:
             lib = _native.load()
             if lib is None:
@@ -861,11 +866,11 @@ class ShoeLacingSim:
             # the jaws must have closed *onto* the lace (stopped by it), so that
             # the squeezed segment lies aligned between the pads when welded
             capture = self.config.grasp_capture
-            onto = 2 * g.lace_radius - 0.002 < gap < 2 * g.lace_radius + 0.0015
-            if not onto and not (capture > 0 and gap <= 2 * g.lace_radius - 0.002):
+            (lo, hi), (tlo, thi) = self._lace_gap, self._tab_gap
+            onto = lo < gap < hi
+            if not onto and not (capture > 0 and gap <= lo):
                 # or onto the heel tab, which is twice as thick as the lace
-                tab = 2 * g.heel_tab_half[0]
-                if tab - 0.002 < gap < tab + 0.002 and abs(d.qvel[mm.finger_dof[a]]).max() <= 0.01:
+                if tlo < gap < thi and abs(d.qvel[mm.finger_dof[a]]).max() <= 0.01:
                     self._try_grasp_shoe(a)
                 continue
             if abs(d.qvel[mm.finger_dof[a]]).max() > 0.01:
