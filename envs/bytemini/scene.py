@@ -25,6 +25,7 @@ left, z up; the shoe's sagittal plane is its y = 0 plane):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -98,6 +99,9 @@ class SceneGeometry:
                              f"{self.eyelet_pitch} on the smallest shoe (scale {min(SHOE_SCALES)}): need "
                              f"2 * (eyelet_radius + eyelet_rod) < {min(SHOE_SCALES)} * eyelet_pitch.")
 
+    #: the shoe's front (sole and toe) ahead of its origin, at scale 1 (m)
+    shoe_front: ClassVar[float] = 0.13
+
     @property
     def num_lace_bodies(self) -> int:
         return 2 * self.lace_segments_per_side + 1
@@ -131,7 +135,7 @@ def _shoe_xml(geom: SceneGeometry, scale: float) -> str:
     shoe_geom = 'contype="4" conaffinity="9" friction="1.0 0.01 0.001" solref="0.004 1" solimp="0.95 0.99 0.001"'
     ring_geom = 'contype="4" conaffinity="9" friction="0.3 0.005 0.0001" solref="0.004 1" solimp="0.95 0.99 0.001"'
     parts = [
-        f'<geom name="sole" type="box" pos="0 0 0.01" size="{0.13 * s} {0.05 * s} 0.01" rgba="0.95 0.95 0.92 1" {shoe_geom}/>',
+        f'<geom name="sole" type="box" pos="0 0 0.01" size="{geom.shoe_front * s} {0.05 * s} 0.01" rgba="0.95 0.95 0.92 1" {shoe_geom}/>',
         f'<geom name="upper" type="box" pos="{-0.01 * s} 0 0.045" size="{0.10 * s} {0.04 * s} 0.025" rgba="0.8 0.2 0.15 1" {shoe_geom}/>',
         f'<geom name="toe" type="cylinder" pos="{0.09 * s} 0 0.035" size="{0.04 * s} 0.015" rgba="0.8 0.2 0.15 1" {shoe_geom}/>',
     ]

@@ -412,6 +412,7 @@ class ShoeLacingSim:
             raise ValueError(f"ShoeLacingSim.reset: crossed_ends must be None, 'left' or 'right', got {crossed!r}.")
         self._lay_lace(np.array([sx, sy, self.geom.table_top]), _rotz(syaw), layout["lace_curvature"], crossed)
         mujoco.mj_forward(m, d)
+        self._check_laid_lace(layout)
         self._held = np.full(2, -1)
         self._held_shoe = [False, False]  # a gripper welded to the shoe (heel tab)
         self._grip_cmd = np.ones(2)
@@ -593,25 +594,42 @@ class ShoeLacingSim:
     def _crossed_lace_path(self, scale: float, sgn: float, on_top: bool) -> np.ndarray:
         """Dense polyline (shoe frame) of one half whose end crosses the other end.
 
-        The half leaves its lower eyelet and drops to the table as usual, then
-        curves toward the toe and across the shoe's midline in front of it at
-        60 degrees (the mirrored half crosses it there: an X). The end on top
-        is laid one lace thickness higher and settles onto the other.
+        The half leaves its lower eyelet and drops to the table as usual, runs
+        toward the toe beside the sole, and only once past the sole's front
+        turns across the shoe's midline at 60 degrees (the mirrored half
+        crosses it there: an X). Laid so by construction: every point of the
+        chain is clear of the shoe (a lace laid into the sole is pushed out by
+        the solver, and how far is the solver's choice: MuJoCo 4.1 threw the
+        shoe). Both halves lie on the table; the end on top rises over the
+        other only where they cross. :meth:`_check_laid_lace` verifies it.
         """
+        g = self.geom
         pts, x0, yd, r, rho = self._lace_exit(scale)
-        z_table = r + (2 * self.geom.lace_radius + 0.001 if on_top else 0.0)
         for t in np.linspace(0, np.pi / 2, 12)[1:]:  # down -> toward the toe on the table
-            pts.append(np.array([x0 + rho - rho * np.cos(t), yd, z_table + rho - rho * np.sin(t)]))
-        # a right turn of radius R (clear of the toe for every shoe size) down
-        # to heading -60 deg, then straight across the midline
-        R, heading, ds = 0.065, 0.0, 0.002
+            pts.append(np.array([x0 + rho - rho * np.cos(t), yd, r + rho - rho * np.sin(t)]))
+        # straight on until the lace clears the sole's front (the toe's front
+        # is no farther), then a right turn of radius R down to heading -60 deg,
+        # then straight across the midline: x only grows past the front, so no
+        # chord of the chain can reach back into the shoe
+        x_turn = g.shoe_front * scale + g.lace_radius + 0.01
+        R, heading, ds = 0.03, 0.0, 0.002
         p = pts[-1].copy()
+        while p[0] < x_turn:
+            p = p + np.array([ds, 0.0, 0.0])
+            pts.append(p.copy())
         for _ in range(300):
             if heading > -np.pi / 3:
                 heading = max(heading - ds / R, -np.pi / 3)
             p = p + ds * np.array([np.cos(heading), np.sin(heading), 0.0])
             pts.append(p.copy())
         path = np.array(pts)
+        if on_top:  # over the other half where they cross (at y = 0): flat top, cosine flanks
+            lift = 2 * g.lace_radius + 0.001
+            flat, flank = 0.012, 0.02
+            ay = np.abs(path[:, 1])
+            w = np.where(ay < flat, 1.0, 0.5 * (1 + np.cos(np.pi * np.clip((ay - flat) / flank, 0.0, 1.0))))
+            on_table = path[:, 2] <= r + 1e-9
+            path[on_table, 2] += lift * w[on_table]
         path[:, 1] *= sgn
         return path
 
@@ -646,6 +664,27 @@ class ShoeLacingSim:
                 adr = m.jnt_qposadr[m.joint(f"lace_{prefix}{i}").id]
                 d.qpos[adr : adr + 4] = _quat_from_mat(rel)
                 R_parent = R_child
+
+    #: deepest a freshly laid lace may reach into the shoe (m); the settling
+    #: run must not have to push it out (how hard it pushes is the solver's)
+    laid_lace_tolerance = 5e-4
+
+    def _check_laid_lace(self, layout: dict) -> None:
+        """Raise if the lace as laid (before settling) reaches into the shoe."""
+        m, d, mm = self.model, self.data, self.m
+        lace = set(mm.lace_body.tolist())
+        shoe = mm.shoe_body
+        worst, where = 0.0, None
+        for c in d.contact[: d.ncon]:
+            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+            if ((b1 in lace and b2 == shoe) or (b2 in lace and b1 == shoe)) and c.dist < worst:
+                worst = float(c.dist)
+                where = (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, c.geom1), mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, c.geom2))
+        if worst < -self.laid_lace_tolerance:
+            raise RuntimeError(
+                f"ShoeLacingSim.reset: this layout cannot be laid: the lace reaches {-worst * 1000:.1f} mm into the "
+                f"shoe ({where[0]} / {where[1]}; tolerance {self.laid_lace_tolerance * 1000:.1f} mm). Layout: {layout}."
+            )
 
     # -- stepping --------------------------------------------------------------
     def hold_action(self) -> np.ndarray:

@@ -661,10 +661,22 @@ def run_stage(cfg, stage: str, fn: Callable[[DictConfig], dict], *, skip_done: b
     line = summary.pop("line", "")
     command = f"python -m recipes.shoelace.{Path(sys.argv[0]).stem} " + " ".join(sys.argv[1:])
     info = {"stage": stage, "line": line, "wall_s": round(wall, 1), "summary": summary, "command": command.strip(),
-            "config": fingerprint(cfg, stage), "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+            "versions": package_versions(), "config": fingerprint(cfg, stage),
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
     write_json_atomic(done_path(cfg, stage), info)
     print(f"[{stage}] {line} ({wall:.0f}s)", flush=True)
     return info
+
+
+#: the packages whose versions a stage records (and the report states)
+VERSIONED = ("torch", "torchrl", "tensordict", "mujoco", "dm-control", "numpy")
+
+
+def package_versions() -> dict:
+    """The installed versions of :data:`VERSIONED` (what this process computes with)."""
+    from importlib.metadata import version
+
+    return {name: version(name) for name in VERSIONED}
 
 
 def stage_main(stage: str, fn: Callable[[DictConfig], dict], argv=None) -> dict:

@@ -37,6 +37,19 @@ COLUMN_NAMES = {"picked": "picked lace", "threaded": "threaded eyelet", "handed_
                 "pulled_tight": "pulled tight", "success": "success"}
 
 
+def _versions_text(done: dict) -> str:
+    """The package versions the stages ran with, one set or per stage where they differ."""
+    sets = {}
+    for stage, d in done.items():
+        if d:
+            v = d.get("versions")
+            key = ", ".join(f"{k} {x}" for k, x in v.items()) if v else "versions not recorded"
+            sets.setdefault(key, []).append(stage)
+    if len(sets) == 1:
+        return f"with {next(iter(sets))}"
+    return "with " + "; ".join(f"{k} ({', '.join(st)})" for k, st in sets.items())
+
+
 def _plt():
     import matplotlib
 
@@ -155,7 +168,7 @@ def build_report(cfg) -> tuple[str, dict]:
         if d and d.get("command") and d["command"] not in commands:
             commands.append(d["command"])
     if commands:
-        L.append("Produced by: " + "; then ".join(f"`{c}`" for c in commands) + ".  ")
+        L.append("Produced by: " + "; then ".join(f"`{c}`" for c in commands) + f", {_versions_text(done)}.  ")
     L.append(f"Model: `{cfg.model.kind}`, observations: "
              f"{'cameras ' + ', '.join(cfg.env.cameras) + ' + state' if cfg.env.pixels else 'state + privileged (no cameras)'}"
              f", device `{cfg.device}`, seed {cfg.seed}. Stage wall time so far: {total / 60:.1f} min.\n")

@@ -84,13 +84,15 @@ def _assert_same(a, b):
             assert np.array_equal(x, y), f"step {t - 1}: entry {k} differs (max |d| {np.abs(x - y).max()})"
 
 
+# each episode must exercise a part of the grasp logic; whether the operator
+# then succeeds is the solver's chaos, not what this test is about
 EPISODES = {
-    "clean-d0": dict(difficulty=0.0, seed=2, noise=TeleopNoise.clean(), options=None),
-    "noisy-d0": dict(difficulty=0.0, seed=7, noise=TeleopNoise(), options=None),
-    "noisy-d0.5": dict(difficulty=0.5, seed=3, noise=TeleopNoise(), options=None),
+    "clean-d0": dict(difficulty=0.0, seed=2, noise=TeleopNoise.clean(), options=None, exercises="handover"),
+    "noisy-d0": dict(difficulty=0.0, seed=7, noise=TeleopNoise(), options=None, exercises="handover"),
+    "noisy-d0.5": dict(difficulty=0.5, seed=3, noise=TeleopNoise(), options=None, exercises="handover"),
     # a shoe out of reach: pulled near by its heel tab (tab grasp, release)
     "shoe-pull-d0.5": dict(difficulty=0.5, seed=2, noise=TeleopNoise.clean(),
-                           options={"shoe_pose": (0.86, 0.0, 0.05), "crossed_ends": None}),
+                           options={"shoe_pose": (0.86, 0.0, 0.05), "crossed_ends": None}, exercises="tab"),
 }
 
 
@@ -103,10 +105,12 @@ def test_native_tick_is_bitwise_the_python_path_over_teleop_episodes(name, fresh
     py, py_calls, py_meta = _record(ShoeLacingEnv(config=cfg), False, **kw)
     nat, nat_calls, nat_meta = _record(ShoeLacingEnv(config=cfg), True, **kw)
     assert py_calls["native"] == 0 and nat_calls["native"] > len(nat)  # each path ran what it should
-    assert py_meta["success"] and nat_meta["success"]
-    # the episode exercised the grasp logic: both grippers held something at
-    # once (hand-over), and the native loop handed those ticks to Python
-    assert max(r[5].sum() for r in py) >= 2
+    assert py_meta["stage_reached"]["picked"]
+    if e["exercises"] == "handover":
+        # both grippers held the lace at once, and the native loop handed those ticks to Python
+        assert max(r[5].sum() for r in py) >= 2
+    else:
+        assert py_meta["shoe_moved"]["pull"]  # the heel tab was grasped, pulled and let go
     assert 0 < nat_calls["grasp_ticks"] < py_calls["grasp_ticks"]
     _assert_same(py, nat)
 

@@ -5,17 +5,34 @@ observations, TorchRL wrapper): they must not change trajectories. The
 reference was recorded with the unoptimised code; regenerate it only for an
 intended behaviour change, with ``python tests/envs/test_reference_rollout.py
 --record``.
+
+A rollout is pinned per MuJoCo version: a solver release may move a chaotic
+trajectory, which is no regression of ours. Each reference file names the
+version it was recorded with (in its name and inside); the test checks the
+running version against its own file and skips where none was recorded, and
+the locked version (``requirements/lock.txt``) must always have one.
 """
 import os
+import re
 import sys
 import tempfile
 
+import mujoco
 import numpy as np
+import pytest
 import torch
 
 from bytemini import ShoeLacingEnv
 
-REFERENCE = os.path.join(os.path.dirname(__file__), "data", "reference_rollout.npz")
+DATA = os.path.join(os.path.dirname(__file__), "data")
+LOCK = os.path.join(os.path.dirname(__file__), "..", "..", "requirements", "lock.txt")
+
+
+def reference_path(version: str) -> str:
+    return os.path.join(DATA, f"reference_rollout-mujoco-{version}.npz")
+
+
+REFERENCE = reference_path(mujoco.__version__)
 STEPS = 30
 SEED = 5
 
@@ -49,9 +66,25 @@ def _rollout() -> dict:
     return out
 
 
+def test_the_locked_mujoco_has_a_reference():
+    with open(LOCK) as f:
+        locked = re.search(r"^mujoco==(\S+)$", f.read(), re.M)
+    assert locked, f"{LOCK} pins no mujoco"
+    assert os.path.exists(reference_path(locked.group(1))), (
+        f"no reference rollout for the locked mujoco {locked.group(1)}: record one with "
+        "`python tests/envs/test_reference_rollout.py --record` in the locked venv"
+    )
+
+
 def test_seeded_rollout_matches_the_stored_reference():
+    if not os.path.exists(REFERENCE):
+        have = sorted(f for f in os.listdir(DATA) if f.startswith("reference_rollout-"))
+        pytest.skip(f"no reference rollout recorded with mujoco {mujoco.__version__} (have: {have}); "
+                    "record one with `python tests/envs/test_reference_rollout.py --record`")
     ref = np.load(REFERENCE)
+    assert str(ref["mujoco_version"]) == mujoco.__version__, "reference file recorded with another mujoco"
     got = _rollout()
+    got["mujoco_version"] = np.array(mujoco.__version__)
     assert set(ref.files) == set(got), (sorted(ref.files), sorted(got))
     assert got["state"].shape == ref["state"].shape, "episode length changed"
     assert str(got["instruction"]) == str(ref["instruction"])
@@ -65,8 +98,9 @@ def test_seeded_rollout_matches_the_stored_reference():
 
 def _record() -> None:
     data = _rollout()
-    os.makedirs(os.path.dirname(REFERENCE), exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(REFERENCE), suffix=".npz")
+    data["mujoco_version"] = np.array(mujoco.__version__)
+    os.makedirs(DATA, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=DATA, suffix=".npz")
     os.close(fd)
     np.savez_compressed(tmp, **data)
     os.replace(tmp, REFERENCE)

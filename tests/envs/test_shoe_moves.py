@@ -65,15 +65,20 @@ def test_out_of_reach_episode_gets_more_steps():
 
 
 def _assert_moved_and_succeeded(td, meta, kind):
-    assert meta["shoe_moved"][kind], meta["shoe_moved"]
+    _assert_moved(td, meta, kind)
     assert meta["success"], (meta["stage_reached"], meta["failure"])
+
+
+def _assert_moved(td, meta, kind):
+    assert meta["shoe_moved"][kind], meta["shoe_moved"]
     reason = td["suboptimal_reason"][:, 0]
     moving = reason == MOVE
     assert moving.sum() > 50
     assert not td["suboptimal_label"][:, 0][moving].any()  # move_shoe is optimal
     # the moves come first, then the lace work
-    first_pick = int(torch.nonzero(td["next", "stage_flags"][:, 0])[0])
-    assert int(torch.nonzero(moving)[-1]) < first_pick
+    picked = torch.nonzero(td["next", "stage_flags"][:, 0])
+    assert len(picked), "the lace was never picked after the move"
+    assert int(torch.nonzero(moving)[-1]) < int(picked[0])
 
 
 def _shoe_base(td, t):
@@ -83,21 +88,32 @@ def _shoe_base(td, t):
     return p[:3], p[5]
 
 
+#: clean-operator episodes with a far shoe; the lace work after the pull is
+#: chaotic (which seeds succeed moves with the MuJoCo release: 5 of 5 on 4.0.1,
+#: 3 of 5 on 4.1.0), so success is asserted as a rate: the operator's own is
+#: about 75% (bench_teleop, 4.1.0: 6 of 8)
+FAR_SEEDS, FAR_MIN_SUCCESSES = range(5), 2
+
+
 def test_operator_pulls_a_far_shoe_near():
     env = ShoeLacingEnv(config=TaskConfig(difficulty=0.5))
-    td, meta = collect_episode(env, seed=2, noise=TeleopNoise.clean(), options={"shoe_pose": (0.86, 0.0, 0.05), "crossed_ends": None})
-    _assert_moved_and_succeeded(td, meta, "pull")
-    reason = td["suboptimal_reason"][:, 0]
-    last_move = int(torch.nonzero(reason == MOVE)[-1])
-    # the base came up to the table edge; the shoe was put down straight on its midline,
-    # closer than where the operator works
-    p, yaw = _shoe_base(td, last_move)
-    base_x = float(td["next", "observation", "state"][last_move, 0])
-    assert 0.25 < base_x < env.sim.geom.table_x[0]  # from 0 at the start
-    assert abs(p[0] - 0.36) < 0.03 and abs(p[1]) < 0.03 and abs(yaw) < 0.1
-    assert 0.86 - (base_x + p[0]) > 0.15  # the shoe came toward the robot (world x)
-    first_pick = int(torch.nonzero(td["next", "stage_flags"][:, 0])[0])
-    assert float(td["next", "observation", "state"][first_pick, 0]) < env.sim.geom.table_x[0]
+    successes = 0
+    for seed in FAR_SEEDS:
+        td, meta = collect_episode(env, seed=seed, noise=TeleopNoise.clean(), options={"shoe_pose": (0.86, 0.0, 0.05), "crossed_ends": None})
+        _assert_moved(td, meta, "pull")
+        successes += bool(meta["success"])
+        reason = td["suboptimal_reason"][:, 0]
+        last_move = int(torch.nonzero(reason == MOVE)[-1])
+        # the base came up to the table edge; the shoe was put down straight on its midline,
+        # closer than where the operator works
+        p, yaw = _shoe_base(td, last_move)
+        base_x = float(td["next", "observation", "state"][last_move, 0])
+        assert 0.25 < base_x < env.sim.geom.table_x[0]  # from 0 at the start
+        assert abs(p[0] - 0.36) < 0.03 and abs(p[1]) < 0.03 and abs(yaw) < 0.1
+        assert 0.86 - (base_x + p[0]) > 0.15  # the shoe came toward the robot (world x)
+        first_pick = int(torch.nonzero(td["next", "stage_flags"][:, 0])[0])
+        assert float(td["next", "observation", "state"][first_pick, 0]) < env.sim.geom.table_x[0]
+    assert successes >= FAR_MIN_SUCCESSES, f"{successes} of {len(FAR_SEEDS)} far-shoe episodes succeeded"
 
 
 @pytest.mark.parametrize("yaw", [1.3])

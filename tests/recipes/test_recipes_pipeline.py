@@ -65,6 +65,12 @@ def test_the_whole_pipeline_end_to_end(tmp_path):
     rows = [line for line in text.splitlines() if line.startswith("| BC") or line.startswith("| + online")]
     assert len(rows) == 4 and all(line.count("|") == 8 for line in rows)
     assert "45.7" in text and "83.3" in text and "state-only" in text
+    # the "Produced by" line names the stack every stage ran with
+    from importlib.metadata import version
+
+    produced = next(line for line in text.splitlines() if line.startswith("Produced by:"))
+    for name in ("torch", "torchrl", "tensordict", "mujoco", "dm-control", "numpy"):
+        assert f"{name} {version(name)}" in produced, (name, produced)
     import re
 
     from matplotlib.image import imread
