@@ -103,3 +103,17 @@ def test_scene_geometry_rejects_rings_that_do_not_fit(kwargs, match):
     with pytest.raises(ValueError, match=match):
         SceneGeometry(**kwargs)
     SceneGeometry(eyelet_radius=0.014, eyelet_pitch=0.036)  # wider rings, spaced out: fine
+
+
+def test_a_lace_laid_into_the_shoe_is_refused(monkeypatch):
+    # the settling run must never have to push a laid lace out of the shoe (how hard
+    # the solver pushes is its own choice: MuJoCo 4.1 threw the shoe): reset says so
+    from bytemini.scene import SceneGeometry
+
+    sim = ShoeLacingSim(seed=0, config=TaskConfig(difficulty=0.5))
+    opts = {"crossed_ends": "left", "shoe_pose": (0.55, 0.0, 0.0), "size_index": 2}
+    sim.reset(options=opts)  # the layouts as laid are clear of it
+    # crossed ends that turn across right after the eyelet (as they were first laid): into the sole
+    monkeypatch.setattr(SceneGeometry, "shoe_front", -1.0)
+    with pytest.raises(RuntimeError, match="cannot be laid: the lace reaches .* mm into the shoe"):
+        sim.reset(options=opts)
