@@ -13,8 +13,11 @@ python="${PYTHON:-python3}"
 lock="${GRRL_LOCK:-$root/requirements/lock.txt}"
 
 if [ "$lock" = none ]; then
-    constraints=(--upgrade --upgrade-strategy eager)
-    torch_spec="torch==2.13.0"  # kept: another release would be a multi-GB CUDA build here
+    # torch is held: another release would be a multi-GB CUDA build here
+    torch_spec="torch==2.13.0"
+    mkdir -p "$venv"
+    echo "$torch_spec" > "$venv/.grrl-torch-constraint.txt"
+    constraints=(--upgrade --upgrade-strategy eager -c "$venv/.grrl-torch-constraint.txt")
 else
     [ -f "$lock" ] || { echo "[with_venv] no lock file at $lock (regenerate: bash scripts/lock.sh)" >&2; exit 2; }
     constraints=(-c "$lock")
@@ -28,7 +31,8 @@ fi
 stamp="$venv/.grrl-installed"
 want="$({ cat "$root/pyproject.toml"; [ "$lock" = none ] || cat "$lock"; echo "$lock"; } | sha256sum | cut -d' ' -f1)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
-    echo "[with_venv] installing $torch_spec and the project${lock:+ (constraints: $lock)} (first run takes a minute or two)" >&2
+    if [ "$lock" = none ]; then what="the newest in-range releases"; else what="the stack of $lock"; fi
+    echo "[with_venv] installing $torch_spec and the project with $what (first run takes a minute or two)" >&2
     "$venv/bin/python" -m pip install -q --upgrade pip >&2
     # torch first, pinned: an open range would pull a multi-GB CUDA build.
     "$venv/bin/python" -m pip install -q "$torch_spec" >&2
