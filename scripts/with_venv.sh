@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Run a command inside the project's virtual environment, creating and
-# updating it first. Needs only python3 (>= 3.10) on PATH.
+# updating it first. Needs only python3 (>= 3.11, as the lock's numpy 2.4) on PATH.
 #   bash scripts/with_venv.sh python -m pytest
 # The venv gets the exact stack of requirements/lock.txt (used as pip
 # constraints), so a fresh clone installs what the committed results were made
