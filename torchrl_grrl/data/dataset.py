@@ -47,6 +47,8 @@ from torchrl.data import Composite, TensorStorage
 from torchrl.data.vla import INSTRUCTION_KEY
 from torchrl.envs.transforms import Transform
 
+from torchrl_grrl.io import write_json_atomic
+
 __all__ = [
     "DatasetSpecError",
     "TrajectoryMetadata",
@@ -188,12 +190,7 @@ def _diff(expected: Mapping, got: Mapping, what: str) -> list[str]:
 
 
 def _write_json_atomic(path: Path, payload: Any) -> None:
-    tmp = path.with_name(f"{path.name}.tmp-{uuid.uuid4().hex}")
-    with open(tmp, "w") as f:
-        json.dump(payload, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_json_atomic(path, payload, indent=1, default=None)
 
 
 def _flush_memmaps(td: TensorDictBase) -> None:

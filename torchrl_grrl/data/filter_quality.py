@@ -171,10 +171,9 @@ def plot_progress(
     ax.legend(loc="upper left", fontsize=7)
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
+    from torchrl_grrl.io import savefig_atomic
+
     path = str(path)
-    root, ext = os.path.splitext(path)
-    tmp = f"{root}.tmp{ext or '.png'}"
-    fig.savefig(tmp, dpi=120)
+    savefig_atomic(fig, path, dpi=120)
     plt.close(fig)
-    os.replace(tmp, path)
     return path

@@ -1,0 +1,83 @@
+"""Atomic file writes: a crash never leaves a half-written file behind.
+
+Every writer goes through :func:`atomic_path`: the content is written to a
+temporary file in the destination's folder (same file system), flushed to
+disk, then renamed over the destination with :func:`os.replace`, which is
+atomic on POSIX and Windows. Readers see either the old file or the new one.
+"""
+from __future__ import annotations
+
+import json
+import os
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+__all__ = ["atomic_path", "save_atomic", "write_json_atomic", "write_text_atomic", "savefig_atomic"]
+
+
+@contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path next to ``path``; on a clean exit it is synced and renamed to ``path``.
+
+    The temporary name keeps the suffix (``.png`` stays ``.png``: writers that pick the format from
+    the name still work). On an error the temporary file is removed and ``path`` is untouched.
+
+    Examples:
+        >>> import tempfile
+        >>> d = tempfile.mkdtemp()
+        >>> with atomic_path(f"{d}/x.txt") as tmp:
+        ...     _ = tmp.write_text("hello")
+        >>> open(f"{d}/x.txt").read()
+        'hello'
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp-{uuid.uuid4().hex[:8]}{path.suffix}")
+    try:
+        yield tmp
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException:
+        if tmp.exists():
+            tmp.unlink()
+        raise
+
+
+def save_atomic(obj: Any, path: str | Path) -> Path:
+    """``torch.save(obj, path)``, atomically."""
+    import torch
+
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+    return Path(path)
+
+
+def write_json_atomic(path: str | Path, payload: Any, *, indent: int = 1, default=float) -> Path:
+    """``json.dump`` to ``path``, atomically (``default=float``: tensors and numpy scalars become numbers)."""
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
+        json.dump(payload, f, indent=indent, default=default)
+    return Path(path)
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path``, atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return Path(path)
+
+
+def savefig_atomic(fig, path: str | Path, **kwargs) -> Path:
+    """``fig.savefig(path, **kwargs)``, atomically (the format follows ``path``'s suffix, PNG if none)."""
+    path = Path(path)
+    target = path if path.suffix else path.with_suffix(".png")
+    with atomic_path(target) as tmp:
+        fig.savefig(tmp, **kwargs)
+    if target != path:
+        os.replace(target, path)
+    return path
