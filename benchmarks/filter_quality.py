@@ -40,18 +40,16 @@ from torchrl.objectives import SoftUpdate
 from torchrl_grrl.data.dataset import TrajectoryDataset
 from torchrl_grrl.data.filter_quality import filter_report, plot_progress
 from torchrl_grrl.data.hindsight import add_hindsight_failures
-from torchrl_grrl.data.progress import ProgressScorer, filter_dataset, load_qvalue_member
+from torchrl_grrl.data.progress import ProgressScorer, filter_dataset
 from torchrl_grrl.data.replay import MarkSliceEnds
 from torchrl_grrl.data.progress_baselines import (
-    RegressionProgressModel,
-    ScalarChunkCritic,
     chunk_transitions,
     fit_regression_progress,
     make_scalar_td3bc_loss,
 )
 from torchrl_grrl.data.synthetic import waypoint_demonstrations
-from torchrl_grrl.modules.mlp_chunk import MLPChunkActor, MLPChunkCritic
-from torchrl_grrl.objectives import CategoricalTD3BCLoss, td3_update_step
+from torchrl_grrl.modules.mlp_chunk import MLPChunkActor, MLPChunkCritic, RegressionProgressModel, ScalarChunkCritic
+from torchrl_grrl.objectives import CategoricalTD3BCLoss, load_trained_qvalue, td3_update_step
 from torchrl_grrl.value import CategoricalSupport
 
 
@@ -83,7 +81,7 @@ def train_distributional(ds, obs_key, obs_dim, act_dim, args):
     for step in range(args.steps):
         td3_update_step(loss, prepare(rb.sample()).to(args.device), opt_q, opt_a if step % 2 == 0 else None)
         updater.step()
-    return load_qvalue_member(loss, critic.to(args.device))
+    return load_trained_qvalue(loss, critic.to(args.device))
 
 
 def train_scalar(ds, obs_key, obs_dim, act_dim, args):
@@ -102,7 +100,7 @@ def train_scalar(ds, obs_key, obs_dim, act_dim, args):
     for step in range(args.steps):
         td3_update_step(loss, rb.sample().to(args.device), opt_q, opt_a if step % 2 == 0 else None)
         updater.step()
-    return load_qvalue_member(loss, critic.to(args.device))
+    return load_trained_qvalue(loss, critic.to(args.device))
 
 
 def main():

@@ -38,6 +38,7 @@ from torchrl_grrl.objectives import (
     FlowMatchingChunkLoss,
     NoiseDistillationLoss,
     SteeringActorLoss,
+    load_trained_qvalue,
 )
 
 H, STATE = 4, 2
@@ -179,7 +180,7 @@ def main(argv=None):
     bc_all = train_bc(demos[:, 0], args.bc_steps, g, hidden)
 
     critic_loss = train_critic(demos, args.critic_steps, g, hidden)
-    critic = critic_loss.export_qvalue_network(0)
+    critic = load_trained_qvalue(critic_loss)  # a standalone copy of the trained member 0
     with torch.no_grad():
         progress = critic_loss.support.mean(critic(demos[:, 0].clone())["state_action_value_logits"][..., -1, :])
     keep = progress > 0.5

@@ -27,7 +27,7 @@ from recipes.shoelace.common import (
     summarize_records,
     write_json_atomic,
 )
-from recipes.shoelace.models import load_model, offline_policy
+from recipes.shoelace.models import load_model
 
 
 def save_frame_strip(frames: torch.Tensor, path, *, count: int = 8, title: str = "") -> None:
@@ -70,6 +70,8 @@ def best_key(summary: dict, index: int) -> tuple:
 
 
 def run(cfg) -> dict:
+    from torchrl_grrl.modules import flow_policy
+
     require_done(cfg, "train_policy", "evaluate")
     out = stage_dir(cfg, "evaluate")
     facts = env_facts(cfg)
@@ -81,7 +83,7 @@ def run(cfg) -> dict:
             results[variant] = json.loads(path.read_text())
             continue
         model = load_model(run_dir(cfg) / "train_policy" / variant / "policy_model.pt").to(device).eval()
-        res = evaluate_policy(cfg, offline_policy(model, noise=cfg.evaluate.noise), facts, name=variant,
+        res = evaluate_policy(cfg, flow_policy(model, noise=cfg.evaluate.noise), facts, name=variant,
                               episodes=int(cfg.evaluate.episodes), seed=int(cfg.evaluate.seed),
                               frames_path=out / f"frames_{variant}.png" if cfg.env.pixels else None)
         write_json_atomic(path, res)

@@ -17,7 +17,7 @@ import torch
 
 from recipes.shoelace.collect_demos import dataset_path
 from recipes.shoelace.common import require_done, run_dir, save_atomic, stage_dir, stage_main, write_json_atomic
-from recipes.shoelace.models import baseline_models, load_model, with_instructions
+from recipes.shoelace.models import load_model, with_instructions
 from recipes.shoelace.train_progress import teleop_rows
 
 MODELS = ("distributional", "scalar", "regression")
@@ -50,14 +50,14 @@ def run(cfg) -> dict:
     H = int(cfg.chunk_len)
     model = load_model(run_dir(cfg) / "train_progress" / "critic_model.pt").to(device)
     critic = model.qvalue_network(0)
-    if cfg.model.kind == "grrl":  # the transformer reads the instruction, kept per trajectory in the dataset
+    if model.reads_instruction:  # the instruction is kept per trajectory in the dataset
         critic = with_instructions(critic, ds.instructions())
     scorers = {"distributional": ProgressScorer(critic, chunk_size=H,
                                                 support=CategoricalSupport(num_atoms=int(cfg.num_atoms)),
                                                 device=device)}
     baselines = torch.load(run_dir(cfg) / "train_progress" / "baselines.pt", weights_only=False)
     if baselines:
-        reg, scalar, _ = baseline_models(model)
+        reg, scalar, _ = model.progress_baselines()
         if "scalar" in baselines:
             scalar.load_state_dict(baselines["scalar"])
             scorers["scalar"] = ProgressScorer(scalar.to(device), chunk_size=H, device=device).set_keys(

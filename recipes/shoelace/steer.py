@@ -76,7 +76,7 @@ def run(cfg) -> dict:
 
     def on_batch(batch, recs):
         version = 1 + state["rounds_done"]  # version 0 is the offline policy of the warm-up
-        data = for_replay(batch, keep_text=cfg.model.kind == "grrl").cpu()
+        data = for_replay(batch, keep_text=agent.policy_model.reads_instruction).cpu()
         save_atomic({"data": data, "version": version, "episodes": recs}, rollouts / f"batch_{state['batches']:05d}.pt")
         replay.extend(data, policy_version=version)
         state["batches"] += 1

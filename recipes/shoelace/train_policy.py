@@ -20,7 +20,7 @@ import torch
 from recipes.shoelace.collect_demos import dataset_path
 from recipes.shoelace.common import env_facts, make_logger, robot_symmetry, require_done, stage_dir, stage_main, train_loop
 from recipes.shoelace.filter import keep_mask
-from recipes.shoelace.models import NORM_CHUNK, build_model, dataset_transform, fit_model_normalizers, save_model
+from recipes.shoelace.models import NORM_CHUNK, build_model, dataset_transform, model_class
 from recipes.shoelace.train_progress import teleop_rows
 
 
@@ -44,7 +44,7 @@ def make_bc_sampler(cfg, ds, variant: str):
     rb = TensorDictReplayBuffer(storage=storage,
                                 sampler=FilteredChunkSampler(chunk_size=int(cfg.chunk_len), mask_key=None, mask=~keep),
                                 batch_size=int(cfg.train_policy.batch_size))
-    post = dataset_transform(cfg, ds, mirror)
+    post = dataset_transform(model_class(cfg).reads_instruction, ds, mirror)
 
     def sample():
         batch = rb.sample()
@@ -70,7 +70,7 @@ def train_variant(cfg, ds, facts, variant: str, logger) -> dict:
         mirrored = MirrorTransform(robot_symmetry(), p=1.0)(rows.clone())
         mirrored["episode"] = rows["episode"] + int(rows["episode"].max()) + 1
         rows, keep = torch.cat([rows, mirrored]), torch.cat([keep, keep])
-    fit_model_normalizers(model, rows, keep)
+    model.fit_normalizers_to_rows(rows, keep)
     model.to(device)
     norm = model.chunk_normalizer_module()
     loss = FlowMatchingChunkLoss(model.velocity_network())
@@ -107,7 +107,7 @@ def train_variant(cfg, ds, facts, variant: str, logger) -> dict:
                       prefix=f"{variant}/")
     if ema is not None:  # parameters averaged; buffers (the fitted normalisers) never change
         model.load_state_dict(ema.module.state_dict())
-    save_model(model.cpu(), final)
+    model.cpu().save(final)
     return {"loss_flow": last.get("loss_flow"), "rows": int(keep.sum())}
 
 

@@ -23,8 +23,7 @@ from recipes.shoelace.common import (
     stage_main,
     train_loop,
 )
-from recipes.shoelace.models import (OBS_KEYS, baseline_models, build_model, dataset_transform, fit_model_normalizers,
-                                     save_model)
+from recipes.shoelace.models import OBS_KEYS, build_model, dataset_transform
 
 
 def teleop_rows(ds) -> torch.Tensor:
@@ -37,8 +36,7 @@ def build_fitted_model(cfg, ds, facts):
     model = build_model(cfg, **{k: facts[k] for k in ("state_dim", "privileged_dim", "action_dim", "cameras",
                                                       "image_size", "instructions")})
     rows = teleop_rows(ds)
-    fit_model_normalizers(model, ds.data.select("observation", "action", "episode").to_tensordict(), rows)
-    return model
+    return model.fit_normalizers_to_rows(ds.data.select("observation", "action", "episode").to_tensordict(), rows)
 
 
 def _leaves(params, exclude=()) -> list:
@@ -71,7 +69,7 @@ def run(cfg) -> dict:
 
     from torchrl_grrl.data import MarkSliceEnds, TrajectoryDataset
     from torchrl_grrl.data.progress_baselines import chunk_transitions, fit_regression_progress, make_scalar_td3bc_loss
-    from torchrl_grrl.objectives import CategoricalTD3BCLoss
+    from torchrl_grrl.objectives import CategoricalTD3BCLoss, load_trained_qvalue
 
     require_done(cfg, "collect_demos", "train_progress")
     out = stage_dir(cfg, "train_progress")
@@ -101,13 +99,13 @@ def run(cfg) -> dict:
     )
     # MarkSliceEnds must see the sampler's slice ends, which the buffer attaches after its own
     # transforms: so the chunking runs on the sample
-    to_chunks = dataset_transform(cfg, ds, MarkSliceEnds(), ActionChunkTransform(H))
+    to_chunks = dataset_transform(model.reads_instruction, ds, MarkSliceEnds(), ActionChunkTransform(H))
 
     def sample():
         return to_chunks(rb.sample())
-    # leaves only: a GR-RL model's shared backbone appears in the stacked critic params as an expanded
-    # view; its own parameters are trained with the critic (and kept out of the actor's optimiser)
-    shared = list(model.backbone.parameters()) if hasattr(model, "backbone") else []
+    # leaves only: parameters the critics share (a GR-RL model's backbone) appear in the stacked critic
+    # params as an expanded view; they are trained with the critic (and kept out of the actor's optimiser)
+    shared = model.critic_shared_parameters()
     q_params = _leaves(loss.qvalue_network_params) + [p_ for p_ in shared if p_.requires_grad]
     opt_q = torch.optim.Adam(q_params, lr=float(p.lr))
     opt_a = torch.optim.Adam(_leaves(loss.actor_network_params, exclude=q_params), lr=float(p.lr))
@@ -116,13 +114,14 @@ def run(cfg) -> dict:
                       step_fn=_td3_step(loss, opt_q, opt_a, updater, sample, device),
                       state={"loss": loss, "opt_q": opt_q, "opt_a": opt_a}, ckpt_path=out / "checkpoint.pt",
                       checkpoint_every=int(p.checkpoint_every), logger=logger, prefix="distributional/")
-    model.load_qvalue_params(loss.qvalue_network_params)
-    save_model(model.cpu(), out / "critic_model.pt")
+    load_trained_qvalue(loss, model.qvalue_networks())
+    model.cpu().save(out / "critic_model.pt")
     model.to(device)
 
     baselines = {}
-    if int(p.baseline_steps) > 0 and cfg.model.kind == "mlp":
-        reg, scalar, actor = (m.to(device) for m in baseline_models(model))
+    nets = model.progress_baselines() if int(p.baseline_steps) > 0 else None  # None: the family has none
+    if nets is not None:
+        reg, scalar, actor = (m.to(device) for m in nets)
         sloss = make_scalar_td3bc_loss(actor, scalar, chunk_size=H, gamma=float(cfg.gamma), bounds=bounds,
                                        alpha=float(p.alpha)).to(device)
         supdater = SoftUpdate(sloss, tau=float(p.tau))
@@ -139,9 +138,7 @@ def run(cfg) -> dict:
                    step_fn=_td3_step(sloss, sq, sa, supdater, srb.sample, device),
                    state={"loss": sloss, "opt_q": sq, "opt_a": sa}, ckpt_path=out / "checkpoint_scalar.pt",
                    checkpoint_every=int(p.checkpoint_every), logger=logger, prefix="scalar/")
-        from torchrl_grrl.data.progress import load_qvalue_member
-
-        load_qvalue_member(sloss, scalar)
+        load_trained_qvalue(sloss, scalar)
         baselines = {"scalar": scalar.cpu().state_dict()}
         if any(m.success for m in ds.metadata):  # the regression targets come from successful demos
             losses = fit_regression_progress(reg, ds, steps=int(p.baseline_steps),

@@ -51,7 +51,7 @@ def run(cfg) -> dict:
                                    steps_per_env=int(cfg.steer.steps_per_batch))
 
         def keep(batch, recs):
-            item = {"data": for_replay(batch, keep_text=cfg.model.kind == "grrl").cpu(), "episodes": recs}
+            item = {"data": for_replay(batch, keep_text=agent.policy_model.reads_instruction).cpu(), "episodes": recs}
             save_atomic(item, rollouts / f"batch_{len(saved):05d}.pt")
             saved.append(item)
 

@@ -19,19 +19,18 @@ from torchrl_grrl.data.progress import (
     FilteredChunkSampler,
     ProgressScorer,
     filter_dataset,
-    load_qvalue_member,
     progress_from_logits,
     suboptimal_mask,
     window_max_drop,
 )
 from torchrl_grrl.data.progress_baselines import (
-    RegressionProgressModel,
-    ScalarChunkCritic,
     chunk_transitions,
     fit_regression_progress,
     make_scalar_td3bc_loss,
 )
 from torchrl_grrl.data.synthetic import waypoint_demonstrations
+from torchrl_grrl.modules.mlp_chunk import RegressionProgressModel, ScalarChunkCritic
+from torchrl_grrl.objectives import load_trained_qvalue
 from torchrl_grrl.value import CategoricalSupport
 
 STATE = ("observation", "state")
@@ -275,7 +274,7 @@ def test_scalar_td3bc_and_regression_baselines_learn(tmp_path):
     batch = tr[:8].clone()
     with loss.qvalue_network_params[1].to_module(critic):
         expected = critic(batch.clone())["state_action_value"]
-    load_qvalue_member(loss, critic, member=1)
+    load_trained_qvalue(loss, critic, member=1)
     torch.testing.assert_close(critic(batch)["state_action_value"], expected)
     with pytest.raises(IndexError, match="member 2"):
-        load_qvalue_member(loss, critic, member=2)
+        load_trained_qvalue(loss, critic, member=2)

@@ -69,7 +69,7 @@ class TestCheckpoint:
             load_checkpoint(path)
         other = tmp_path / "other.pt"
         torch.save({"weights": torch.zeros(3)}, other)
-        with pytest.raises(CheckpointError, match="not a torchrl_grrl.GRRLModel checkpoint"):
+        with pytest.raises(CheckpointError, match="not a torchrl_grrl checkpoint"):
             load_checkpoint(other)
         with pytest.raises(FileNotFoundError):
             load_checkpoint(tmp_path / "missing.pt")
@@ -78,7 +78,7 @@ class TestCheckpoint:
         model = make_model()
         path = model.save(tmp_path / "model.pt")
         payload = torch.load(path, weights_only=True)
-        payload["config"]["d_model"] = 64
+        payload["init"]["config"]["d_model"] = 64
         torch.save(payload, path)
         with pytest.raises(CheckpointError, match="do not fit its config"):
             load_checkpoint(path)

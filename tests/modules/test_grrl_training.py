@@ -4,7 +4,8 @@ import torch
 from grrl_helpers import INSTRUCTIONS, make_model
 from tensordict import NonTensorStack, TensorDict
 
-from torchrl_grrl.objectives import CategoricalTD3BCLoss, FlowMatchingChunkLoss, NoiseDistillationLoss, SteeringActorLoss
+from torchrl_grrl.objectives import (CategoricalTD3BCLoss, FlowMatchingChunkLoss, NoiseDistillationLoss, SteeringActorLoss,
+                                     load_trained_qvalue)
 
 
 def vla_slices(cfg, batch=4, steps=6, seed=0):
@@ -99,9 +100,9 @@ def test_critic_and_flow_policy_train_together(cameras):
     assert flow_after < 0.9 * flow_before, (flow_before, flow_after)
 
     # The trained critics go back into the model, and so into its checkpoint.
-    model.load_qvalue_params(td3.qvalue_network_params)
+    load_trained_qvalue(td3, model.qvalue_networks())
     for i in range(2):
-        torch.testing.assert_close(model.critics[i].head.weight, td3.qvalue_network_params["module", "1", "critic", "head", "weight"][i])
+        torch.testing.assert_close(model.critics[i].head.weight, td3.qvalue_network_params["module", "1", "expert", "head", "weight"][i])
 
 
 def test_noise_distillation_and_steering_plug_in():
@@ -178,7 +179,7 @@ def test_frozen_backbone_stays_fixed_under_td3_while_heads_train():
     td3 = CategoricalTD3BCLoss(model.actor_network(), model.qvalue_networks(), num_atoms=cfg.num_atoms, gamma=0.9)
     trainable = [p for p in td3.parameters() if p.requires_grad]
     backbone = {n: p.clone() for n, p in model.backbone.named_parameters()}
-    heads = td3.qvalue_network_params["module", "1", "critic", "head", "weight"].clone()
+    heads = td3.qvalue_network_params["module", "1", "expert", "head", "weight"].clone()
     optim = torch.optim.Adam(trainable, lr=1e-2)
     out = td3(data)
     optim.zero_grad()
@@ -186,7 +187,7 @@ def test_frozen_backbone_stays_fixed_under_td3_while_heads_train():
     optim.step()
     assert all(torch.equal(p, backbone[n]) for n, p in model.backbone.named_parameters())
     assert not any(p.requires_grad for p in td3.qvalue_network_params["module", "0"].values(True, True))
-    assert not torch.equal(td3.qvalue_network_params["module", "1", "critic", "head", "weight"], heads)
+    assert not torch.equal(td3.qvalue_network_params["module", "1", "expert", "head", "weight"], heads)
 
 
 @pytest.mark.slow
@@ -212,7 +213,7 @@ def test_critic_learns_task_progress():
         (out["loss_qvalue"] + out["loss_actor"]).backward()
         optim.step()
         updater.step()
-    model.load_qvalue_params(td3.qvalue_network_params)
+    load_trained_qvalue(td3, model.qvalue_networks())
     with torch.no_grad():
         logits = model.qvalue_network()(data.clone())["state_action_value_logits"]
     progress = CategoricalSupport(num_atoms=cfg.num_atoms).mean(logits[..., -1, :])  # [B, T]

@@ -3,7 +3,6 @@ import torch
 from grrl_helpers import observations
 from tensordict.nn import TensorDictSequential
 
-from torchrl_grrl.modules import ChunkCriticModule
 
 
 def _obs_keys(cfg):
@@ -70,7 +69,7 @@ class TestWrapperErrors:
         td = observations(model.config, (2,))
         td["vla_action", "chunk"] = torch.randn(2, model.config.chunk_len, model.config.action_dim)
         with pytest.raises(KeyError, match="run the BackboneModule first"):
-            ChunkCriticModule(model.critics[0])(td)
+            model.critic_module(0)(td)
 
     def test_missing_chunk_and_wrong_chunk_shape(self, model):
         td = observations(model.config, (2,))

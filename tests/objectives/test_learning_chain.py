@@ -6,7 +6,7 @@ from torchrl.envs.transforms import ActionChunkTransform
 from torchrl.objectives import SoftUpdate
 
 from torchrl_grrl.modules.mlp_chunk import MLPChunkActor, MLPChunkCritic
-from torchrl_grrl.objectives import CategoricalTD3BCLoss
+from torchrl_grrl.objectives import CategoricalTD3BCLoss, load_trained_qvalue
 
 L, DECISION, H, GAMMA = 6, 2, 3, 0.9
 STEPS = 1200
@@ -66,7 +66,7 @@ def test_categorical_critic_recovers_the_analytic_q():
     from_data = (t + j >= DECISION).float()  # [L, H]
     outcome = from_data * success.float().view(-1, 1, 1) + (1 - from_data)
     analytic = GAMMA ** (L - 1 - t) * outcome  # [E, L, H]
-    trained = loss.export_qvalue_network(0)  # the ensemble's params live in the loss
+    trained = load_trained_qvalue(loss)  # the ensemble's params live in the loss
     with torch.no_grad():
         pred = loss.support.mean(trained(data.clone())["state_action_value_logits"])  # [E, L, H]
     valid = ~data["action_is_pad"]

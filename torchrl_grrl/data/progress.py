@@ -41,7 +41,6 @@ from torchrl_grrl.value import CategoricalSupport
 __all__ = [
     "progress_from_logits",
     "ProgressScorer",
-    "load_qvalue_member",
     "window_max_drop",
     "suboptimal_mask",
     "filter_dataset",
@@ -264,35 +263,6 @@ class ProgressScorer:
     def __call__(self, dataset: TrajectoryDataset, *, key: NestedKey = PROGRESS_KEY) -> torch.Tensor:
         """Score the whole dataset and store ``ρ`` as the annotation ``key`` (atomically)."""
         return dataset.write_annotation(key, self.iter_scores(dataset), dtype=torch.float32)
-
-
-def load_qvalue_member(loss, qvalue_network: TensorDictModuleBase, *, member: int = 0,
-                       target: bool = False) -> TensorDictModuleBase:
-    """Copy the trained parameters of critic ``member`` of a TorchRL loss into ``qvalue_network``.
-
-    TorchRL losses (``TD3BCLoss``, ``CategoricalTD3BCLoss``) train a functional,
-    stacked copy of the critic (``loss.qvalue_network_params``, one slice per
-    ensemble member); the module passed to the loss keeps its initial weights.
-    Call this before scoring with :class:`ProgressScorer`.
-
-    Args:
-        loss (LossModule): the trained loss.
-        qvalue_network (TensorDictModuleBase): the module given to the loss.
-
-    Keyword Args:
-        member (int): ensemble member. Defaults to ``0``.
-        target (bool): copy the target parameters instead. Defaults to ``False``.
-
-    Returns:
-        ``qvalue_network``, updated in place.
-    """
-    params = loss.target_qvalue_network_params if target else loss.qvalue_network_params
-    if params is None:
-        raise ValueError("load_qvalue_member: the loss keeps no target critic parameters.")
-    if not 0 <= member < params.batch_size[0]:
-        raise IndexError(f"load_qvalue_member: member {member} out of {params.batch_size[0]}.")
-    params[member].data.to_module(qvalue_network, inplace=True)
-    return qvalue_network
 
 
 def window_max_drop(rho: torch.Tensor, episode: torch.Tensor, horizon: int) -> torch.Tensor:

@@ -6,10 +6,10 @@ critic:
 
 * **Regression progress**: regress ``(t+1)/T`` (the paper's 1-based ``t/T``)
   from the observation on successful trajectories only
-  (:class:`RegressionProgressModel`, :func:`regression_targets`,
+  (:class:`~torchrl_grrl.modules.mlp_chunk.RegressionProgressModel`, :func:`regression_targets`,
   :func:`fit_regression_progress`).
 * **Scalar TD3+BC critic**: a non-distributional chunk critic
-  (:class:`ScalarChunkCritic`) trained with TorchRL's own
+  (:class:`~torchrl_grrl.modules.mlp_chunk.ScalarChunkCritic`) trained with TorchRL's own
   :class:`~torchrl.objectives.TD3BCLoss` on chunk-level transitions
   (:func:`chunk_transitions`): from ``s_t`` the chunk ``a[t:t+H]`` earns
   ``R = sum_j γ^j r[t+j]`` and lands in ``s_{t+H}`` with discount ``γ^H``
@@ -23,43 +23,17 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey, unravel_key
-from torch import nn
 from torchrl.envs.transforms import ActionChunkTransform
-from torchrl.modules import MLP
 from torchrl.objectives import TD3BCLoss, ValueEstimators
 
 from torchrl_grrl.data.dataset import EPISODE_KEY, TrajectoryDataset
 
 __all__ = [
-    "RegressionProgressModel",
     "regression_targets",
     "fit_regression_progress",
-    "ScalarChunkCritic",
     "chunk_transitions",
     "make_scalar_td3bc_loss",
 ]
-
-
-class RegressionProgressModel(nn.Module):
-    """``observation -> sigmoid(MLP(observation))``, a progress estimate in ``[0, 1]``.
-
-    Args:
-        obs_dim (int): observation size.
-
-    Keyword Args:
-        hidden (sequence of int): hidden sizes. Defaults to ``(256, 256)``.
-
-    Examples:
-        >>> RegressionProgressModel(4, hidden=(8,))(torch.zeros(3, 4)).shape
-        torch.Size([3, 1])
-    """
-
-    def __init__(self, obs_dim: int, *, hidden: Sequence[int] = (256, 256)):
-        super().__init__()
-        self.net = MLP(in_features=obs_dim, out_features=1, num_cells=list(hidden))
-
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        return torch.sigmoid(self.net(observation))
 
 
 def regression_targets(dataset: TrajectoryDataset) -> tuple[torch.Tensor, torch.Tensor]:
@@ -120,33 +94,6 @@ def fit_regression_progress(
         opt.step()
         losses.append(loss.item())
     return losses
-
-
-class ScalarChunkCritic(nn.Module):
-    """Non-distributional chunk critic ``(s, a[t:t+H]) -> Q`` (``[*B, 1]``).
-
-    Args:
-        obs_dim (int), action_dim (int), horizon (int): sizes.
-
-    Keyword Args:
-        hidden (sequence of int): hidden sizes. Defaults to ``(256, 256)``.
-
-    Examples:
-        >>> ScalarChunkCritic(5, 2, 4, hidden=(8,))(torch.zeros(3, 5), torch.zeros(3, 4, 2)).shape
-        torch.Size([3, 1])
-    """
-
-    def __init__(self, obs_dim: int, action_dim: int, horizon: int, *, hidden: Sequence[int] = (256, 256)):
-        super().__init__()
-        self.horizon, self.action_dim = horizon, action_dim
-        self.net = MLP(in_features=obs_dim + horizon * action_dim, out_features=1, num_cells=list(hidden))
-
-    def forward(self, observation: torch.Tensor, chunk: torch.Tensor) -> torch.Tensor:
-        if chunk.shape[-2:] != (self.horizon, self.action_dim):
-            raise ValueError(
-                f"ScalarChunkCritic: chunk must be [..., {self.horizon}, {self.action_dim}], got {list(chunk.shape)}."
-            )
-        return self.net(torch.cat([observation, chunk.flatten(-2)], -1))
 
 
 def chunk_transitions(

@@ -1,25 +1,31 @@
-"""Self-contained, verified, atomically written checkpoints of a :class:`GRRLModel`.
+"""One self-contained, verified, atomically written checkpoint format for every model family.
 
-A checkpoint holds the config, the tokenizer vocabulary, and every weight and
-buffer (the fitted normalisers included), plus a SHA-256 digest of the tensors
-so a damaged file is rejected instead of loading garbage weights.
+A checkpoint is tagged with its family (``"format": "torchrl_grrl.GRRLModel"``,
+``"torchrl_grrl.MLPChunkModel"``, ...) and holds what the family's constructor
+needs (``"init"``: sizes, the tokenizer vocabulary, ...), every weight and buffer
+(the fitted normalisers included), and a SHA-256 digest of the tensors so a
+damaged file is rejected instead of loading garbage weights. A family (see
+:class:`~torchrl_grrl.modules.family.ChunkModelFamily`) provides
+``checkpoint_tag``, ``checkpoint_init()`` and ``from_checkpoint_init(init)``.
 """
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
+import importlib
 from pathlib import Path
 
 import torch
 
-from torchrl_grrl.modules.config import GRRLConfig
-from torchrl_grrl.modules.tokenizer import WordTokenizer
+from torchrl_grrl.io import atomic_path
 
-__all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint"]
+__all__ = ["CheckpointError", "FAMILIES", "save_checkpoint", "load_checkpoint"]
 
-FORMAT = "torchrl_grrl.GRRLModel"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: checkpoint tag -> ``module:Class`` of the family that reads it
+FAMILIES = {
+    "torchrl_grrl.GRRLModel": "torchrl_grrl.modules.model:GRRLModel",
+    "torchrl_grrl.MLPChunkModel": "torchrl_grrl.modules.mlp_model:MLPChunkModel",
+}
 
 
 class CheckpointError(ValueError):
@@ -39,7 +45,7 @@ def save_checkpoint(model, path: str | Path) -> Path:
     """Write ``model`` to ``path`` via a temporary file in the same folder, then rename.
 
     Args:
-        model (GRRLModel): the model.
+        model (ChunkModelFamily): a model of a registered family (:data:`FAMILIES`).
         path (str or Path): destination; parent folders are created.
 
     Returns:
@@ -60,45 +66,41 @@ def save_checkpoint(model, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
     payload = {
-        "format": FORMAT,
+        "format": model.checkpoint_tag,
         "format_version": FORMAT_VERSION,
-        "config": model.config.to_dict(),
-        "tokenizer": model.tokenizer.state_dict(),
+        "init": model.checkpoint_init(),
         "state_dict": state,
         "digest": _digest(state),
     }
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
     return path
 
 
-def load_checkpoint(path: str | Path, *, expected_config: GRRLConfig | None = None, map_location=None):
-    """Rebuild the :class:`GRRLModel` saved at ``path``.
+def _family(tag: str):
+    module, name = FAMILIES[tag].split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def load_checkpoint(path: str | Path, *, family: type | None = None, expected_config=None, map_location=None):
+    """Rebuild the model saved at ``path`` (of whichever registered family wrote it).
 
     Args:
         path (str or Path): a file written by :func:`save_checkpoint`.
 
     Keyword Args:
-        expected_config (GRRLConfig, optional): if given, any differing field raises.
+        family (type, optional): the class the checkpoint must be of (e.g. ``GRRLModel``); a
+            checkpoint of another family raises.
+        expected_config: if given, the family's ``checkpoint_diff(expected_config, init)`` must be
+            empty (a :class:`GRRLConfig` for ``GRRLModel``, the constructor kwargs for ``MLPChunkModel``).
         map_location: passed to :func:`torch.load`.
 
     Raises:
         FileNotFoundError: no file at ``path``.
-        CheckpointError: unreadable or truncated file, foreign format, digest
-            mismatch (damaged weights), config mismatch, or weights that do not
+        CheckpointError: unreadable or truncated file, foreign format or another family than
+            ``family``, digest mismatch (damaged weights), config mismatch, or weights that do not
             fit the config.
     """
-    from torchrl_grrl.modules.model import GRRLModel
-
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"load_checkpoint: no checkpoint at {path}.")
@@ -106,8 +108,12 @@ def load_checkpoint(path: str | Path, *, expected_config: GRRLConfig | None = No
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # torch raises several types for damaged zips/pickles
         raise CheckpointError(f"load_checkpoint: {path} is not a readable checkpoint ({type(err).__name__}: {err}).") from err
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise CheckpointError(f"load_checkpoint: {path} is not a {FORMAT} checkpoint.")
+    tag = payload.get("format") if isinstance(payload, dict) else None
+    if tag not in FAMILIES:
+        raise CheckpointError(f"load_checkpoint: {path} is not a torchrl_grrl checkpoint (format {tag!r}; "
+                              f"known: {sorted(FAMILIES)}).")
+    if family is not None and tag != family.checkpoint_tag:
+        raise CheckpointError(f"load_checkpoint: {path} is a {tag} checkpoint, not a {family.checkpoint_tag} one.")
     if payload.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(
             f"load_checkpoint: {path} has format version {payload.get('format_version')}, this code reads {FORMAT_VERSION}."
@@ -115,17 +121,17 @@ def load_checkpoint(path: str | Path, *, expected_config: GRRLConfig | None = No
     state = payload["state_dict"]
     if _digest(state) != payload.get("digest"):
         raise CheckpointError(f"load_checkpoint: the weights in {path} do not match their digest; the file is damaged.")
-    try:
-        config = GRRLConfig.from_dict(payload["config"])
-        tokenizer = WordTokenizer.from_state_dict(payload["tokenizer"])
-    except (TypeError, ValueError, KeyError) as err:
-        raise CheckpointError(f"load_checkpoint: {path} has an invalid config or vocabulary: {err}") from err
+    cls = _family(tag)
+    init = payload.get("init")
     if expected_config is not None:
-        diff = expected_config.diff(config)
+        diff = cls.checkpoint_diff(expected_config, init)
         if diff:
             pretty = ", ".join(f"{k}: expected {a!r}, checkpoint has {b!r}" for k, (a, b) in diff.items())
             raise CheckpointError(f"load_checkpoint: {path} was saved with a different config ({pretty}).")
-    model = GRRLModel(config, tokenizer)
+    try:
+        model = cls.from_checkpoint_init(init)
+    except (TypeError, ValueError, KeyError) as err:
+        raise CheckpointError(f"load_checkpoint: {path} has an invalid config or vocabulary: {err}") from err
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as err:

@@ -1,8 +1,11 @@
 """Small MLP chunk models for state-only experiments, tests and benchmarks.
 
 Tensor-only: wrap them in a :class:`~tensordict.nn.TensorDictModule` to use
-them with the losses. The transformer family of the paper lives in the other
-files of this package; these are the cheap baselines.
+them with the losses (:class:`~torchrl_grrl.modules.mlp_model.MLPChunkModel`
+wires them into one model family). The transformer family of the paper lives in
+the other files of this package; these are the cheap baselines, plus the two
+progress baselines of the filtering ablation (:class:`RegressionProgressModel`,
+:class:`ScalarChunkCritic`; trained by :mod:`torchrl_grrl.data.progress_baselines`).
 """
 from __future__ import annotations
 
@@ -12,7 +15,7 @@ import torch
 from torch import nn, Tensor
 from torchrl.modules import MLP
 
-__all__ = ["MLPChunkActor", "MLPChunkCritic", "MLPChunkFlow"]
+__all__ = ["MLPChunkActor", "MLPChunkCritic", "MLPChunkFlow", "RegressionProgressModel", "ScalarChunkCritic"]
 
 
 class MLPChunkCritic(nn.Module):
@@ -180,3 +183,52 @@ class MLPChunkFlow(nn.Module):
     def velocity(self, observation: Tensor, noisy_chunk: Tensor, time: Tensor) -> Tensor:
         out = self.model.velocity(observation, noisy_chunk.flatten(-2), time)
         return out.unflatten(-1, (self.horizon, self.action_dim))
+
+
+class RegressionProgressModel(nn.Module):
+    """``observation -> sigmoid(MLP(observation))``, a progress estimate in ``[0, 1]``.
+
+    Args:
+        obs_dim (int): observation size.
+
+    Keyword Args:
+        hidden (sequence of int): hidden sizes. Defaults to ``(256, 256)``.
+
+    Examples:
+        >>> RegressionProgressModel(4, hidden=(8,))(torch.zeros(3, 4)).shape
+        torch.Size([3, 1])
+    """
+
+    def __init__(self, obs_dim: int, *, hidden: Sequence[int] = (256, 256)):
+        super().__init__()
+        self.net = MLP(in_features=obs_dim, out_features=1, num_cells=list(hidden))
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.net(observation))
+
+
+class ScalarChunkCritic(nn.Module):
+    """Non-distributional chunk critic ``(s, a[t:t+H]) -> Q`` (``[*B, 1]``).
+
+    Args:
+        obs_dim (int), action_dim (int), horizon (int): sizes.
+
+    Keyword Args:
+        hidden (sequence of int): hidden sizes. Defaults to ``(256, 256)``.
+
+    Examples:
+        >>> ScalarChunkCritic(5, 2, 4, hidden=(8,))(torch.zeros(3, 5), torch.zeros(3, 4, 2)).shape
+        torch.Size([3, 1])
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, horizon: int, *, hidden: Sequence[int] = (256, 256)):
+        super().__init__()
+        self.horizon, self.action_dim = horizon, action_dim
+        self.net = MLP(in_features=obs_dim + horizon * action_dim, out_features=1, num_cells=list(hidden))
+
+    def forward(self, observation: torch.Tensor, chunk: torch.Tensor) -> torch.Tensor:
+        if chunk.shape[-2:] != (self.horizon, self.action_dim):
+            raise ValueError(
+                f"ScalarChunkCritic: chunk must be [..., {self.horizon}, {self.action_dim}], got {list(chunk.shape)}."
+            )
+        return self.net(torch.cat([observation, chunk.flatten(-2)], -1))

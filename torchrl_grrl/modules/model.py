@@ -16,7 +16,7 @@ Wiring into the losses of :mod:`torchrl_grrl.objectives` (keys only)::
                                     qvalue_params=td3.qvalue_network_params)
     steer = SteeringActorLoss(model.noise_predictor_network(), model.noise_critic_network())
     # collectors: model.policy() (offline) or model.steered_policy() (online)
-    # before saving: model.load_qvalue_params(td3.qvalue_network_params)
+    # before saving: load_trained_qvalue(td3, model.qvalue_networks())  (torchrl_grrl.objectives)
 
 Pass the critics as a list (:meth:`GRRLModel.qvalue_networks`): TorchRL then
 stacks their actual weights, where a single network would be copied and
@@ -46,21 +46,15 @@ from torchrl_grrl.modules.critic import ChunkCritic, ChunkCriticEnsemble
 from torchrl_grrl.modules.noise import NoiseCritic, NoisePredictor
 from torchrl_grrl.modules.normalizer import Normalizer
 from torchrl_grrl.modules.tokenizer import WordTokenizer
-from torchrl_grrl.modules.wrappers import (
-    BackboneModule,
-    ChunkActorModule,
-    ChunkCriticModule,
-    FlowPolicyModule,
-    FlowVelocityModule,
-    NoiseCriticModule,
-    NoisePredictorModule,
-)
+from torchrl_grrl.modules.wrappers import BackboneModule, ExpertModule
+
+CHUNK = ("vla_action", "chunk")
 
 __all__ = ["GRRLModel"]
 
 
 class GRRLModel(nn.Module):
-    """Every GR-RL network around one shared backbone.
+    """Every GR-RL network around one shared backbone (a :class:`~torchrl_grrl.modules.family.ChunkModelFamily`).
 
     Args:
         config (GRRLConfig): sizes (robot facts included).
@@ -85,6 +79,10 @@ class GRRLModel(nn.Module):
         torch.Size([2, 4, 11])
     """
 
+    checkpoint_tag = "torchrl_grrl.GRRLModel"
+    #: the networks read ``"language_instruction"``
+    reads_instruction = True
+
     def __init__(self, config: GRRLConfig, tokenizer: WordTokenizer) -> None:
         super().__init__()
         if tokenizer.max_len != config.max_instruction_len:
@@ -105,6 +103,16 @@ class GRRLModel(nn.Module):
         self.noise_predictor = NoisePredictor(config)
         self.noise_critic = NoiseCritic(config)
 
+    @property
+    def chunk_len(self) -> int:
+        """``H``, the action-chunk length."""
+        return self.config.chunk_len
+
+    @property
+    def action_dim(self) -> int:
+        """Per-step action size ``A``."""
+        return self.config.action_dim
+
     # -- data-dependent state ---------------------------------------------------
     def fit_normalizers(
         self,
@@ -124,10 +132,25 @@ class GRRLModel(nn.Module):
             self.action_normalizer.fit(action, action_mask)
         return self
 
+    def fit_normalizers_to_rows(self, rows, keep: torch.Tensor | None = None) -> GRRLModel:
+        """Fit the normalisers on dataset rows ``[N]`` (``("observation", "state")``, ``"action"``),
+        using those where ``keep`` is True (all by default)."""
+        keep = torch.ones(rows.shape[0], dtype=torch.bool) if keep is None else keep
+        return self.fit_normalizers(state=rows["observation", "state"][keep], action=rows["action"][keep])
+
     def freeze_backbone(self, frozen: bool = True) -> GRRLModel:
         """Freeze (or unfreeze) the shared backbone; the experts stay trainable."""
         self.backbone.freeze(frozen)
         return self
+
+    def critic_shared_parameters(self) -> list[nn.Parameter]:
+        """The backbone's parameters: every critic reads them, so they train with the critics (a loss's
+        stacked critic parameters hold them as an expanded view, not as leaves)."""
+        return list(self.backbone.parameters())
+
+    def progress_baselines(self):
+        """``None``: this family has no ablation baselines of the progress model."""
+        return None
 
     def parameter_counts(self) -> dict[str, int]:
         """Trainable-size count per part (shared normalisers hold buffers only)."""
@@ -148,13 +171,16 @@ class GRRLModel(nn.Module):
         """Observations -> ``("backbone", "keys" | "values" | "mask")``."""
         return BackboneModule(self.backbone, self.tokenizer)
 
-    def flow_policy_module(self, num_steps: int | None = None) -> FlowPolicyModule:
-        """Cache + ``"noise"`` -> ``("vla_action", "chunk")``; ``num_steps`` defaults to ``config.flow_steps``."""
-        return FlowPolicyModule(ChunkFlowSampler(self.action_expert, num_steps=num_steps))
+    def flow_policy_module(self, num_steps: int | None = None) -> ExpertModule:
+        """Cache + ``"noise"`` (missing: ``N(0, I)``) -> ``("vla_action", "chunk")``; ``num_steps`` defaults
+        to ``config.flow_steps``."""
+        return ExpertModule(ChunkFlowSampler(self.action_expert, num_steps=num_steps), inputs={"noise": "noise"},
+                            output=("action", CHUNK), optional=["noise"])
 
-    def velocity_module(self) -> FlowVelocityModule:
+    def velocity_module(self) -> ExpertModule:
         """Cache + ``("flow", "noisy_chunk" | "time")`` -> ``("flow", "velocity")``."""
-        return FlowVelocityModule(self.action_expert)
+        return ExpertModule(self.action_expert, inputs={"noisy_chunk": ("flow", "noisy_chunk"), "time": ("flow", "time")},
+                            output=("velocity", ("flow", "velocity")))
 
     def chunk_normalizer_module(
         self,
@@ -168,18 +194,22 @@ class GRRLModel(nn.Module):
         """
         return TensorDictModule(self.action_normalizer, in_keys=[in_key], out_keys=[out_key])
 
-    def critic_module(self, index: int = 0) -> ChunkCriticModule:
+    def critic_module(self, index: int = 0) -> ExpertModule:
         """Cache + chunk -> ``"state_action_value_logits"`` of critic ``index``."""
-        return ChunkCriticModule(self.critics[index])
+        return ExpertModule(self.critics[index], inputs={"action": CHUNK},
+                            output=("value_logits", "state_action_value_logits"))
 
-    def actor_module(self) -> ChunkActorModule:
-        return ChunkActorModule(self.actor)
+    def actor_module(self) -> ExpertModule:
+        """Cache -> ``("vla_action", "chunk")`` (the TD3+BC actor)."""
+        return ExpertModule(self.actor, output=("action", CHUNK))
 
-    def noise_predictor_module(self) -> NoisePredictorModule:
-        return NoisePredictorModule(self.noise_predictor)
+    def noise_predictor_module(self) -> ExpertModule:
+        """Cache -> ``"noise"``."""
+        return ExpertModule(self.noise_predictor, output=("noise", "noise"))
 
-    def noise_critic_module(self) -> NoiseCriticModule:
-        return NoiseCriticModule(self.noise_critic)
+    def noise_critic_module(self) -> ExpertModule:
+        """Cache + ``"noise"`` -> ``"noise_value_logits"``."""
+        return ExpertModule(self.noise_critic, inputs={"noise": "noise"}, output=("value_logits", "noise_value_logits"))
 
     def critic_ensemble(self) -> ChunkCriticEnsemble:
         """All critics in one vmapped tensor-only call (logits ``[E, *B, H, num_atoms]``)."""
@@ -208,22 +238,6 @@ class GRRLModel(nn.Module):
         the members' actual weights (a single network would be copied and re-initialised)."""
         return [self.qvalue_network(i) for i in range(len(self.critics))]
 
-    @torch.no_grad()
-    def load_qvalue_params(self, stacked_params) -> GRRLModel:
-        """Copy a loss's stacked ensemble weights (e.g. ``loss.qvalue_network_params``) back into the critics.
-
-        A TorchRL loss trains its own stacked copy of the critic heads; call this
-        before saving so the checkpoint holds the trained critics.
-        """
-        if stacked_params.batch_size[:1] != (len(self.critics),):
-            raise ValueError(
-                f"GRRLModel.load_qvalue_params: expected params stacked over {len(self.critics)} critics, "
-                f"got batch size {list(stacked_params.batch_size)}."
-            )
-        for i, net in enumerate(self.qvalue_networks()):
-            stacked_params[i].detach().to_module(net, inplace=True)
-        return self
-
     def actor_network(self) -> TensorDictSequential:
         """The deterministic chunk actor of TD3+BC."""
         return self._network(self.actor_module())
@@ -241,6 +255,19 @@ class GRRLModel(nn.Module):
         return self._network(self.noise_predictor_module(), self.flow_policy_module(num_steps))
 
     # -- checkpoints --------------------------------------------------------------
+    def checkpoint_init(self) -> dict:
+        """What :meth:`from_checkpoint_init` needs to rebuild the model (the config and the vocabulary)."""
+        return {"config": self.config.to_dict(), "tokenizer": self.tokenizer.state_dict()}
+
+    @classmethod
+    def from_checkpoint_init(cls, init: dict) -> GRRLModel:
+        return cls(GRRLConfig.from_dict(init["config"]), WordTokenizer.from_state_dict(init["tokenizer"]))
+
+    @staticmethod
+    def checkpoint_diff(expected: GRRLConfig, init: dict) -> dict[str, tuple]:
+        """Fields of ``expected`` that differ from the saved config."""
+        return expected.diff(GRRLConfig.from_dict(init["config"]))
+
     def save(self, path: str | Path) -> Path:
         """Write a self-contained checkpoint atomically; see :func:`~torchrl_grrl.modules.checkpoint.save_checkpoint`."""
         from torchrl_grrl.modules.checkpoint import save_checkpoint
@@ -252,4 +279,4 @@ class GRRLModel(nn.Module):
         """Rebuild a model from :meth:`save`; see :func:`~torchrl_grrl.modules.checkpoint.load_checkpoint`."""
         from torchrl_grrl.modules.checkpoint import load_checkpoint
 
-        return load_checkpoint(path, expected_config=expected_config, map_location=map_location)
+        return load_checkpoint(path, family=cls, expected_config=expected_config, map_location=map_location)

@@ -13,14 +13,9 @@ project's loss contracts (each expert also reads the cache):
 * :class:`BackboneModule`: ``("observation", "image", <camera>)`` uint8
   ``[*B, 3, H, W]``, ``("observation", "state")``, ``"language_instruction"``
   -> ``("backbone", "keys" | "values" | "mask")``.
-* :class:`FlowPolicyModule`: ``"noise"`` ``[*B, H, A]`` (missing: ``N(0, I)``)
-  -> ``("vla_action", "chunk")``.
-* :class:`FlowVelocityModule`: ``("flow", "noisy_chunk")``, ``("flow", "time")``
-  -> ``("flow", "velocity")``.
-* :class:`ChunkCriticModule`: ``("vla_action", "chunk")`` -> ``"state_action_value_logits"``.
-* :class:`ChunkActorModule`: -> ``("vla_action", "chunk")``.
-* :class:`NoisePredictorModule`: -> ``"noise"``.
-* :class:`NoiseCriticModule`: ``"noise"`` -> ``"noise_value_logits"``.
+* :class:`ExpertModule`: one class for every expert -- the cache plus the expert's own
+  inputs -> its output (the table in its docstring: chunk sampler, velocity, chunk critic,
+  chunk actor, noise predictor, noise critic).
 
 The backbone is pluggable at this level: any module that writes the three
 cache entries (``[*B, L, N, d_model]`` keys and values of ``L =
@@ -39,22 +34,10 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import is_non_tensor, NestedKey, unravel_key
 
-from torchrl_grrl.modules.action_expert import ChunkFlowSampler, FlowActionExpert
-from torchrl_grrl.modules.actor import ChunkActor
 from torchrl_grrl.modules.backbone import BackboneContext, ObservationBackbone
-from torchrl_grrl.modules.critic import ChunkCritic
-from torchrl_grrl.modules.noise import NoiseCritic, NoisePredictor
 from torchrl_grrl.modules.tokenizer import WordTokenizer
 
-__all__ = [
-    "BackboneModule",
-    "FlowPolicyModule",
-    "FlowVelocityModule",
-    "ChunkCriticModule",
-    "ChunkActorModule",
-    "NoisePredictorModule",
-    "NoiseCriticModule",
-]
+__all__ = ["BackboneModule", "ExpertModule"]
 
 
 def _require(tensordict: TensorDictBase, key: NestedKey, owner: str, hint: str = ""):
@@ -192,125 +175,35 @@ class BackboneModule(_KeyedModule):
         return tensordict
 
 
-class _ExpertModule(_KeyedModule):
-    """An expert reading the backbone cache from the tensordict."""
+class ExpertModule(TensorDictModuleBase):
+    """An expert of the mixture: reads the backbone cache and its own inputs, writes its one output.
 
-    def _context(self, tensordict: TensorDictBase) -> BackboneContext:
-        k, owner = self.tensor_keys, type(self).__name__
-        hint = "run the BackboneModule first (or compose them in a TensorDictSequential)"
-        return BackboneContext(
-            _require(tensordict, k.context_keys, owner, hint),
-            _require(tensordict, k.context_values, owner, hint),
-            _require(tensordict, k.context_mask, owner, hint),
-        )
+    ``forward`` calls ``expert(context, *inputs)`` with the
+    :class:`~torchrl_grrl.modules.backbone.BackboneContext` read from the cache keys and the entries
+    named by ``inputs`` (in order; an ``optional`` one is passed as ``None`` when missing), and writes
+    the result at the ``output`` key. Every key has a name (``context_keys``, ``context_values``,
+    ``context_mask``, the names of ``inputs`` and of ``output``) that :meth:`set_keys` remaps.
+    :class:`~torchrl_grrl.modules.GRRLModel` builds one per expert (``critic_module()``,
+    ``flow_policy_module()``, ...):
 
-    def _context_in_keys(self) -> list[NestedKey]:
-        k = self.tensor_keys
-        return [k.context_keys, k.context_values, k.context_mask]
-
-
-class FlowPolicyModule(_ExpertModule):
-    """Samples a chunk by Euler integration from the cache and the initial noise.
-
-    TorchRL's :class:`~torchrl.modules.FlowMatchingPolicy` conventions: the
-    noise is read from ``"noise"`` and sampled from ``N(0, I)`` when missing; the
-    integrator is :class:`~torchrl.modules.FlowMatchingModel`'s (via
-    :class:`~torchrl_grrl.modules.action_expert.ChunkFlowSampler`). It is not
-    ``FlowMatchingPolicy`` itself because that reads one flat observation tensor,
-    where the expert needs the three cache entries.
+    ===================  ==========================================  ===============================
+    expert               inputs                                      output
+    ===================  ==========================================  ===============================
+    ChunkFlowSampler     ``noise`` (optional: ``N(0, I)``)           ``action``: ``("vla_action", "chunk")``
+    FlowActionExpert     ``noisy_chunk``, ``time`` (``("flow", *)``)  ``velocity``: ``("flow", "velocity")``
+    ChunkCritic          ``action``: ``("vla_action", "chunk")``     ``value_logits``: ``"state_action_value_logits"``
+    ChunkActor           --                                          ``action``: ``("vla_action", "chunk")``
+    NoisePredictor       --                                          ``noise``: ``"noise"``
+    NoiseCritic          ``noise``: ``"noise"``                      ``value_logits``: ``"noise_value_logits"``
+    ===================  ==========================================  ===============================
 
     Args:
-        sampler (ChunkFlowSampler): the tensor-only sampler.
+        expert (nn.Module): the tensor-only expert, called as ``expert(context, *inputs)``.
 
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from torchrl_grrl.modules import GRRLConfig, GRRLModel, WordTokenizer
-        >>> cfg = GRRLConfig(state_dim=4, action_dim=2, chunk_len=3, d_model=32, max_instruction_len=0, num_atoms=11)
-        >>> model = GRRLModel(cfg, WordTokenizer([], max_len=0))
-        >>> td = model.backbone_module()(TensorDict({"observation": {"state": torch.zeros(5, 4)}}, [5]))
-        >>> FlowPolicyModule(ChunkFlowSampler(model.action_expert))(td)["vla_action", "chunk"].shape
-        torch.Size([5, 3, 2])
-    """
-
-    @dataclass
-    class _AcceptedKeys(_ContextKeys):
-        """Attributes:
-        noise (NestedKey): initial noise ``[*B, H, A]``. Defaults to ``"noise"``.
-        action (NestedKey): output chunk. Defaults to ``("vla_action", "chunk")``.
-        """
-
-        noise: NestedKey = "noise"
-        action: NestedKey = ("vla_action", "chunk")
-
-    def __init__(self, sampler: ChunkFlowSampler) -> None:
-        super().__init__()
-        self.sampler = sampler
-        self._init_keys()
-
-    def _update_io(self) -> None:
-        self.in_keys = [*self._context_in_keys(), self.tensor_keys.noise]
-        self.out_keys = [self.tensor_keys.action]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        noise = tensordict.get(self.tensor_keys.noise, default=None)
-        tensordict.set(self.tensor_keys.action, self.sampler(self._context(tensordict), noise))
-        return tensordict
-
-
-class FlowVelocityModule(_ExpertModule):
-    """The velocity operator for the flow-matching BC loss (same weights as the policy).
-
-    Args:
-        expert (FlowActionExpert): the tensor-only velocity network.
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from torchrl_grrl.modules import GRRLConfig, GRRLModel, WordTokenizer
-        >>> cfg = GRRLConfig(state_dim=4, action_dim=2, chunk_len=3, d_model=32, max_instruction_len=0, num_atoms=11)
-        >>> model = GRRLModel(cfg, WordTokenizer([], max_len=0))
-        >>> td = model.backbone_module()(TensorDict({"observation": {"state": torch.zeros(5, 4)}}, [5]))
-        >>> td["flow", "noisy_chunk"], td["flow", "time"] = torch.zeros(5, 3, 2), torch.rand(5, 1)
-        >>> FlowVelocityModule(model.action_expert)(td)["flow", "velocity"].shape
-        torch.Size([5, 3, 2])
-    """
-
-    @dataclass
-    class _AcceptedKeys(_ContextKeys):
-        """Attributes:
-        noisy_chunk (NestedKey): ``x_t [*B, H, A]``. Defaults to ``("flow", "noisy_chunk")``.
-        time (NestedKey): ``t [*B, 1]``. Defaults to ``("flow", "time")``.
-        velocity (NestedKey): output ``v [*B, H, A]``. Defaults to ``("flow", "velocity")``.
-        """
-
-        noisy_chunk: NestedKey = ("flow", "noisy_chunk")
-        time: NestedKey = ("flow", "time")
-        velocity: NestedKey = ("flow", "velocity")
-
-    def __init__(self, expert: FlowActionExpert) -> None:
-        super().__init__()
-        self.expert = expert
-        self._init_keys()
-
-    def _update_io(self) -> None:
-        k = self.tensor_keys
-        self.in_keys = [*self._context_in_keys(), k.noisy_chunk, k.time]
-        self.out_keys = [k.velocity]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        k, owner = self.tensor_keys, type(self).__name__
-        noisy = _require(tensordict, k.noisy_chunk, owner)
-        time = _require(tensordict, k.time, owner)
-        tensordict.set(k.velocity, self.expert(self._context(tensordict), noisy, time))
-        return tensordict
-
-
-class ChunkCriticModule(_ExpertModule):
-    """Writes the per-head critic logits ``[*B, H, num_atoms]`` of a chunk.
-
-    Args:
-        critic (ChunkCritic): the tensor-only critic.
+    Keyword Args:
+        inputs (dict): name -> key of the expert's own inputs, in call order.
+        output (tuple): ``(name, key)`` of the output.
+        optional (sequence of str): input names that may be missing (passed as ``None``).
 
     Examples:
         >>> import torch
@@ -320,151 +213,54 @@ class ChunkCriticModule(_ExpertModule):
         >>> model = GRRLModel(cfg, WordTokenizer([], max_len=0))
         >>> td = model.backbone_module()(TensorDict({"observation": {"state": torch.zeros(5, 4)}}, [5]))
         >>> td["vla_action", "chunk"] = torch.zeros(5, 3, 2)
-        >>> ChunkCriticModule(model.critics[0])(td)["state_action_value_logits"].shape
+        >>> critic = ExpertModule(model.critics[0], inputs={"action": ("vla_action", "chunk")},
+        ...                       output=("value_logits", "state_action_value_logits"))
+        >>> critic(td)["state_action_value_logits"].shape
         torch.Size([5, 3, 11])
     """
 
-    @dataclass
-    class _AcceptedKeys(_ContextKeys):
-        """Attributes:
-        action (NestedKey): chunk ``[*B, H, A]``. Defaults to ``("vla_action", "chunk")``.
-        value_logits (NestedKey): output. Defaults to ``"state_action_value_logits"``.
-        """
-
-        action: NestedKey = ("vla_action", "chunk")
-        value_logits: NestedKey = "state_action_value_logits"
-
-    def __init__(self, critic: ChunkCritic) -> None:
+    def __init__(self, expert: torch.nn.Module, *, inputs: dict[str, NestedKey] | None = None,
+                 output: tuple[str, NestedKey], optional=()) -> None:
         super().__init__()
-        self.critic = critic
-        self._init_keys()
+        self.expert = expert
+        inputs = dict(inputs or {})
+        self._input_names = list(inputs)
+        self._output_name = output[0]
+        self._optional = set(optional)
+        unknown = sorted(self._optional - set(inputs))
+        if unknown:
+            raise ValueError(f"ExpertModule: optional inputs {unknown} are not among the inputs {list(inputs)}.")
+        context = {f.name: f.default for f in dataclasses.fields(_ContextKeys)}
+        self._keys = {**context, **{k: unravel_key(v) for k, v in inputs.items()}, output[0]: unravel_key(output[1])}
+        self._update_io()
+
+    @property
+    def owner(self) -> str:
+        return f"ExpertModule({type(self.expert).__name__})"
+
+    def set_keys(self, **kwargs: NestedKey) -> ExpertModule:
+        """Remap keys by name (the cache names, the input names, the output name); unknown names raise."""
+        unknown = sorted(set(kwargs) - set(self._keys))
+        if unknown:
+            raise ValueError(f"{self.owner}.set_keys: unknown keys {unknown}; accepted: {sorted(self._keys)}.")
+        self._keys.update({k: unravel_key(v) for k, v in kwargs.items()})
+        self._update_io()
+        return self
 
     def _update_io(self) -> None:
-        self.in_keys = [*self._context_in_keys(), self.tensor_keys.action]
-        self.out_keys = [self.tensor_keys.value_logits]
+        k = self._keys
+        self.in_keys = [k["context_keys"], k["context_values"], k["context_mask"], *(k[n] for n in self._input_names)]
+        self.out_keys = [k[self._output_name]]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        chunk = _require(tensordict, self.tensor_keys.action, type(self).__name__)
-        tensordict.set(self.tensor_keys.value_logits, self.critic(self._context(tensordict), chunk))
-        return tensordict
-
-
-class ChunkActorModule(_ExpertModule):
-    """Writes a deterministic chunk.
-
-    Args:
-        actor (ChunkActor): the tensor-only actor.
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from torchrl_grrl.modules import GRRLConfig, GRRLModel, WordTokenizer
-        >>> cfg = GRRLConfig(state_dim=4, action_dim=2, chunk_len=3, d_model=32, max_instruction_len=0, num_atoms=11)
-        >>> model = GRRLModel(cfg, WordTokenizer([], max_len=0))
-        >>> td = model.backbone_module()(TensorDict({"observation": {"state": torch.zeros(5, 4)}}, [5]))
-        >>> ChunkActorModule(model.actor)(td)["vla_action", "chunk"].shape
-        torch.Size([5, 3, 2])
-    """
-
-    @dataclass
-    class _AcceptedKeys(_ContextKeys):
-        """Attributes:
-        action (NestedKey): output chunk. Defaults to ``("vla_action", "chunk")``.
-        """
-
-        action: NestedKey = ("vla_action", "chunk")
-
-    def __init__(self, actor: ChunkActor) -> None:
-        super().__init__()
-        self.actor = actor
-        self._init_keys()
-
-    def _update_io(self) -> None:
-        self.in_keys = self._context_in_keys()
-        self.out_keys = [self.tensor_keys.action]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict.set(self.tensor_keys.action, self.actor(self._context(tensordict)))
-        return tensordict
-
-
-class NoisePredictorModule(_ExpertModule):
-    """Writes the steering noise ``ε [*B, H, A]``.
-
-    Args:
-        predictor (NoisePredictor): the tensor-only predictor.
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from torchrl_grrl.modules import GRRLConfig, GRRLModel, WordTokenizer
-        >>> cfg = GRRLConfig(state_dim=4, action_dim=2, chunk_len=3, d_model=32, max_instruction_len=0, num_atoms=11)
-        >>> model = GRRLModel(cfg, WordTokenizer([], max_len=0))
-        >>> td = model.backbone_module()(TensorDict({"observation": {"state": torch.zeros(5, 4)}}, [5]))
-        >>> NoisePredictorModule(model.noise_predictor)(td)["noise"].shape
-        torch.Size([5, 3, 2])
-    """
-
-    @dataclass
-    class _AcceptedKeys(_ContextKeys):
-        """Attributes:
-        noise (NestedKey): output. Defaults to ``"noise"``.
-        """
-
-        noise: NestedKey = "noise"
-
-    def __init__(self, predictor: NoisePredictor) -> None:
-        super().__init__()
-        self.predictor = predictor
-        self._init_keys()
-
-    def _update_io(self) -> None:
-        self.in_keys = self._context_in_keys()
-        self.out_keys = [self.tensor_keys.noise]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict.set(self.tensor_keys.noise, self.predictor(self._context(tensordict)))
-        return tensordict
-
-
-class NoiseCriticModule(_ExpertModule):
-    """Writes the noise-space critic logits ``[*B, num_atoms]``.
-
-    Args:
-        critic (NoiseCritic): the tensor-only noise critic.
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from torchrl_grrl.modules import GRRLConfig, GRRLModel, WordTokenizer
-        >>> cfg = GRRLConfig(state_dim=4, action_dim=2, chunk_len=3, d_model=32, max_instruction_len=0, num_atoms=11)
-        >>> model = GRRLModel(cfg, WordTokenizer([], max_len=0))
-        >>> td = model.backbone_module()(TensorDict({"observation": {"state": torch.zeros(5, 4)}}, [5]))
-        >>> td["noise"] = torch.randn(5, 3, 2)
-        >>> NoiseCriticModule(model.noise_critic)(td)["noise_value_logits"].shape
-        torch.Size([5, 11])
-    """
-
-    @dataclass
-    class _AcceptedKeys(_ContextKeys):
-        """Attributes:
-        noise (NestedKey): input ``ε [*B, H, A]``. Defaults to ``"noise"``.
-        value_logits (NestedKey): output. Defaults to ``"noise_value_logits"``.
-        """
-
-        noise: NestedKey = "noise"
-        value_logits: NestedKey = "noise_value_logits"
-
-    def __init__(self, critic: NoiseCritic) -> None:
-        super().__init__()
-        self.critic = critic
-        self._init_keys()
-
-    def _update_io(self) -> None:
-        self.in_keys = [*self._context_in_keys(), self.tensor_keys.noise]
-        self.out_keys = [self.tensor_keys.value_logits]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        noise = _require(tensordict, self.tensor_keys.noise, type(self).__name__)
-        tensordict.set(self.tensor_keys.value_logits, self.critic(self._context(tensordict), noise))
+        k, owner = self._keys, self.owner
+        hint = "run the BackboneModule first (or compose them in a TensorDictSequential)"
+        context = BackboneContext(
+            _require(tensordict, k["context_keys"], owner, hint),
+            _require(tensordict, k["context_values"], owner, hint),
+            _require(tensordict, k["context_mask"], owner, hint),
+        )
+        args = [tensordict.get(k[n], default=None) if n in self._optional else _require(tensordict, k[n], owner)
+                for n in self._input_names]
+        tensordict.set(k[self._output_name], self.expert(context, *args))
         return tensordict

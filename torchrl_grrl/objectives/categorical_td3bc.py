@@ -1,7 +1,6 @@
 """Categorical Q-chunking TD3+BC (paper Sec. 3.1) and TD3 (Sec. 3.3, ``alpha=None``)."""
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 
 import torch
@@ -331,19 +330,6 @@ class CategoricalTD3BCLoss(LossModule):
         current = [keys.action, keys.action_is_pad, *actor_in, *qvalue_in]
         following = [unravel_key(("next", k)) for k in [*actor_in, *qvalue_in, keys.reward, keys.terminated]]
         return list(dict.fromkeys(unravel_key(k) for k in current + following))
-
-    def export_qvalue_network(self, index: int = 0) -> TensorDictModule:
-        """A standalone copy of ensemble member ``index`` of the trained critic.
-
-        The ensemble's parameters live in ``qvalue_network_params`` (stacked),
-        not in the module passed to the constructor; use this to score progress
-        or to save the critic.
-        """
-        if not 0 <= index < self.num_qvalue_nets:
-            raise IndexError(f"index must be in [0, {self.num_qvalue_nets}), got {index}.")
-        module = copy.deepcopy(self.qvalue_network)
-        self.qvalue_network_params[index].detach().clone().to_module(module)
-        return module
 
     # -- shared pieces ------------------------------------------------------
     def _layout(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -1,17 +1,26 @@
-"""The quick preset's MLP model: relative pose targets, chunk statistics, raw chunks in and out."""
+"""MLPChunkModel (the quick preset's model family): relative pose targets, chunk statistics, raw chunks
+in and out, the tagged checkpoint."""
 import pytest
 import torch
 from tensordict import TensorDict
 
-from recipes.shoelace.common import add_last_action
-from recipes.shoelace.models import CHUNK, NORM_CHUNK, StateMLPModel, episode_chunks, fit_model_normalizers
+from torchrl_grrl.data.actions import episode_chunks
+from torchrl_grrl.modules import ChunkModelFamily, CheckpointError, GRRLModel, load_checkpoint, MLPChunkModel
+from torchrl_grrl.modules.mlp_model import CHUNK, NORM_CHUNK
 
 LAST = ("observation", "last_action")
 
 
+def add_last_action(td):
+    """The previous action as an observation (NaN at t=0), as the recipes' env transform writes it."""
+    action = td.get("action")
+    prev = torch.cat([torch.full_like(action[:1], float("nan")), action[:-1]])
+    return td.set(LAST, prev).set(("next", *LAST), action.clone())
+
+
 def _model(pairs, relative_to="command"):
     torch.manual_seed(0)
-    return StateMLPModel(state_dim=5, privileged_dim=2, action_dim=3, chunk_len=4, hidden=(16,), relative_pairs=pairs,
+    return MLPChunkModel(state_dim=5, privileged_dim=2, action_dim=3, chunk_len=4, hidden=(16,), relative_pairs=pairs,
                          relative_to=relative_to)
 
 
@@ -34,13 +43,6 @@ def _data(n=40):
     return torch.cat(parts)
 
 
-def test_add_last_action_shifts_the_actions_within_the_episode():
-    td = _data(10)
-    assert torch.isnan(td[LAST][0]).all()
-    torch.testing.assert_close(td[LAST][1:], td["action"][:-1])
-    torch.testing.assert_close(td["next", *LAST], td["action"])
-
-
 def test_episode_chunks_cut_at_episode_ends_and_repeat_the_last_action():
     a = torch.arange(7.0).unsqueeze(-1)
     chunks, pad = episode_chunks(a, torch.tensor([0, 0, 0, 1, 1, 1, 1]), 3)
@@ -53,7 +55,7 @@ def test_episode_chunks_cut_at_episode_ends_and_repeat_the_last_action():
 def test_relative_entries_are_normalised_around_their_reference(relative_to):
     data = _data()
     model = _model([(0, 2)], relative_to)
-    fit_model_normalizers(model, data)
+    model.fit_normalizers_to_rows(data)
     chunks, pad = episode_chunks(data["action"], data["episode"], 4)
     measured = data["observation", "state"][:, 2:3]
     last = data[LAST][:, 0:1]
@@ -74,7 +76,7 @@ def test_relative_entries_are_normalised_around_their_reference(relative_to):
 def test_policy_writes_raw_chunks_that_the_chunk_normaliser_inverts():
     data = _data(10)
     model = _model([(0, 2), (1, 4)])
-    fit_model_normalizers(model, _data())
+    model.fit_normalizers_to_rows(_data())
     td = data.select("observation").set("noise", torch.randn(10, 4, 3))
     out = model.policy()(td.clone())
     obs = (td["observation", "state"], td["observation", "privileged"], td[LAST])
@@ -95,7 +97,7 @@ def test_critics_see_the_same_relative_chunk_under_vmap():
 
     data = _data(10)
     model = _model([(0, 2)])
-    fit_model_normalizers(model, _data())
+    model.fit_normalizers_to_rows(_data())
     nets = model.qvalue_networks()
     td = data.select("observation").set(CHUNK, torch.randn(10, 4, 3))
     direct = torch.stack([net(td.clone())["state_action_value_logits"] for net in nets])
@@ -112,9 +114,9 @@ def test_critics_see_the_same_relative_chunk_under_vmap():
 @pytest.mark.parametrize("command_features", [True, False])
 def test_command_features_decide_whether_the_last_command_reaches_the_networks(command_features):
     torch.manual_seed(0)
-    model = StateMLPModel(state_dim=5, privileged_dim=2, action_dim=3, chunk_len=4, hidden=(16,),
+    model = MLPChunkModel(state_dim=5, privileged_dim=2, action_dim=3, chunk_len=4, hidden=(16,),
                           relative_pairs=[(0, 2)], relative_to="measured", command_features=command_features)
-    fit_model_normalizers(model, _data())
+    model.fit_normalizers_to_rows(_data())
     assert model.obs_normalizer.size == 5 + 2 + (3 if command_features else 0)
     td = _data(10).select("observation").set("noise", torch.randn(10, 4, 3))
     other = td.clone()
@@ -129,6 +131,32 @@ def test_command_features_decide_whether_the_last_command_reaches_the_networks(c
         torch.testing.assert_close(out, out_other)
         torch.testing.assert_close(q, q_other)
     # a reloaded model keeps the choice
-    blob = StateMLPModel(**model.kwargs)
+    blob = MLPChunkModel(**model.kwargs)
     blob.load_state_dict(model.state_dict())
     torch.testing.assert_close(blob.policy()(td.clone())[CHUNK], out)
+
+
+def test_both_families_implement_the_interface():
+    from torchrl_grrl.modules import GRRLConfig, WordTokenizer
+
+    grrl = GRRLModel(GRRLConfig(state_dim=4, action_dim=2, chunk_len=3, d_model=32, max_instruction_len=0,
+                                num_atoms=11), WordTokenizer([], max_len=0))
+    for model in (_model([(0, 2)]), grrl):
+        assert isinstance(model, ChunkModelFamily)
+    assert grrl.chunk_len == 3 and grrl.action_dim == 2 and grrl.progress_baselines() is None
+    assert _model([]).critic_shared_parameters() == [] and grrl.critic_shared_parameters()
+
+
+def test_the_tagged_checkpoint_round_trips_and_a_wrong_family_is_refused(tmp_path):
+    model = _model([(0, 2)], "measured")
+    model.fit_normalizers_to_rows(_data())
+    path = model.save(tmp_path / "m.pt")
+    again = load_checkpoint(path)
+    assert type(again) is MLPChunkModel and again.kwargs == model.kwargs
+    for k, v in model.state_dict().items():
+        assert torch.equal(again.state_dict()[k], v), k
+    assert isinstance(MLPChunkModel.load(path), MLPChunkModel)
+    with pytest.raises(CheckpointError, match="is a torchrl_grrl.MLPChunkModel checkpoint, not a torchrl_grrl.GRRLModel"):
+        GRRLModel.load(path)
+    with pytest.raises(CheckpointError, match="chunk_len: expected 8, checkpoint has 4"):
+        load_checkpoint(path, expected_config={"chunk_len": 8})

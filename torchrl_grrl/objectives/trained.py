@@ -1,0 +1,69 @@
+"""The one way to get a trained critic out of a TorchRL loss.
+
+TorchRL losses (TorchRL's ``TD3BCLoss``, :class:`~torchrl_grrl.objectives.CategoricalTD3BCLoss`)
+train a functional, stacked copy of their critic ensemble (``loss.qvalue_network_params``, one
+slice per member); the modules handed to the loss keep their initial weights. Copy the trained
+weights back with :func:`load_trained_qvalue` before scoring with the critic or saving it.
+"""
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+
+__all__ = ["load_trained_qvalue"]
+
+
+@torch.no_grad()
+def load_trained_qvalue(loss, into: TensorDictModuleBase | Sequence[TensorDictModuleBase] | None = None, *,
+                        member: int = 0, target: bool = False):
+    """Copy the trained critic weights of ``loss`` into ``into`` (in place).
+
+    Args:
+        loss (LossModule): a trained loss with ``qvalue_network_params`` (stacked over the ensemble).
+        into (TensorDictModuleBase, a sequence of them, or None): one module receives member
+            ``member``; a sequence of modules (e.g. ``model.qvalue_networks()``, which share the
+            model's weights) receives every member, ``into[i]`` member ``i``; ``None``: a
+            standalone deep copy of the loss's critic module receives member ``member``.
+
+    Keyword Args:
+        member (int): the ensemble member for a single module. Defaults to ``0``.
+        target (bool): copy the target parameters instead. Defaults to ``False``.
+
+    Returns:
+        ``into`` (or the new copy), updated in place.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.objectives import TD3BCLoss
+        >>> class Q(torch.nn.Module):
+        ...     def __init__(self):
+        ...         super().__init__()
+        ...         self.net = torch.nn.Linear(5, 1)
+        ...     def forward(self, observation, action):
+        ...         return self.net(torch.cat([observation, action], -1))
+        >>> actor = TensorDictModule(torch.nn.Linear(3, 2), ["observation"], ["action"])
+        >>> critic = TensorDictModule(Q(), ["observation", "action"], ["state_action_value"])
+        >>> loss = TD3BCLoss(actor, critic, bounds=(-1.0, 1.0))
+        >>> trained = load_trained_qvalue(loss)  # a standalone copy of member 0
+        >>> torch.equal(trained.module.net.weight, loss.qvalue_network_params[0]["module", "net", "weight"])
+        True
+    """
+    params = loss.target_qvalue_network_params if target else loss.qvalue_network_params
+    if params is None:
+        raise ValueError("load_trained_qvalue: the loss keeps no target critic parameters.")
+    members = params.batch_size[0]
+    if isinstance(into, Sequence):
+        if len(into) != members:
+            raise ValueError(f"load_trained_qvalue: {len(into)} modules for a critic ensemble of {members} members.")
+        for i, module in enumerate(into):
+            params[i].detach().to_module(module, inplace=True)
+        return into
+    if not 0 <= member < members:
+        raise IndexError(f"load_trained_qvalue: member {member} out of {members}.")
+    module = copy.deepcopy(loss.qvalue_network) if into is None else into
+    params[member].detach().to_module(module, inplace=True)
+    return module
