@@ -2,10 +2,12 @@
 # Run:  python -m recipes.shoelace.pipeline [preset=full] [key=value ...]
 # The values below are the `quick` preset (2-core CPU, state observations, small MLPs);
 # preset/full.yaml overrides them for a GPU run with cameras and the GR-RL transformer.
+# Field types and ranges: recipes/shoelace/config.py; how the values were chosen: docs/calibration-2026-12.md.
 defaults:
   - _self_              # this file first: the groups and the preset below override its values
   - env: state          # observation mode: state (state + privileged) | pixels (cameras + state)
   - model: mlp          # mlp (MLP chunk models) | grrl (the GR-RL mixture-of-transformers)
+  - task: shoelace      # the task, the teleoperator and where the robot's facts come from
   - preset: quick       # quick | full: a named bundle of overrides, applied last
 
 run:
@@ -22,37 +24,18 @@ chunk_len: 10           # action-chunk length H (the paper's k); also the filter
 num_atoms: 51           # atoms of every categorical critic on [0, 1]
 gamma: 0.99             # discount of the progress critic and the online critic
 
-task:                   # bytemini.TaskConfig: the task-difficulty knobs (calibrated, see docs/reports)
-  difficulty: 0.0       # [0, 1]: shoe-pose / lace-layout randomisation (calibrated: 0 = repeatable layouts; size, colour, end still vary)
-  target_eyelets: [2]   # eyelets an instruction may name (1..4); calibrated: eyelet 2 gives ~75% demo success, eyelet 1 ~30%
-  target_ends: [left, right]    # lace ends an instruction may name
-  max_steps: 500        # policy steps (25 Hz) before an episode is truncated
-  eyelet_radius: 0.011  # ring centre-line radius (m): the clearance knob (lace radius 3 mm, ring rod 1.5 mm)
-  eyelet_pitch: 0.03    # distance between neighbouring eyelets (m), before the shoe-size scale
-  grasp_capture: 0.015  # closed jaws take a lace segment within this distance (m) of the pinch point (0 = only a lace they close onto); calibrated: 0 left BC's hand-over receiver shut 1-2 cm above the end (success 0-15% in five trainings), 0.015 gave 0-70% (30-70% in four of five trainings)
-
-teleop:                 # bytemini.teleop.TeleopNoise: how human the scripted operator is
-  hesitation_prob: 0.05 # chance per motion segment of a pause (calibrated down from 0.25: a pause in the demos becomes a fixed point BC stalls in)
-  hesitation_steps: [4, 14]  # pause length range (policy steps)
-  speed_range: [0.85, 1.15]  # per-segment speed multiplier range (calibrated down from [0.75, 1.3])
-  jitter: 0.0008        # hand-tremor std (m) (calibrated down from 0.0012)
-  miss_prob: 0.25       # chance an insertion attempt is aimed off (then retried): the retries the filter must find
-  miss_offset: 0.012    # aiming error of a missed attempt (m)
-  drop_prob: 0.02       # chance of dropping the end during transport (re-grasped; calibrated down from 0.08)
-  fail_prob: 0.02       # chance of an unrecoverable fumble per episode (calibrated down from 0.05)
-
 collect_demos:
-  num_demos: 150        # teleoperated episodes to record; calibrated with grasp_capture 0.015 (20 fixed-seed episodes per training, 8000 BC steps): 150 demos succeeded 30/60%, 300 demos 0/40/70% -- no better, twice the time
+  num_demos: 150        # teleoperated episodes to record
   workers: 2            # processes that run the simulator + operator in parallel
   checkpoint_every: 4   # episodes appended to the dataset per atomic write (resume granularity)
 
 train_progress:
-  steps: 3000           # gradient steps of the categorical TD3+BC critic (the terminal reward needs ~T/H target generations)
+  steps: 3000           # gradient steps of the categorical TD3+BC critic
   batch_slices: 8       # slices per batch
   slice_len: 16         # steps per slice (every step is a chunk start)
   lr: 0.001             # Adam learning rate
   tau: 0.05             # target-network soft-update rate (fast targets: few steps to propagate the terminal reward)
-  alpha: 0.05           # TD3+BC alpha; calibrated: 2.5 let the actor leave the data and every ρ rose to ~0.7-0.8 (start of episode included), 0.05 keeps ρ near the demos' discounted success
+  alpha: 0.05           # TD3+BC alpha: weight of the Q term against the BC term
   policy_noise: 0.01    # std of the target-policy smoothing noise (raw action units: m, rad)
   noise_clip: 0.02      # clip of that noise
   baseline_steps: 400   # gradient steps of each ablation baseline (scalar TD3+BC, regression); 0 skips them
@@ -64,17 +47,17 @@ filter:
 
 train_policy:
   variants: [all, filtered, filtered_mirror]  # the paper's three offline rows (any subset, in this order)
-  steps: 8000           # gradient steps of flow-matching BC per variant (in-RAM batches: ~5 ms a step on one idle core); calibrated with 150 demos: 4000 steps succeeded 20% (threaded 20%), 8000 30/60% (threaded 85/90%)
+  steps: 8000           # gradient steps of flow-matching BC per variant (in-RAM batches: ~5 ms a step on one idle core)
   batch_size: 256       # chunks per batch
   lr: 0.001             # Adam learning rate
   lr_schedule: cosine   # constant | cosine (decay to 0 over `steps`)
-  ema_decay: 0.999      # moving average of the weights, saved as the policy (0: the last iterate); calibration, picked lace over training seeds: last iterate 25-100%, average 30-100% (no clear narrowing)
+  ema_decay: 0.999      # moving average of the weights, saved as the policy (0: the last iterate)
   mirror_p: 0.5         # probability that a sample is mirrored (filtered_mirror)
   checkpoint_every: 500 # steps between checkpoints
 
 executor:
-  kind: receding        # receding (execute_steps of each chunk, then re-plan) | temporal_ensemble (ACT: re-plan every step, average the overlapping chunks) for evaluate; warmup and steer always run receding (the noise critic scores the chunk its ε produces); one calibration model threaded 15% of 20 episodes with the ensemble, 0% receding
-  execute_steps: 10     # receding horizon: actions executed per predicted chunk; calibrated: 5 (of H=10) made every pause in the demos a fixed point (BC threaded 0% of 20 episodes, 55% with 10)
+  kind: receding        # evaluate's executor: receding (execute_steps, then re-plan) | temporal_ensemble (ACT); warmup and steer always recede
+  execute_steps: 10     # receding horizon: actions executed per predicted chunk (<= chunk_len)
   ensemble_decay: 0.01  # temporal_ensemble: ACT's m (> 0 favours older chunks)
   jerk_weight: 0.0      # trajectory optimiser jerk weight (0 disables the optimiser)
 
@@ -88,12 +71,12 @@ warmup:
   episodes: 8           # rollouts of the best offline policy into the off-policy buffer
   realign_updates: 200  # critic re-alignment updates (backbone frozen, predictor untouched)
   workers: 2            # collector env workers
-  sigma: 1.0            # exploration std in noise space of these rollouts (1: the offline policy's own N(0, I)); tried: 0.3 (with steer.sigma 0.3 -> 0.1) made 2 of 8 warm-up rollouts succeed (0 at 1.0), steering still ended at 0%
+  sigma: 1.0            # exploration std in noise space of these rollouts (1: the offline policy's own N(0, I))
 
 steer:
   rounds: 6             # update rounds (each after `episodes_per_round` new episodes)
-  episodes_per_round: 4 # the paper's cadence: 12 episodes ...
-  updates_per_round: 50 # ... then 50 updates
+  episodes_per_round: 4 # new episodes between update rounds (the paper: 12)
+  updates_per_round: 50 # updates per round (the paper: 50)
   batch_slices: 16      # slices per update batch (half off-, half on-policy)
   slice_len: 20         # steps per slice (each step a chunk start; 2H gives most starts a full chunk)
   steps_per_batch: 50   # collector steps per env between replay extensions

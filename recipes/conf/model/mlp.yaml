@@ -1,9 +1,9 @@
-# The library's MLP chunk models (torchrl_grrl.modules.mlp_chunk) on state + privileged.
+# The library's MLPChunkModel (torchrl_grrl.modules.mlp_model) on state + privileged.
 kind: mlp               # model family: mlp | grrl
 hidden: [256, 256]      # hidden sizes of every MLP (flow velocity, critics, actor, noise nets)
 flow_steps: 10          # Euler steps of the flow policy
 noise_bound: 3.0        # tanh bound of the predicted noise (null: unbounded)
 actor_scale: 3.0        # TD3+BC actor range in normalised action units (±std multiples)
-relative_actions: measured  # wrist-pose targets relative to: measured (the measured pinch pose) | command (the last commanded pose, ("observation", "last_action")) | none (absolute); calibrated: measured picks the lace in ~40% of BC episodes, command and none in 0% (docs/reports/quick)
-command_features: false  # also read the last command minus the measured pose; calibrated: with it BC copied its last command (picked 0% of 20 episodes; 90-100% without)
+relative_actions: measured  # wrist-pose targets relative to: measured (the measured pinch pose) | command (the last command) | none (absolute)
+command_features: false  # also read the last command minus the measured pose
 critic_init_value: 0.0  # chunk critics start near value 0 (sparse success reward); null: default init

@@ -1,5 +1,4 @@
 # @package _global_
 # quick (default): config.yaml's values as they are -- state observations, MLP chunk models,
-# sizes that finish on a 2-core CPU in about 18 minutes (17.8 measured on an idle machine; 150 demos
-# with the forgiving grasp). Nothing to override.
+# sizes that finish on a 2-core CPU in about 18 minutes (docs/calibration-2026-12.md). Nothing to override.
 preset_name: quick      # names the run directory (runs/quick)
