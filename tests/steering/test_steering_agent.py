@@ -200,3 +200,48 @@ def test_steering_raises_success_over_the_frozen_policy(seed):
     assert 0.25 < frozen < 0.75, frozen  # the frozen BC policy is genuinely weak (bimodal)
     assert steered > frozen + 0.25, (frozen, steered)
     assert (half_sq <= beta + 0.5).float().mean() > 0.95
+
+
+class _LastHead(nn.Module):
+    """A chunk critic read at its full-chunk head: ``(obs, noise) -> [*B, atoms]`` (a tiny noise critic)."""
+
+    def __init__(self, critic):
+        super().__init__()
+        self.critic = critic
+
+    def forward(self, obs, noise):
+        return self.critic(obs, noise)[..., -1, :]
+
+
+def test_updater_state_round_trips_for_a_resume():
+    """SteeringUpdater.state_dict / load_state_dict carry the losses (weights, targets), the optimisers and the
+    update count: a fresh updater that loads them continues where the first one stopped."""
+    from torchrl_grrl.modules.mlp_chunk import MLPChunkActor
+
+    def build(seed):
+        torch.manual_seed(seed)
+        flow = Mod(MLPChunkFlow(OBS, A, H, hidden=(8,)), ["observation", "noise"], [CHUNK])
+        predictor = Mod(MLPChunkActor(OBS, A, H, hidden=(8,), bounded=False), ["observation"], ["noise"])
+        noise_critic = Mod(_LastHead(MLPChunkCritic(OBS, A, H, hidden=(8,))), ["observation", "noise"],
+                           ["noise_value_logits"])
+        critic = Mod(MLPChunkCritic(OBS, A, H, hidden=(8,)), ["observation", CHUNK], ["state_action_value_logits"])
+        losses = make_steering_losses(flow_policy=flow, noise_predictor=predictor, noise_critic=noise_critic,
+                                      qvalue_network=critic, gamma=0.9, support=CategoricalSupport())
+        return SteeringUpdater(*losses, lr=1e-3, tau=0.1)
+
+    first = build(0)
+    with torch.no_grad():
+        for loss in (first.qvalue_loss, first.distillation, first.steering):
+            for p in loss.parameters():
+                p.add_(0.25)
+    first.num_updates = 7
+    state = first.state_dict()
+    second = build(1)
+    second.load_state_dict(state)
+    assert second.num_updates == 7
+    for a, b in zip(state["losses"], second.state_dict()["losses"]):
+        assert a.keys() == b.keys()
+        for k in a:
+            if a[k].stride() and 0 in a[k].stride():
+                continue  # an expanded view of a shared buffer (constant)
+            assert torch.equal(a[k], b[k]), k

@@ -289,6 +289,24 @@ class SteeringUpdater:
         self.num_updates += 1
         return TensorDict(metrics)
 
+    def state_dict(self) -> dict:
+        """What resuming needs: the three losses (weights and targets), the three optimisers, the update count."""
+        return {
+            "losses": [loss.state_dict() for loss in (self.qvalue_loss, self.distillation, self.steering)],
+            "optim": [o.state_dict() for o in (self.critic_optim, self.noise_critic_optim, self.predictor_optim)],
+            "num_updates": self.num_updates,
+        }
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        """Restore :meth:`state_dict` (losses via :func:`~torchrl_grrl.objectives.load_loss_state`)."""
+        from torchrl_grrl.objectives import load_loss_state
+
+        for loss, sd in zip((self.qvalue_loss, self.distillation, self.steering), state_dict["losses"]):
+            load_loss_state(loss, sd)
+        for o, sd in zip((self.critic_optim, self.noise_critic_optim, self.predictor_optim), state_dict["optim"]):
+            o.load_state_dict(sd)
+        self.num_updates = state_dict["num_updates"]
+
     def round(self, sample, num_updates: int, *, update_actor: bool = True) -> TensorDict:
         """``num_updates`` steps on batches from ``sample()``; returns the mean metrics."""
         history = [self.step(sample(), update_actor=update_actor) for _ in range(num_updates)]

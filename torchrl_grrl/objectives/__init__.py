@@ -4,7 +4,7 @@ from torchrl_grrl.objectives.flow_bc import FlowMatchingChunkLoss
 from torchrl_grrl.objectives.noise_distillation import NoiseDistillationLoss
 from torchrl_grrl.objectives.steering import SteeringActorLoss
 from torchrl_grrl.objectives.td3_update import td3_update_step
-from torchrl_grrl.objectives.trained import load_trained_qvalue
+from torchrl_grrl.objectives.trained import load_loss_state, load_trained_qvalue
 
 __all__ = ["CategoricalTD3BCLoss", "FlowMatchingChunkLoss", "NoiseDistillationLoss", "SteeringActorLoss",
-           "load_trained_qvalue", "td3_update_step"]
+           "load_loss_state", "load_trained_qvalue", "td3_update_step"]

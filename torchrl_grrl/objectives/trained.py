@@ -4,6 +4,7 @@ TorchRL losses (TorchRL's ``TD3BCLoss``, :class:`~torchrl_grrl.objectives.Catego
 train a functional, stacked copy of their critic ensemble (``loss.qvalue_network_params``, one
 slice per member); the modules handed to the loss keep their initial weights. Copy the trained
 weights back with :func:`load_trained_qvalue` before scoring with the critic or saving it.
+:func:`load_loss_state` restores a loss's own ``state_dict`` (a resumed training).
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from collections.abc import Sequence
 import torch
 from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["load_trained_qvalue"]
+__all__ = ["load_loss_state", "load_trained_qvalue"]
 
 
 @torch.no_grad()
@@ -67,3 +68,25 @@ def load_trained_qvalue(loss, into: TensorDictModuleBase | Sequence[TensorDictMo
     module = copy.deepcopy(loss.qvalue_network) if into is None else into
     params[member].detach().to_module(module, inplace=True)
     return module
+
+
+@torch.no_grad()
+def load_loss_state(obj, state_dict: dict) -> None:
+    """``obj.load_state_dict(state_dict)``, tolerating the expanded (stride-0) views TorchRL losses keep
+    of shared buffers (e.g. a normaliser shared by every member of a critic ensemble: constant, so
+    skipped). Objects that are not modules (optimisers, schedulers) load as usual.
+
+    Raises:
+        KeyError: ``state_dict`` lacks an entry of ``obj`` (saved by a different model config?).
+    """
+    if not isinstance(obj, torch.nn.Module):
+        obj.load_state_dict(state_dict)
+        return
+    own = obj.state_dict(keep_vars=True)
+    missing = sorted(set(own) - set(state_dict))
+    if missing:
+        raise KeyError(f"checkpoint lacks {missing[:5]} (saved by a different model config?)")
+    for k, t in own.items():
+        if any(st == 0 for st in t.stride()) and t.numel() > 1:
+            continue  # a shared buffer (e.g. a normaliser) expanded over the ensemble: constant
+        t.data.copy_(state_dict[k])
