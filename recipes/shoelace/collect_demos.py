@@ -19,16 +19,10 @@ import multiprocessing as mp
 
 import torch
 
-from recipes.shoelace.common import (
-    add_last_action,
-    env_kwargs,
-    last_action_transform,
-    progress_bar,
-    run_dir,
-    stage_dir,
-    stage_main,
-    teleop_noise,
-)
+from recipes.shoelace.demos import dataset_path
+from recipes.shoelace.rollouts import add_last_action, env_kwargs, last_action_transform, teleop_noise
+from recipes.shoelace.rundir import stage_dir, stage_main
+from recipes.shoelace.training import progress_bar
 
 _WORKER = {}
 
@@ -69,10 +63,6 @@ def to_dataset_record(td, meta):
                "num_steps": T},
     )
     return traj, info
-
-
-def dataset_path(cfg):
-    return run_dir(cfg) / "collect_demos" / "demos"
 
 
 def run(cfg) -> dict:

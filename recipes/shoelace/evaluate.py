@@ -15,51 +15,10 @@ import json
 
 import torch
 
-from recipes.shoelace.common import (
-    env_facts,
-    make_executor,
-    read_done,
-    require_done,
-    run_dir,
-    run_episodes,
-    stage_dir,
-    stage_main,
-    summarize_records,
-    write_json_atomic,
-)
 from recipes.shoelace.models import load_model
-
-
-def save_frame_strip(frames: torch.Tensor, path, *, count: int = 8, title: str = "") -> None:
-    """``count`` evenly spaced frames ``[T, 3, H, W]`` side by side as one PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    idx = torch.linspace(0, frames.shape[0] - 1, min(count, frames.shape[0])).long()
-    fig, axes = plt.subplots(1, len(idx), figsize=(1.6 * len(idx), 1.9))
-    for ax, i in zip(list(axes) if len(idx) > 1 else [axes], idx.tolist()):
-        ax.imshow(frames[i].permute(1, 2, 0).numpy())
-        ax.set_title(f"t={i}", fontsize=7)
-        ax.axis("off")
-    fig.suptitle(title, fontsize=8)
-    fig.tight_layout()
-    tmp = str(path) + ".tmp.png"
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    import os
-
-    os.replace(tmp, path)
-
-
-def evaluate_policy(cfg, policy, facts, *, name: str, episodes: int, seed: int, frames_path=None) -> dict:
-    executor = make_executor(cfg, policy, facts)
-    records, frames = run_episodes(cfg, executor, episodes=episodes, seed=seed, workers=int(cfg.evaluate.workers),
-                                   desc=f"evaluate ({name})", keep_frames=frames_path is not None)
-    if frames is not None and frames_path is not None:
-        save_frame_strip(frames, frames_path, title=f"{name}: first evaluation episode")
-    return {"summary": summarize_records(records), "episodes": records}
+from recipes.shoelace.rollouts import env_facts, evaluate_policy
+from recipes.shoelace.rundir import require_done, run_dir, stage_dir, stage_main
+from torchrl_grrl.io import write_json_atomic
 
 
 def best_key(summary: dict, index: int) -> tuple:

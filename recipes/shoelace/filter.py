@@ -15,17 +15,12 @@ from __future__ import annotations
 
 import torch
 
-from recipes.shoelace.collect_demos import dataset_path
-from recipes.shoelace.common import require_done, run_dir, save_atomic, stage_dir, stage_main, write_json_atomic
+from recipes.shoelace.demos import dataset_path, keep_mask, teleop_rows
 from recipes.shoelace.models import load_model, with_instructions
-from recipes.shoelace.train_progress import teleop_rows
+from recipes.shoelace.rundir import require_done, run_dir, stage_dir, stage_main
+from torchrl_grrl.io import save_atomic, write_json_atomic
 
 MODELS = ("distributional", "scalar", "regression")
-
-
-def keep_mask(ds) -> torch.Tensor:
-    """``[N]`` bool: teleop rows the distributional filter keeps (the filtered BC data)."""
-    return teleop_rows(ds) & ~ds.annotation("suboptimal_distributional").clone()
 
 
 def example_trajectories(ds, k: int = 3) -> list[int]:

@@ -16,7 +16,8 @@ from __future__ import annotations
 import sys
 import time
 
-from recipes.shoelace.common import STAGES, load_config, run_stage, validate
+from recipes.shoelace.config import load_config, validate
+from recipes.shoelace.rundir import run_stage
 
 
 def stage_functions() -> dict:

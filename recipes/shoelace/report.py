@@ -13,18 +13,11 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
 
-from recipes.shoelace.common import (
-    STAGE_FLAG_NAMES,
-    STAGES,
-    read_done,
-    require_done,
-    run_dir,
-    stage_dir,
-    stage_main,
-    write_text_atomic,
-)
+from recipes.shoelace.config import STAGES
+from recipes.shoelace.rollouts import STAGE_FLAG_NAMES
+from recipes.shoelace.rundir import read_done, require_done, run_dir, stage_dir, stage_main
+from torchrl_grrl.io import savefig_atomic, write_text_atomic
 
 PAPER = {"all": 45.7, "filtered": 61.6, "filtered_mirror": 72.7, "steered": 83.3}
 ROW_NAMES = {
@@ -47,12 +40,8 @@ def _plt():
 
 
 def _save(fig, path):
-    import os
-
-    tmp = str(path) + ".tmp.png"
-    fig.savefig(tmp, dpi=110)
+    savefig_atomic(fig, path, dpi=110)
     _plt().close(fig)
-    os.replace(tmp, path)
 
 
 def stage_chart(rows: dict, path) -> None:

@@ -22,21 +22,11 @@ import json
 
 import torch
 
-from recipes.shoelace.common import (
-    load_if_exists,
-    make_logger,
-    restore_threads,
-    log_scalars,
-    require_done,
-    run_dir,
-    save_atomic,
-    stage_dir,
-    stage_main,
-    write_json_atomic,
-)
-from recipes.shoelace.evaluate import evaluate_policy
+from recipes.shoelace.rollouts import evaluate_policy, restore_threads
+from recipes.shoelace.rundir import load_batches, load_if_exists, require_done, run_dir, stage_dir, stage_main
 from recipes.shoelace.steering_setup import build_agent, collect_episodes, for_replay, make_collector, make_replay
-from recipes.shoelace.warmup import load_batches
+from recipes.shoelace.training import log_scalars, make_logger
+from torchrl_grrl.io import save_atomic, write_json_atomic
 
 
 def run(cfg) -> dict:

@@ -19,8 +19,10 @@ from dataclasses import dataclass
 
 import torch
 
-from recipes.shoelace.common import env_facts, make_batched_env, make_executor, progress_bar, read_done, run_dir
 from recipes.shoelace.models import load_model
+from recipes.shoelace.rollouts import env_facts, make_batched_env, make_executor
+from recipes.shoelace.rundir import read_done, run_dir
+from recipes.shoelace.training import progress_bar
 
 # what the replay keeps of a rollout step (the rest is executor bookkeeping or per-episode text)
 _KEEP = ["observation", "action", "noise", "stage_flags", "failure_code", "is_init", "collector",
@@ -39,13 +41,8 @@ class SteeringAgent:
     updater: object
 
     def state_dict(self) -> dict:
-        u = self.updater
-        return {
-            "losses": [l.state_dict() for l in self.losses],
-            "optim": [o.state_dict() for o in (u.critic_optim, u.noise_critic_optim, u.predictor_optim)],
-            "num_updates": u.num_updates,
-            "sigma_steps": int(self.steered_exploration_step()),
-        }
+        """The updater's state (:meth:`SteeringUpdater.state_dict`) plus the exploration's annealing frames."""
+        return {**self.updater.state_dict(), "sigma_steps": int(self.steered_exploration_step())}
 
     def steered_exploration_step(self) -> int:
         return int(getattr(self, "_frames", 0))
@@ -55,14 +52,7 @@ class SteeringAgent:
         self.steered.step(int(frames))
 
     def load_state_dict(self, sd: dict) -> None:
-        from recipes.shoelace.common import _load_state
-
-        for l, s in zip(self.losses, sd["losses"]):
-            _load_state(l, s)
-        u = self.updater
-        for o, s in zip((u.critic_optim, u.noise_critic_optim, u.predictor_optim), sd["optim"]):
-            o.load_state_dict(s)
-        u.num_updates = sd["num_updates"]
+        self.updater.load_state_dict(sd)
         frames = int(sd.get("sigma_steps", 0))
         if frames:
             self.step_exploration(frames)
@@ -121,7 +111,7 @@ def for_replay(batch, *, keep_text: bool = False):
 
 def finished_episodes(batch) -> list[dict]:
     """Episodes that ended in a ``[num_envs, T]`` collector batch, in order of completion."""
-    from recipes.shoelace.common import STAGE_FLAG_NAMES
+    from recipes.shoelace.rollouts import STAGE_FLAG_NAMES
 
     done = batch["next", "done"].squeeze(-1)
     out = []

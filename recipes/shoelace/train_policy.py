@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import torch
 
-from recipes.shoelace.collect_demos import dataset_path
-from recipes.shoelace.common import env_facts, make_logger, robot_symmetry, require_done, stage_dir, stage_main, train_loop
-from recipes.shoelace.filter import keep_mask
-from recipes.shoelace.models import NORM_CHUNK, build_model, dataset_transform, model_class
-from recipes.shoelace.train_progress import teleop_rows
+from recipes.shoelace.demos import dataset_path, keep_mask, teleop_rows
+from recipes.shoelace.models import build_model, dataset_transform, model_class, NORM_CHUNK
+from recipes.shoelace.rollouts import env_facts, robot_symmetry
+from recipes.shoelace.rundir import require_done, stage_dir, stage_main
+from recipes.shoelace.training import make_logger, train_loop
 
 
 def make_bc_sampler(cfg, ds, variant: str):

@@ -13,23 +13,12 @@ from __future__ import annotations
 
 import torch
 
-from recipes.shoelace.collect_demos import dataset_path
-from recipes.shoelace.common import (
-    env_facts,
-    make_logger,
-    require_done,
-    save_atomic,
-    stage_dir,
-    stage_main,
-    train_loop,
-)
-from recipes.shoelace.models import OBS_KEYS, build_model, dataset_transform
-
-
-def teleop_rows(ds) -> torch.Tensor:
-    """``[N]`` bool: rows of teleoperated trajectories (not hindsight copies)."""
-    src = torch.tensor([m.source == "teleop" for m in ds.metadata])
-    return src[ds.data["episode"].clone()]
+from recipes.shoelace.demos import dataset_path, teleop_rows
+from recipes.shoelace.models import build_model, dataset_transform, OBS_KEYS
+from recipes.shoelace.rollouts import env_facts
+from recipes.shoelace.rundir import require_done, stage_dir, stage_main
+from recipes.shoelace.training import make_logger, train_loop
+from torchrl_grrl.io import save_atomic
 
 
 def build_fitted_model(cfg, ds, facts):

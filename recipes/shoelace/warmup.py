@@ -13,25 +13,13 @@ Outputs ``<run>/warmup/rollouts/batch_*.pt`` (resumable per batch), ``agent.pt``
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import torch
 
-from recipes.shoelace.common import (
-    load_if_exists,
-    make_logger,
-    restore_threads,
-    require_done,
-    save_atomic,
-    stage_dir,
-    stage_main,
-    train_loop,
-)
+from recipes.shoelace.rollouts import restore_threads
+from recipes.shoelace.rundir import load_batches, require_done, stage_dir, stage_main
 from recipes.shoelace.steering_setup import build_agent, collect_episodes, for_replay, make_collector, make_replay
-
-
-def load_batches(folder: Path) -> list:
-    return [torch.load(p, weights_only=False) for p in sorted(folder.glob("batch_*.pt"))]
+from recipes.shoelace.training import make_logger, train_loop
+from torchrl_grrl.io import save_atomic
 
 
 def run(cfg) -> dict:

@@ -6,8 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from recipes.shoelace import common, pipeline
-from recipes.shoelace.common import ConfigError, load_config, run_stage, validate, wilson
+from recipes.shoelace import pipeline, rundir
+from recipes.shoelace.config import ConfigError, load_config, STAGES, validate
+from recipes.shoelace.rollouts import wilson
+from recipes.shoelace.rundir import run_stage
+from recipes.shoelace.training import train_loop
 
 from recipes_helpers import tiny
 
@@ -16,7 +19,7 @@ def test_quick_is_the_default_and_validates():
     cfg = validate(load_config([]))
     assert cfg.preset_name == "quick" and cfg.run.name == "quick"
     assert cfg.model.kind == "mlp" and cfg.env.pixels is False
-    assert list(cfg.stages) == list(common.STAGES)
+    assert list(cfg.stages) == list(STAGES)
 
 
 def test_full_preset_composes_validates_and_builds_the_grrl_model():
@@ -91,10 +94,10 @@ def _dummy_stages(calls):
     def make(stage):
         def fn(cfg):
             calls.append(stage)
-            (common.stage_dir(cfg, stage) / "out.txt").write_text(stage)
+            (rundir.stage_dir(cfg, stage) / "out.txt").write_text(stage)
             return {"line": f"{stage} ran"}
         return fn
-    return {s: make(s) for s in common.STAGES}
+    return {s: make(s) for s in STAGES}
 
 
 def test_pipeline_skips_done_stages_and_redoes_forced_ones_and_their_successors(tmp_path, monkeypatch):
@@ -102,18 +105,18 @@ def test_pipeline_skips_done_stages_and_redoes_forced_ones_and_their_successors(
     monkeypatch.setattr(pipeline, "stage_functions", lambda: _dummy_stages(calls))
     cfg = validate(load_config(tiny(tmp_path)))
     pipeline.run_pipeline(cfg)
-    assert calls == list(common.STAGES)
-    for s in common.STAGES:
+    assert calls == list(STAGES)
+    for s in STAGES:
         info = json.loads((tmp_path / "tiny" / s / "done.json").read_text())
         assert info["line"] == f"{s} ran"
     calls.clear()
     again = pipeline.run_pipeline(cfg)  # the same config object: the first run must not have changed it
     assert calls == [] and all(i["skipped"] for i in again["stages"].values())  # all done: nothing reruns
     pipeline.run_pipeline(validate(load_config(tiny(tmp_path, "force=[filter]"))))
-    assert calls == list(common.STAGES[common.STAGES.index("filter"):])
+    assert calls == list(STAGES[STAGES.index("filter"):])
     calls.clear()
     pipeline.run_pipeline(validate(load_config(tiny(tmp_path, "force=true"))))
-    assert calls == list(common.STAGES)
+    assert calls == list(STAGES)
 
 
 def test_a_done_stage_with_a_changed_config_is_refused(tmp_path):
@@ -157,18 +160,18 @@ def test_train_loop_resumes_after_an_interruption_exactly(tmp_path):
         return step
 
     ref, ref_opt = make()
-    common.train_loop(desc="ref", steps=10, step_fn=step_fn(ref, ref_opt, []), state={"m": ref, "o": ref_opt},
+    train_loop(desc="ref", steps=10, step_fn=step_fn(ref, ref_opt, []), state={"m": ref, "o": ref_opt},
                       ckpt_path=tmp_path / "ref.pt", checkpoint_every=3, logger=Logger())
     net, opt = make()
     calls = []
     with pytest.raises(KeyboardInterrupt):
-        common.train_loop(desc="run", steps=10, step_fn=step_fn(net, opt, calls, stop_at=7),
+        train_loop(desc="run", steps=10, step_fn=step_fn(net, opt, calls, stop_at=7),
                           state={"m": net, "o": opt}, ckpt_path=tmp_path / "run.pt", checkpoint_every=3,
                           logger=Logger())
     assert calls == list(range(7))
     net, opt = make()  # a fresh process: nothing but the checkpoint survives
     calls = []
-    common.train_loop(desc="run", steps=10, step_fn=step_fn(net, opt, calls), state={"m": net, "o": opt},
+    train_loop(desc="run", steps=10, step_fn=step_fn(net, opt, calls), state={"m": net, "o": opt},
                       ckpt_path=tmp_path / "run.pt", checkpoint_every=3, logger=Logger())
     assert calls == [6, 7, 8, 9]  # resumed from the step-6 checkpoint: lost only steps 6 and 7's progress
     for a, b in zip(ref.parameters(), net.parameters()):
@@ -205,7 +208,7 @@ def test_make_executor_builds_the_configured_kind_and_steering_forces_receding()
     import torch
     from tensordict.nn import TensorDictModule
 
-    from recipes.shoelace.common import make_executor
+    from recipes.shoelace.rollouts import make_executor
     from torchrl_grrl.deploy import RecedingHorizonExecutor, TemporalEnsembleExecutor
 
     policy = TensorDictModule(lambda o, n: o[..., None, :3].expand(-1, 10, 3) + 0 * n,
@@ -224,7 +227,7 @@ def test_run_episodes_gives_the_process_its_configured_threads_back(tmp_path, mo
     import torchrl
     from tensordict.nn import TensorDictModule
 
-    from recipes.shoelace.common import env_facts, make_executor, run_episodes
+    from recipes.shoelace.rollouts import env_facts, make_executor, run_episodes
 
     monkeypatch.setattr(torchrl, "_THREAD_POOL_INIT", 4)  # as on a machine with 4 cores
     cfg = validate(load_config(tiny(tmp_path, "task.max_steps=3", "torch_threads=1")))
@@ -244,7 +247,7 @@ def test_run_episodes_gives_the_process_its_configured_threads_back(tmp_path, mo
 def test_eyelet_clearance_reaches_the_simulated_scene():
     from bytemini import make_env
 
-    from recipes.shoelace.common import task_config
+    from recipes.shoelace.rollouts import task_config
 
     cfg = validate(load_config(["task.eyelet_radius=0.014", "task.eyelet_pitch=0.036", "task.grasp_capture=0.02"]))
     config = task_config(cfg)

@@ -4,8 +4,9 @@ import json
 import pytest
 import torch
 
-from recipes.shoelace import collect_demos, common, filter as filter_stage, pipeline, train_progress
-from recipes.shoelace.common import load_config, run_stage, validate
+from recipes.shoelace import collect_demos, demos, filter as filter_stage, pipeline, train_progress
+from recipes.shoelace.config import load_config, STAGES, validate
+from recipes.shoelace.rundir import run_stage
 
 from recipes_helpers import tiny
 
@@ -16,7 +17,7 @@ def test_first_stages_produce_their_outputs_and_resume(tmp_path):
     run_stage(cfg, "collect_demos", collect_demos.run, skip_done=True)
     from torchrl_grrl.data import TrajectoryDataset
 
-    ds = TrajectoryDataset(collect_demos.dataset_path(cfg))
+    ds = TrajectoryDataset(demos.dataset_path(cfg))
     teleop = [m for m in ds.metadata if m.source == "teleop"]
     assert len(teleop) == 2 and all(m.labels_known for m in teleop)
     assert ds.data["next", "done"][ds.traj_start + ds.traj_length - 1].all()  # every trajectory ends done
@@ -28,7 +29,7 @@ def test_first_stages_produce_their_outputs_and_resume(tmp_path):
     ck = torch.load(out / "checkpoint.pt", weights_only=False)
     assert ck["step"] == cfg.train_progress.steps
     run_stage(cfg, "filter", filter_stage.run, skip_done=True)
-    ds = TrajectoryDataset(collect_demos.dataset_path(cfg))
+    ds = TrajectoryDataset(demos.dataset_path(cfg))
     rho = ds.annotation("progress_distributional")
     assert rho.shape == (len(ds),) and bool(((rho >= 0) & (rho <= 1)).all())
     table = json.loads((tmp_path / "tiny" / "filter" / "filter_quality.json").read_text())["models"]
@@ -42,7 +43,7 @@ def test_the_whole_pipeline_end_to_end(tmp_path):
     cfg = validate(load_config(tiny(tmp_path)))
     result = pipeline.run_pipeline(cfg)
     run = tmp_path / "tiny"
-    for stage in common.STAGES:
+    for stage in STAGES:
         assert (run / stage / "done.json").is_file(), stage
     for v in cfg.train_policy.variants:
         assert (run / "train_policy" / v / "policy_model.pt").is_file()
@@ -79,7 +80,7 @@ def test_the_whole_pipeline_end_to_end(tmp_path):
     from recipes.shoelace.train_policy import make_bc_sampler
 
     mirror_p, cfg.train_policy.mirror_p = cfg.train_policy.mirror_p, 1.0
-    sample, _ = make_bc_sampler(cfg, TrajectoryDataset(collect_demos.dataset_path(cfg)), "filtered_mirror")
+    sample, _ = make_bc_sampler(cfg, TrajectoryDataset(demos.dataset_path(cfg)), "filtered_mirror")
     batch = sample()
     torch.testing.assert_close(batch["vla_action", "chunk"][:, 0], batch["action"])
     cfg.train_policy.mirror_p = mirror_p
@@ -106,7 +107,7 @@ def test_the_full_preset_code_path_runs_with_a_tiny_transformer_and_cameras(tmp_
     assert cfg.model.kind == "grrl" and cfg.env.pixels
     pipeline.run_pipeline(cfg)
     run = tmp_path / "full_tiny"
-    for stage in common.STAGES:
+    for stage in STAGES:
         assert (run / stage / "done.json").is_file(), stage
     text = (run / "report" / "report.md").read_text()
     assert "frames_steered.png" in text and "state-only" not in text

@@ -1,0 +1,275 @@
+"""Envs, executors and rollouts: the configured simulator, the chunk executors, episodes and their statistics.
+
+The robot's facts (cameras, failure codes, stage names, the action layout's rotation-vector blocks,
+the mirror map) come from :mod:`bytemini`.
+"""
+from __future__ import annotations
+
+import math
+from functools import partial
+
+import torch
+
+from bytemini import ACTION_STATE_PAIRS, FAILURE_CODES, STAGE_NAMES
+
+from recipes.shoelace.training import progress_bar
+from torchrl_grrl.io import savefig_atomic
+
+#: per-episode outcome columns: the robot's first four stage flags, then the task's success
+STAGE_FLAG_NAMES = (*STAGE_NAMES[:4], "success")
+#: the action's rotation-vector blocks (the trajectory optimiser interpolates them as rotations):
+#: bytemini's pose pairs list each arm's pinch position, then its rotation vector
+ROTATION_VECTORS = [[a for a, _ in ACTION_STATE_PAIRS[6 * arm + 3: 6 * arm + 6]] for arm in range(2)]
+
+
+def task_config(cfg):
+    from bytemini import TaskConfig
+    from bytemini.scene import SceneGeometry
+
+    t = cfg.task
+    geometry = SceneGeometry(eyelet_radius=float(t.eyelet_radius), eyelet_pitch=float(t.eyelet_pitch))
+    return TaskConfig(difficulty=float(t.difficulty), target_eyelets=tuple(t.target_eyelets),
+                      target_ends=tuple(t.target_ends), max_steps=int(t.max_steps), geometry=geometry,
+                      grasp_capture=float(t.grasp_capture))
+
+
+def teleop_noise(cfg):
+    from bytemini.teleop import TeleopNoise
+
+    n = cfg.teleop
+    return TeleopNoise(hesitation_prob=n.hesitation_prob, hesitation_steps=tuple(n.hesitation_steps),
+                       speed_range=tuple(n.speed_range), jitter=n.jitter, miss_prob=n.miss_prob,
+                       miss_offset=n.miss_offset, drop_prob=n.drop_prob, fail_prob=n.fail_prob)
+
+
+def env_kwargs(cfg) -> dict:
+    kw = dict(config=task_config(cfg), pixels=bool(cfg.env.pixels))
+    if cfg.env.pixels:
+        kw.update(cameras=tuple(cfg.env.cameras), image_size=int(cfg.env.image_size))
+    return kw
+
+
+def _make_worker_env(threads: int, **kwargs):
+    torch.set_num_threads(threads)
+    from bytemini import make_env
+
+    return make_env(**kwargs)
+
+
+#: the previous step's action as an observation (NaN on the first step): what the robot was commanded
+LAST_ACTION_KEY = ("observation", "last_action")
+
+
+def last_action_transform():
+    """TorchRL's ``LastAction`` writing :data:`LAST_ACTION_KEY` (NaN after a reset)."""
+    from torchrl.envs.transforms import LastAction
+
+    return LastAction(out_keys=[LAST_ACTION_KEY], default="nan")
+
+
+def add_last_action(td):
+    """The :data:`LAST_ACTION_KEY` columns an env with :func:`last_action_transform` would have written,
+    for one recorded episode ``[T]`` (root: the previous action, NaN at ``t=0``; ``"next"``: the action)."""
+    action = td.get("action")
+    prev = torch.cat([torch.full_like(action[:1], float("nan")), action[:-1]])
+    return td.set(LAST_ACTION_KEY, prev).set(("next", *LAST_ACTION_KEY), action.clone())
+
+
+def robot_symmetry():
+    """The robot's published mirror symmetry plus :data:`LAST_ACTION_KEY` (mirrored like the action)."""
+    from bytemini.symmetry import make_symmetry
+
+    from torchrl_grrl.data import Symmetry
+
+    sym = make_symmetry()
+    return Symmetry(vectors={**sym.vectors, LAST_ACTION_KEY: sym.vectors["action"]},
+                    camera_pairs=sym.camera_pairs, word_pairs=sym.word_pairs)
+
+
+def make_batched_env(cfg, workers: int, seed: int):
+    """``workers`` simulator processes (``ParallelEnv``; ``SerialEnv`` for 1) with ``InitTracker`` and the
+    last action in the observation."""
+    from torchrl.envs import Compose, EnvCreator, InitTracker, ParallelEnv, SerialEnv, TransformedEnv
+
+    fn = partial(_make_worker_env, 1, **env_kwargs(cfg))
+    base = ParallelEnv(workers, EnvCreator(fn), mp_start_method="spawn") if workers > 1 else SerialEnv(1, fn)
+    env = TransformedEnv(base, Compose(InitTracker(), last_action_transform()))
+    env.set_seed(seed)
+    return env
+
+
+def env_facts(cfg) -> dict:
+    """Sizes, bounds and instruction vocabulary of the configured env (one throw-away instance)."""
+    from bytemini import make_env
+
+    env = make_env(**env_kwargs(cfg))
+    try:
+        facts = dict(
+            state_dim=env.sim.state_dim,
+            privileged_dim=env.sim.privileged_dim,
+            action_dim=env.sim.action_dim,
+            low=env.action_spec.low.clone(),
+            high=env.action_spec.high.clone(),
+            cameras=tuple(cfg.env.cameras) if cfg.env.pixels else (),
+            image_size=(int(cfg.env.image_size),) * 2,
+            instructions=[env.sim.instruction_text(e, k) for e in cfg.task.target_ends for k in cfg.task.target_eyelets],
+        )
+    finally:
+        env.close()
+    return facts
+
+
+def on_device(module, device):
+    """``module`` run on ``device`` for CPU envs: inputs moved there, outputs moved back."""
+    from tensordict.nn import TensorDictModuleBase
+
+    device = torch.device(device)
+    if device.type == "cpu":
+        return module
+
+    class OnDevice(TensorDictModuleBase):
+        def __init__(self):
+            super().__init__()
+            self.module = module
+            self.in_keys, self.out_keys = list(module.in_keys), list(module.out_keys)
+
+        def forward(self, td):
+            present = [k for k in self.in_keys if k in td.keys(True)]
+            out = self.module(td.select(*present).to(device))
+            for k in self.out_keys:
+                if k in out.keys(True):
+                    td.set(k, out.get(k).to(td.device or "cpu"))
+            return td
+
+    return OnDevice()
+
+
+def make_executor(cfg, policy, facts, kind: str | None = None):
+    """Receding-horizon execution of the policy's chunks, or ACT-style temporal ensembling
+    (``kind``, default ``executor.kind``), plus the trajectory optimiser when ``jerk_weight > 0``."""
+    from torchrl_grrl.deploy import RecedingHorizonExecutor, TrajectoryOptimizer
+
+    H, A = int(cfg.chunk_len), facts["action_dim"]
+    optimizer = None
+    if cfg.executor.jerk_weight > 0:
+        optimizer = TrajectoryOptimizer(H, A, jerk_weight=float(cfg.executor.jerk_weight), low=facts["low"],
+                                        high=facts["high"], rotation_vectors=ROTATION_VECTORS)
+    if (kind or cfg.executor.kind) == "temporal_ensemble":
+        from torchrl_grrl.deploy import TemporalEnsembleExecutor
+
+        return TemporalEnsembleExecutor(on_device(policy, cfg.device), horizon=H, action_dim=A,
+                                        decay=float(cfg.executor.ensemble_decay), optimizer=optimizer)
+    return RecedingHorizonExecutor(on_device(policy, cfg.device), horizon=H, action_dim=A, execute_steps=int(cfg.executor.execute_steps),
+                                   optimizer=optimizer)
+
+
+def episode_records(rollout) -> list[dict]:
+    """Per-env first-episode outcome of a ``[num_envs, T]`` rollout: stage flags, success, length, failure."""
+    done = rollout["next", "done"].squeeze(-1)  # [N, T]
+    out = []
+    for i in range(done.shape[0]):
+        idx = torch.nonzero(done[i]).flatten()
+        end = int(idx[0]) if len(idx) else done.shape[1] - 1
+        flags = rollout["next", "stage_flags"][i, end].tolist()
+        success = bool(rollout["next", "reward"][i, : end + 1].sum() > 0)
+        rec = {n: bool(f) for n, f in zip(STAGE_FLAG_NAMES[:4], flags[:4])}
+        rec.update(success=success, length=end + 1, finished=bool(len(idx)),
+                   failure=FAILURE_CODES.get(int(rollout["next", "failure_code"][i, end].item()), "?"))
+        out.append(rec)
+    return out
+
+
+@torch.no_grad()
+def run_episodes(cfg, executor, *, episodes: int, seed: int, workers: int, desc: str, keep_frames: bool = False):
+    """``episodes`` episodes of ``executor`` on ``workers`` parallel envs seeded from ``seed``.
+
+    Rounds of ``workers`` episodes; round ``r`` seeds its envs with ``seed + r * workers`` so the
+    same ``seed`` gives the same layouts for every policy. Deterministic exploration mode.
+    Returns ``(records, frames)``; ``frames`` holds the head-camera images of the first episode
+    (pixel mode and ``keep_frames`` only).
+    """
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    workers = min(workers, episodes)
+    env = make_batched_env(cfg, workers, seed)
+    records, frames = [], None
+    bar = progress_bar(episodes, desc)
+    try:
+        r = 0
+        while len(records) < episodes:
+            env.set_seed(seed + r * workers)
+            with set_exploration_type(ExplorationType.DETERMINISTIC):
+                ro = env.rollout(int(cfg.task.max_steps), executor, break_when_any_done=False,
+                                 break_when_all_done=True)
+            recs = episode_records(ro)[: episodes - len(records)]
+            if keep_frames and frames is None and cfg.env.pixels:
+                cam = cfg.env.cameras[0]
+                frames = ro["next", "observation", "image", cam][0, : recs[0]["length"]].clone()
+            records += recs
+            bar.update(len(recs))
+            r += 1
+    finally:
+        bar.close()
+        env.close()
+        restore_threads(cfg)
+    return records, frames
+
+
+def restore_threads(cfg) -> None:
+    """Set ``torch_threads`` again after a ParallelEnv or collector closed.
+
+    TorchRL's batched envs give their workers' threads back to the main process when they close
+    (``torch.set_num_threads(min(initial, current + num_workers))``): training after that ran
+    with two threads on a loaded 2-core machine, and the critic re-alignment slowed from ~0.2 s
+    to ~4 s per update."""
+    torch.set_num_threads(int(cfg.torch_threads))
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion ``k / n`` (95% by default)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def summarize_records(records: list[dict]) -> dict:
+    """Per-stage rates with Wilson 95% intervals."""
+    n = len(records)
+    out = {"episodes": n}
+    for name in STAGE_FLAG_NAMES:
+        k = sum(bool(r[name]) for r in records)
+        lo, hi = wilson(k, n)
+        out[name] = {"rate": k / n if n else 0.0, "count": k, "ci95": [lo, hi]}
+    return out
+
+
+def save_frame_strip(frames: torch.Tensor, path, *, count: int = 8, title: str = "") -> None:
+    """``count`` evenly spaced frames ``[T, 3, H, W]`` side by side as one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    idx = torch.linspace(0, frames.shape[0] - 1, min(count, frames.shape[0])).long()
+    fig, axes = plt.subplots(1, len(idx), figsize=(1.6 * len(idx), 1.9))
+    for ax, i in zip(list(axes) if len(idx) > 1 else [axes], idx.tolist()):
+        ax.imshow(frames[i].permute(1, 2, 0).numpy())
+        ax.set_title(f"t={i}", fontsize=7)
+        ax.axis("off")
+    fig.suptitle(title, fontsize=8)
+    fig.tight_layout()
+    savefig_atomic(fig, path, dpi=100)
+    plt.close(fig)
+
+
+def evaluate_policy(cfg, policy, facts, *, name: str, episodes: int, seed: int, frames_path=None) -> dict:
+    executor = make_executor(cfg, policy, facts)
+    records, frames = run_episodes(cfg, executor, episodes=episodes, seed=seed, workers=int(cfg.evaluate.workers),
+                                   desc=f"evaluate ({name})", keep_frames=frames_path is not None)
+    if frames is not None and frames_path is not None:
+        save_frame_strip(frames, frames_path, title=f"{name}: first evaluation episode")
+    return {"summary": summarize_records(records), "episodes": records}

@@ -1,0 +1,158 @@
+"""The run directory: one folder per stage, ``<run.root>/<run.name>/<stage>/``, and the stage runner.
+
+A stage is *done* when its ``done.json`` exists. ``done.json`` is written atomically after every
+other output of the stage, and records the stage's summary and the fingerprint of the config
+sections it depends on (a later run with different values for them is refused instead of silently
+reusing stale outputs; pass ``force=[stage]`` to redo it). Every file goes through the library's
+atomic writers (:mod:`torchrl_grrl.io`).
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from recipes.shoelace.config import ConfigError, forced_stages, load_config, STAGES, validate
+from torchrl_grrl.io import write_json_atomic
+
+# config sections each stage's outputs depend on (upstream sections are added)
+_OWN_SECTIONS = {
+    "collect_demos": ["env", "task", "teleop", "collect_demos", "seed"],
+    "train_progress": ["model", "chunk_len", "num_atoms", "gamma", "train_progress"],
+    "filter": ["filter"],
+    "train_policy": ["train_policy"],
+    "evaluate": ["executor", "evaluate"],
+    "warmup": ["warmup"],
+    "steer": ["steer"],
+    "report": [],
+}
+# settings that change how fast a stage runs, not what it produces
+_NEUTRAL = {"workers", "checkpoint_every", "device", "torch_threads"}
+
+
+def run_dir(cfg) -> Path:
+    return Path(cfg.run.root) / cfg.run.name
+
+
+def stage_dir(cfg, stage: str) -> Path:
+    d = run_dir(cfg) / stage
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def done_path(cfg, stage: str) -> Path:
+    return run_dir(cfg) / stage / "done.json"
+
+
+def read_done(cfg, stage: str) -> dict | None:
+    p = done_path(cfg, stage)
+    if not p.is_file():
+        return None
+    with open(p) as f:
+        return json.load(f)
+
+
+def require_done(cfg, stage: str, needed_by: str) -> dict:
+    info = read_done(cfg, stage)
+    if info is None:
+        raise FileNotFoundError(
+            f"{needed_by}: stage '{stage}' has not finished in {run_dir(cfg)} "
+            f"(run `python -m recipes.shoelace.{stage}` or the pipeline first)."
+        )
+    return info
+
+
+def _strip(node):
+    if isinstance(node, dict):
+        return {k: _strip(v) for k, v in node.items() if k not in _NEUTRAL}
+    return node
+
+
+def fingerprint(cfg, stage: str) -> dict:
+    """The config sections ``stage``'s outputs depend on (its own and every upstream stage's)."""
+    sections: list[str] = []
+    for s in STAGES[: STAGES.index(stage) + 1]:
+        sections += _OWN_SECTIONS[s]
+    container = OmegaConf.to_container(cfg, resolve=True)
+    return {k: _strip(container[k]) for k in sections if k in container}
+
+
+def _flat(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_mismatch(cfg, stage: str, info: dict) -> list[str]:
+    old, new = _flat(info.get("config", {})), _flat(fingerprint(cfg, stage))
+    return [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+
+
+def load_if_exists(path: Path):
+    path = Path(path)
+    return torch.load(path, weights_only=False) if path.is_file() else None
+
+
+
+def load_batches(folder: Path) -> list:
+    """The rollout batches ``batch_*.pt`` saved in ``folder``, in order (warm-up and steering rollouts)."""
+    return [torch.load(p, weights_only=False) for p in sorted(folder.glob("batch_*.pt"))]
+
+
+def run_stage(cfg, stage: str, fn: Callable[[DictConfig], dict], *, skip_done: bool = False,
+              force: bool = False) -> dict:
+    """Run ``fn(cfg) -> summary`` for ``stage`` and mark it done (atomically, after its outputs).
+
+    With ``skip_done`` a finished stage is not rerun (the pipeline), unless forced (``force=True`` or
+    listed in ``cfg.force``); a finished stage
+    whose config sections changed is refused. A stage run on its own always reruns (it resumes from
+    its checkpoints when they exist, or starts over when forced).
+    """
+    info = read_done(cfg, stage)
+    forced = force or stage in forced_stages(cfg)
+    if info is not None and not forced:
+        diff = config_mismatch(cfg, stage, info)
+        if diff:
+            raise ConfigError(
+                f"stage '{stage}' in {run_dir(cfg)} was made with a different config ({'; '.join(diff[:6])}); "
+                f"pass force=[{stage}] to redo it (and the stages after it), or choose another run.name."
+            )
+        if skip_done:
+            print(f"[{stage}] skipped: done ({info.get('line', '')})", flush=True)
+            return {**info, "skipped": True}
+    if forced or info is not None:
+        # redo from scratch: outputs and checkpoints of this stage go
+        import shutil
+
+        d = run_dir(cfg) / stage
+        if d.exists():
+            shutil.rmtree(d)
+    torch.set_num_threads(int(cfg.torch_threads))
+    torch.manual_seed(int(cfg.seed) + STAGES.index(stage))
+    t0 = time.perf_counter()
+    summary = fn(cfg)
+    wall = time.perf_counter() - t0
+    line = summary.pop("line", "")
+    command = f"python -m recipes.shoelace.{Path(sys.argv[0]).stem} " + " ".join(sys.argv[1:])
+    info = {"stage": stage, "line": line, "wall_s": round(wall, 1), "summary": summary, "command": command.strip(),
+            "config": fingerprint(cfg, stage), "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    write_json_atomic(done_path(cfg, stage), info)
+    print(f"[{stage}] {line} ({wall:.0f}s)", flush=True)
+    return info
+
+
+def stage_main(stage: str, fn: Callable[[DictConfig], dict], argv=None) -> dict:
+    """``python -m recipes.shoelace.<stage> [key=value ...]``: compose, validate, run one stage."""
+    cfg = validate(load_config(list(sys.argv[1:] if argv is None else argv)))
+    return run_stage(cfg, stage, fn)
+
+
