@@ -3,12 +3,15 @@
 * :mod:`.dataset`: on-disk TED datasets with trajectory metadata, atomic writes.
 * :mod:`.hindsight`: sparse terminal-success rewards, hindsight failures.
 * :mod:`.progress`: progress scoring, the δ-drop filter, the filtered sampler.
-* :mod:`.progress_baselines`: regression and scalar TD3+BC progress baselines.
+* :mod:`.progress_baselines`: training of the regression and scalar TD3+BC progress baselines
+  (their networks: :mod:`torchrl_grrl.modules.mlp_chunk`).
+* :mod:`.actions`: relative actions (index pairs from the robot), chunks of stored rows.
 * :mod:`.filter_quality`: precision / recall / F1 / AUROC, the progress plot.
 * :mod:`.symmetry` / :mod:`.mirror`: the mirror interface and MirrorTransform.
 * :mod:`.replay`: off-/on-policy replay with policy-version tags.
 * :mod:`.synthetic`: a state-only demonstrator with labelled mistakes.
 """
+from torchrl_grrl.data.actions import episode_chunks, RelativeActions
 from torchrl_grrl.data.dataset import (
     AttachInstruction,
     DatasetSpecError,
@@ -40,6 +43,8 @@ from torchrl_grrl.data.replay import DualReplayBuffer, MarkSliceEnds, ON_POLICY_
 from torchrl_grrl.data.symmetry import SignedPermutation, Symmetry
 
 __all__ = [
+    "RelativeActions",
+    "episode_chunks",
     "AttachInstruction",
     "DatasetSpecError",
     "EPISODE_KEY",
