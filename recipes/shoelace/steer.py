@@ -22,21 +22,11 @@ import json
 
 import torch
 
-from recipes.shoelace.common import (
-    load_if_exists,
-    make_logger,
-    restore_threads,
-    log_scalars,
-    require_done,
-    run_dir,
-    save_atomic,
-    stage_dir,
-    stage_main,
-    write_json_atomic,
-)
-from recipes.shoelace.evaluate import evaluate_policy
+from recipes.shoelace.rollouts import evaluate_policy, restore_threads
+from recipes.shoelace.rundir import load_batches, load_if_exists, require_done, run_dir, stage_dir, stage_main
 from recipes.shoelace.steering_setup import build_agent, collect_episodes, for_replay, make_collector, make_replay
-from recipes.shoelace.warmup import load_batches
+from recipes.shoelace.training import log_scalars, make_logger
+from torchrl_grrl.io import save_atomic, write_json_atomic
 
 
 def run(cfg) -> dict:
@@ -76,7 +66,7 @@ def run(cfg) -> dict:
 
     def on_batch(batch, recs):
         version = 1 + state["rounds_done"]  # version 0 is the offline policy of the warm-up
-        data = for_replay(batch, keep_text=cfg.model.kind == "grrl").cpu()
+        data = for_replay(batch, keep_text=agent.policy_model.reads_instruction).cpu()
         save_atomic({"data": data, "version": version, "episodes": recs}, rollouts / f"batch_{state['batches']:05d}.pt")
         replay.extend(data, policy_version=version)
         state["batches"] += 1
