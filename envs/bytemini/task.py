@@ -1391,6 +1391,34 @@ class ShoeLacingSim:
         return obs
 
     # -- info for planners and tests ------------------------------------------------
+    def base_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """The base's world position ``(x, y, 0)`` and rotation matrix (fresh arrays)."""
+        c = self.m.ctrl
+        return c.base_pose(self.data, c.base_q)
+
+    def base_yaw(self) -> float:
+        """The base's world yaw (rad, odometry)."""
+        return float(self.data.qpos[self.m.ctrl.base_q][2])
+
+    def pinch_pose_base(self) -> tuple[np.ndarray, np.ndarray]:
+        """Both pinch points in the base frame: positions ``[2, 3]``, rotation matrices ``[2, 3, 3]``."""
+        return self.m.ctrl.pinch_pose_base(self.data)
+
+    def pinch_position(self, arm: int) -> np.ndarray:
+        """World position of gripper ``arm``'s pinch point (0 left, 1 right; a copy)."""
+        return self.data.site_xpos[self.m.ctrl.site[arm]].copy()
+
+    def shoe_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """World position of the shoe's origin and its rotation matrix (copies)."""
+        d, b = self.data, self.m.shoe_body
+        return d.xpos[b].copy(), d.xmat[b].reshape(3, 3).copy()
+
+    @property
+    def num_lace_bodies(self) -> int:
+        """Lace bodies (links), left tip to right tip; the held positions of
+        :meth:`privileged_info` index them."""
+        return self.m.nb
+
     def privileged_info(self) -> dict:
         """World-frame facts for the scripted teleoperator (not observations)."""
         d, mm = self.data, self.m

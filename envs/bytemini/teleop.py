@@ -51,6 +51,7 @@ metadata dict.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import IntEnum
 
 import numpy as np
 import torch
@@ -61,7 +62,7 @@ from .controller import mat_to_rotvec
 from .task import POLICY_DT
 from .torchrl_env import ShoeLacingEnv
 
-__all__ = ["TeleopNoise", "ScriptedTeleoperator", "collect_episode", "LABEL_CODES", "OPTIMAL_CODES", "LABEL_KEY", "REASON_KEY"]
+__all__ = ["TeleopNoise", "ScriptedTeleoperator", "collect_episode", "Label", "LABEL_CODES", "OPTIMAL_CODES", "LABEL_KEY", "REASON_KEY"]
 
 #: per-step ground truth "this step is suboptimal" (bool ``[T, 1]``), the key
 #: ``torchrl_grrl.data.dataset`` stores as its ground-truth label column
@@ -69,25 +70,33 @@ LABEL_KEY = "suboptimal_label"
 #: per-step reason code (int64 ``[T, 1]``), see :data:`LABEL_CODES`
 REASON_KEY = "suboptimal_reason"
 
-#: Per-step label reason codes (0 = optimal).
-LABEL_CODES = {
-    0: "optimal",
-    1: "hesitation",
-    2: "jitter",
-    3: "missed_insertion",
-    4: "retry_backoff",
-    5: "dropped",
-    6: "regrasp",
-    7: "unrecoverable",
-    8: "missed_grasp",
-    9: "loose_pull",
-    10: "move_shoe",
-}
+class Label(IntEnum):
+    """Per-step label reason codes (the integers the datasets store; 0 = optimal)."""
+
+    OPTIMAL = 0
+    HESITATION = 1
+    JITTER = 2
+    MISSED_INSERTION = 3
+    RETRY_BACKOFF = 4
+    DROPPED = 5
+    REGRASP = 6
+    UNRECOVERABLE = 7
+    MISSED_GRASP = 8
+    LOOSE_PULL = 9
+    MOVE_SHOE = 10
+
+
+#: The code table as data files and metadata carry it: ``{code: name}``
+#: (plain ints, lower-case names), derived from :class:`Label`.
+LABEL_CODES = {int(c): c.name.lower() for c in Label}
 #: Reason codes of optimal steps (``LABEL_KEY`` is False): plain progress, and
 #: the steps that pull a far shoe near or straighten a turned one (needed by
 #: the layout, not a mistake; a code of their own so that they can be found).
-OPTIMAL_CODES = (0, 10)
+OPTIMAL_CODES = (int(Label.OPTIMAL), int(Label.MOVE_SHOE))
 _OPTIMAL = frozenset(OPTIMAL_CODES)
+#: the codes a failed attempt's steps may carry before :meth:`ScriptedTeleoperator._retry`
+#: relabels them (progress, tremor, moving the shoe)
+_RELABELLED = (Label.OPTIMAL, Label.JITTER, Label.MOVE_SHOE)
 
 
 @dataclass(frozen=True)
@@ -197,22 +206,22 @@ class ScriptedTeleoperator:
         self.env, self.sim = env, env.sim
         self._td = env.reset(options=options)
         self._steps: list[TensorDict] = []
-        self._labels: list[int] = []
+        self._labels: list[Label] = []
         self._retry_keyframes: list[int] = []
         self._done = False
         self._shoe_moved = {"pull": False, "turn": False}
         self._jit = np.zeros((2, 3))
         self._base_cmd = np.zeros(3)
         sim = self.sim
-        home = sim.m.ctrl.pinch_pose_base(sim.data)[0]
-        p0, Rb = sim.m.ctrl.base_pose(sim.data, sim.m.ctrl.base_q)
-        self.hands = [_Hand(p0 + Rb @ home[a], float(sim.data.qpos[sim.m.ctrl.base_q][2])) for a in range(2)]
+        home = sim.pinch_pose_base()[0]
+        p0, Rb = sim.base_pose()
+        self.hands = [_Hand(p0 + Rb @ home[a], sim.base_yaw()) for a in range(2)]
         self._home_base = home.copy()
         self.fail_now = self.rng.uniform() < self.noise.fail_prob
         try:
             self._script()
             for _ in range(60):  # let the lace come to rest
-                self._emit(0)
+                self._emit(Label.OPTIMAL)
         except _Abort:
             pass
         td = torch.stack(self._steps, 0)
@@ -242,8 +251,8 @@ class ScriptedTeleoperator:
 
     def _action(self) -> np.ndarray:
         sim = self.sim
-        p0, Rb = sim.m.ctrl.base_pose(sim.data, sim.m.ctrl.base_q)
-        base_yaw = float(sim.data.qpos[sim.m.ctrl.base_q][2])
+        p0, Rb = sim.base_pose()
+        base_yaw = sim.base_yaw()
         a = np.zeros(17)
         for k, h in enumerate(self.hands):
             a[7 * k : 7 * k + 3] = Rb.T @ (h.pos + self._jit[k] - p0)
@@ -259,7 +268,7 @@ class ScriptedTeleoperator:
         if n.jitter > 0:
             self._jit = 0.8 * self._jit + 0.6 * self.rng.normal(0, n.jitter, (2, 3))
             if label in _OPTIMAL and np.abs(self._jit).max() > n.jitter_label:
-                label = 2
+                label = Label.JITTER
         action = torch.as_tensor(self._action(), dtype=torch.float32)
         td = self.env.step(self._td.set("action", action))
         self._steps.append(td.clone())
@@ -270,21 +279,21 @@ class ScriptedTeleoperator:
             raise _Abort
         self._td = step_mdp(td)
 
-    def _retry(self, attempt_start: int, code: int) -> None:
+    def _retry(self, attempt_start: int, code: Label) -> None:
         """Mark a retry keyframe here; the failed attempt's steps become ``code``."""
         k = len(self._steps)
         for i in range(attempt_start, k):
-            if self._labels[i] in (0, 2, 10):
+            if self._labels[i] in _RELABELLED:
                 self._labels[i] = code
         self._retry_keyframes.append(k)
 
-    def _hesitate(self, label_if_any: int = 1) -> None:
+    def _hesitate(self, label_if_any: Label = Label.HESITATION) -> None:
         n = self.noise
         if n.hesitation_prob > 0 and self.rng.uniform() < n.hesitation_prob:
             for _ in range(int(self.rng.integers(*n.hesitation_steps))):
                 self._emit(label_if_any)
 
-    def _move(self, targets: dict, duration: float, label: int = 0, hesitate: bool = True) -> None:
+    def _move(self, targets: dict, duration: float, label: Label = Label.OPTIMAL, hesitate: bool = True) -> None:
         """Move hands ``{arm: (pos, yaw, grip)}`` with a smooth profile."""
         if hesitate:
             self._hesitate()
@@ -302,19 +311,18 @@ class ScriptedTeleoperator:
                 h.grip = g if g is not None else h.grip
             self._emit(label)
 
-    def _wait(self, steps: int, label: int = 0) -> None:
+    def _wait(self, steps: int, label: Label = Label.OPTIMAL) -> None:
         for _ in range(steps):
             self._emit(label)
 
-    def _settle(self, arm: int, label: int = 0, tol: float = 0.002, max_steps: int = 25) -> None:
+    def _settle(self, arm: int, label: Label = Label.OPTIMAL, tol: float = 0.002, max_steps: int = 25) -> None:
         """Hold still until the pinch point has caught up with the hand command.
 
         The arm lags a fast move by up to ~1 cm; closing the jaws before it
         has arrived grasps above a lace lying low (a missed grasp).
         """
-        site = self.sim.m.ctrl.site[arm]
         for _ in range(max_steps):
-            if np.linalg.norm(self.sim.data.site_xpos[site] - self.hands[arm].pos) < tol:
+            if np.linalg.norm(self.sim.pinch_position(arm) - self.hands[arm].pos) < tol:
                 return
             self._emit(label)
 
@@ -328,7 +336,7 @@ class ScriptedTeleoperator:
         return kp if e == 0 else kp[::-1]
 
     def _end_piece_bodies(self, e: int, pieces) -> list:
-        nb = self.sim.m.nb
+        nb = self.sim.num_lace_bodies
         return [p if e == 0 else nb - 1 - p for p in pieces]
 
     # -- the task ------------------------------------------------------------------
@@ -349,9 +357,8 @@ class ScriptedTeleoperator:
             self._move_shoe(shoe_pull, shoe_turn)
         # 1. turn to face a rotated shoe, then drive so that it sits at a
         # comfortable spot in front of the base
-        shoe = sim.data.xpos[sim.m.shoe_body]
-        R_shoe = sim.data.xmat[sim.m.shoe_body].reshape(3, 3)
-        base_yaw = float(sim.data.qpos[sim.m.ctrl.base_q][2])
+        R_shoe = sim.shoe_pose()[1]
+        base_yaw = sim.base_yaw()
         turn = _wrap(float(np.arctan2(R_shoe[1, 0], R_shoe[0, 0])) - base_yaw)
         if abs(turn) > self.face_tol:
             wz = 0.4
@@ -359,7 +366,8 @@ class ScriptedTeleoperator:
             self._ride_along(int(np.ceil(abs(turn) / (wz * POLICY_DT))))
             self._base_cmd = np.zeros(3)
             self._ride_along(8)
-        p0, Rb = sim.m.ctrl.base_pose(sim.data, sim.m.ctrl.base_q)
+        p0, Rb = sim.base_pose()
+        shoe = sim.shoe_pose()[0]  # where it is now, after the base turned
         rel = Rb.T @ (shoe - p0)
         goal = np.array([0.47, 0.0])
         if sim.layout.get("crossed_ends") is not None or shoe_pull or shoe_turn:
@@ -389,12 +397,12 @@ class ScriptedTeleoperator:
         # 5. pull tight, put down, let go
         self._pull_and_put_down(rec, ins, e, T)
 
-    def _ride_along(self, steps: int, label: int = 0) -> None:
+    def _ride_along(self, steps: int, label: Label = Label.OPTIMAL) -> None:
         """Steps of the base command with the hands holding their home pose in the base frame."""
         sim = self.sim
         for _ in range(steps):
-            p0, Rb = sim.m.ctrl.base_pose(sim.data, sim.m.ctrl.base_q)
-            base_yaw = float(sim.data.qpos[sim.m.ctrl.base_q][2])
+            p0, Rb = sim.base_pose()
+            base_yaw = sim.base_yaw()
             for a in range(2):
                 self.hands[a].pos = p0 + Rb @ self._home_base[a]
                 self.hands[a].yaw = base_yaw
@@ -403,9 +411,8 @@ class ScriptedTeleoperator:
     # -- moving the shoe -------------------------------------------------------------
     def _shoe_pose(self):
         """World position and yaw of the shoe."""
-        sim = self.sim
-        R = sim.data.xmat[sim.m.shoe_body].reshape(3, 3)
-        return sim.data.xpos[sim.m.shoe_body].copy(), float(np.arctan2(R[1, 0], R[0, 0]))
+        pos, R = self.sim.shoe_pose()
+        return pos, float(np.arctan2(R[1, 0], R[0, 0]))
 
     def _base_x_max(self) -> float:
         """The farthest base x the table edge lets the operator drive to (the torso front is the base origin)."""
@@ -416,16 +423,16 @@ class ScriptedTeleoperator:
         ``shoe_at`` (after facing it), or turned by more than ``turn_tol``."""
         sim = self.sim
         shoe, yaw = self._shoe_pose()
-        base_yaw = float(sim.data.qpos[sim.m.ctrl.base_q][2])
+        base_yaw = sim.base_yaw()
         turn = abs(_wrap(yaw - base_yaw)) > self.turn_tol
         face = yaw if abs(_wrap(yaw - base_yaw)) > self.face_tol and not turn else base_yaw
         pull = shoe[0] - self.shoe_at * np.cos(face) > self._base_x_max()
         return bool(pull), bool(turn)
 
-    def _drive_to(self, goal_world: np.ndarray, label: int) -> None:
+    def _drive_to(self, goal_world: np.ndarray, label: Label) -> None:
         """Drive the base (no turn) to a world x-y position, x capped by the table edge."""
         sim = self.sim
-        p0, Rb = sim.m.ctrl.base_pose(sim.data, sim.m.ctrl.base_q)
+        p0, Rb = sim.base_pose()
         goal = np.array([min(goal_world[0], self._base_x_max()), goal_world[1], 0.0])
         err = (Rb.T @ (goal - p0))[:2]
         if np.linalg.norm(err) > 0.02:
@@ -436,10 +443,10 @@ class ScriptedTeleoperator:
             self._base_cmd = np.zeros(3)
             self._ride_along(8, label)
 
-    def _grasp_tab(self, arm: int, label: int) -> bool:
+    def _grasp_tab(self, arm: int, label: Label) -> bool:
         """Grasp the heel tab top-down, jaws across it (along the shoe's x axis)."""
         sim = self.sim
-        base_yaw = float(sim.data.qpos[sim.m.ctrl.base_q][2])
+        base_yaw = sim.base_yaw()
         side = 1.0 if arm == 0 else -1.0
         for attempt in range(self.max_attempts):
             t0 = len(self._steps)
@@ -459,9 +466,9 @@ class ScriptedTeleoperator:
             self._wait(6, label)
             if self._info()["held_shoe"][arm]:
                 return True
-            self._retry(t0, 8)
-            self._let_go(arm, 6)
-            label = 6
+            self._retry(t0, Label.MISSED_GRASP)
+            self._let_go(arm, Label.REGRASP)
+            label = Label.REGRASP
         return False
 
     def _move_shoe(self, pull: bool, turn: bool) -> None:
@@ -474,15 +481,15 @@ class ScriptedTeleoperator:
         where it lies), straightened to face the base; then it lets go and
         returns home. Labelled ``move_shoe`` (optimal).
         """
-        sim, label = self.sim, 10
+        sim, label = self.sim, Label.MOVE_SHOE
         self._shoe_moved = {"pull": pull, "turn": turn}
         shoe, yaw = self._shoe_pose()
-        p0, Rb = sim.m.ctrl.base_pose(sim.data, sim.m.ctrl.base_q)
+        p0, Rb = sim.base_pose()
         tab = self._info()["heel_tab"]
         # drive so that the tab sits tab_reach ahead of the base
         self._drive_to(p0 + Rb @ np.array([(Rb.T @ (tab - p0))[0] - self.tab_reach, 0.0, 0.0]), label)
-        p0, Rb = sim.m.ctrl.base_pose(sim.data, sim.m.ctrl.base_q)
-        base_yaw = float(sim.data.qpos[sim.m.ctrl.base_q][2])
+        p0, Rb = sim.base_pose()
+        base_yaw = sim.base_yaw()
         tab_rel = Rb.T @ (self._info()["heel_tab"] - p0)
         arm = 0 if tab_rel[1] > 0 else 1
         if not self._grasp_tab(arm, label):
@@ -515,8 +522,8 @@ class ScriptedTeleoperator:
         # let go, lift, back home
         self._move({arm: (h.pos, h.yaw, 1.0)}, 0.3, label, hesitate=False)
         self._move({arm: (h.pos + np.array([0.0, 0.0, 0.08]), h.yaw, 1.0)}, 0.4, label, hesitate=False)
-        p0, Rb = sim.m.ctrl.base_pose(sim.data, sim.m.ctrl.base_q)
-        base_yaw = float(sim.data.qpos[sim.m.ctrl.base_q][2])
+        p0, Rb = sim.base_pose()
+        base_yaw = sim.base_yaw()
         self._move({arm: (p0 + Rb @ self._home_base[arm], base_yaw, 1.0)}, 0.7, label, hesitate=False)
 
     def _grasp_point(self, e: int):
@@ -528,7 +535,7 @@ class ScriptedTeleoperator:
         yaw = float(np.arctan2(-u[1], -u[0]))  # gripper x toward the tip
         return p, yaw
 
-    def _pick(self, arm: int, e: int, label: int = 0) -> None:
+    def _pick(self, arm: int, e: int, label: Label = Label.OPTIMAL) -> None:
         top = self.sim.geom.table_top
         for attempt in range(self.max_attempts):
             t0 = len(self._steps)
@@ -547,17 +554,17 @@ class ScriptedTeleoperator:
                 self._move({arm: (self.hands[arm].pos + np.array([0, 0, 0.08]), None, 0.0)}, 0.7, label, hesitate=False)
                 return
             # missed the grasp: open, back up, retry
-            self._retry(t0, 8)
-            self._move({arm: (self.hands[arm].pos + np.array([0, 0, 0.05]), None, 1.0)}, 0.5, 6, hesitate=False)
-            label = 6
+            self._retry(t0, Label.MISSED_GRASP)
+            self._move({arm: (self.hands[arm].pos + np.array([0, 0, 0.05]), None, 1.0)}, 0.5, Label.REGRASP, hesitate=False)
+            label = Label.REGRASP
         self._give_up()
 
     def _fumble(self, arm: int) -> None:
         """Unrecoverable: the operator flings the end away and gives up."""
         h = self.hands[arm]
         out = h.pos + np.array([-0.05, 0.25 if arm == 0 else -0.25, 0.05])
-        self._move({arm: (out, h.yaw, 0.0)}, 0.6, 7, hesitate=False)
-        self._move({arm: (out, h.yaw, 1.0)}, 0.2, 7, hesitate=False)
+        self._move({arm: (out, h.yaw, 0.0)}, 0.6, Label.UNRECOVERABLE, hesitate=False)
+        self._move({arm: (out, h.yaw, 1.0)}, 0.2, Label.UNRECOVERABLE, hesitate=False)
         self._give_up()
 
     def _give_up(self) -> None:
@@ -573,7 +580,7 @@ class ScriptedTeleoperator:
         for a in range(2):
             if not (threaded and held[a] >= 0):
                 self.hands[a].grip = 1.0
-        self._wait(30, 7)
+        self._wait(30, Label.UNRECOVERABLE)
         raise _Abort
 
     def _insert(self, arm: int, e: int, T: int) -> None:
@@ -595,7 +602,7 @@ class ScriptedTeleoperator:
         self._move({arm: (far, yaw, 0.0)}, 0.7)
         # ... then line up just outside it
         self._move({arm: (pre, yaw, 0.0)}, 0.6)
-        label = 0
+        label = Label.OPTIMAL
         for attempt in range(self.max_attempts):
             # close the loop on the observed tip: cancel its offset from the axis
             for _ in range(3):
@@ -616,11 +623,11 @@ class ScriptedTeleoperator:
                 side = np.cross(n, [0.0, 0.0, 1.0])
                 ang = self.rng.uniform(0.25 * np.pi, 0.75 * np.pi)
                 aim = self.noise.miss_offset * (np.cos(ang) * side + np.sin(ang) * np.array([0, 0, 1.0]))
-                self._move({arm: (start + aim, yaw, 0.0)}, 0.3, 3, hesitate=False)
+                self._move({arm: (start + aim, yaw, 0.0)}, 0.3, Label.MISSED_INSERTION, hesitate=False)
             # the tip ends tip_past beyond the plane: short of the opposite row
             push = start + n * (0.015 + self.tip_past) + aim
-            self._move({arm: (push, yaw, 0.0)}, 1.0, 3 if miss else label)
-            self._wait(4, 3 if miss else label)
+            self._move({arm: (push, yaw, 0.0)}, 1.0, Label.MISSED_INSERTION if miss else label)
+            self._wait(4, Label.MISSED_INSERTION if miss else label)
             if self._info()["end_counts"][e, T] == 1:
                 # through, but the tip may have stopped short of where the
                 # receiver takes it (against the lace lying inside): push on
@@ -639,11 +646,11 @@ class ScriptedTeleoperator:
                 if through and (past >= self.take_at - 0.005 or attempt == self.max_attempts - 1):
                     return
             # missed: back off along the axis and retry
-            self._retry(t0, 3)
-            self._move({arm: (start - n * 0.03, yaw, 0.0)}, 0.8, 4, hesitate=False)
-            self._move({arm: (start, yaw, 0.0)}, 0.5, 4, hesitate=False)
+            self._retry(t0, Label.MISSED_INSERTION)
+            self._move({arm: (start - n * 0.03, yaw, 0.0)}, 0.8, Label.RETRY_BACKOFF, hesitate=False)
+            self._move({arm: (start, yaw, 0.0)}, 0.5, Label.RETRY_BACKOFF, hesitate=False)
             self._maybe_regrasp(arm, e)
-            label = 4
+            label = Label.RETRY_BACKOFF
         self._give_up()
 
     def _tip_past(self, e: int, T: int) -> float:
@@ -654,17 +661,17 @@ class ScriptedTeleoperator:
     def _maybe_drop(self, arm: int, e: int) -> None:
         if self.noise.drop_prob > 0 and self.rng.uniform() < self.noise.drop_prob:
             h = self.hands[arm]
-            self._move({arm: (h.pos, h.yaw, 1.0)}, 0.2, 5, hesitate=False)
-            self._wait(15, 5)
-            self._retry(len(self._steps), 5)
-            self._move({arm: (h.pos + np.array([0, 0, 0.04]), h.yaw, 1.0)}, 0.4, 6, hesitate=False)
-            self._pick(arm, e, label=6)
+            self._move({arm: (h.pos, h.yaw, 1.0)}, 0.2, Label.DROPPED, hesitate=False)
+            self._wait(15, Label.DROPPED)
+            self._retry(len(self._steps), Label.DROPPED)
+            self._move({arm: (h.pos + np.array([0, 0, 0.04]), h.yaw, 1.0)}, 0.4, Label.REGRASP, hesitate=False)
+            self._pick(arm, e, label=Label.REGRASP)
 
     def _maybe_regrasp(self, arm: int, e: int) -> None:
         held = self._info()["held"][arm]
         if held < 0 or held not in self._end_piece_bodies(e, range(0, 4)):
-            self._move({arm: (self.hands[arm].pos + np.array([0, 0, 0.04]), None, 1.0)}, 0.4, 6, hesitate=False)
-            self._pick(arm, e, label=6)
+            self._move({arm: (self.hands[arm].pos + np.array([0, 0, 0.04]), None, 1.0)}, 0.4, Label.REGRASP, hesitate=False)
+            self._pick(arm, e, label=Label.REGRASP)
 
     def _take_point(self, e: int, c: np.ndarray, n: np.ndarray, at: float | None = None) -> np.ndarray:
         """The point of the end ``at`` (default ``take_at``) past the eyelet plane (or its tip)."""
@@ -677,7 +684,7 @@ class ScriptedTeleoperator:
                 return pts[i] + t * (pts[i + 1] - pts[i])
         return pts[0]
 
-    def _take(self, rec: int, e: int, T: int, label: int, attempt: int = 0) -> bool:
+    def _take(self, rec: int, e: int, T: int, label: Label, attempt: int = 0) -> bool:
         """One attempt of the receiver at taking the end past the target eyelet.
 
         A retry takes it a little farther out (``take_step`` per attempt), away
@@ -700,28 +707,28 @@ class ScriptedTeleoperator:
         # counts), not another part of the lace lying under the jaws
         return bool(held >= 0 and held in self._end_piece_bodies(e, range(0, 5)))
 
-    def _let_go(self, arm: int, label: int) -> None:
+    def _let_go(self, arm: int, label: Label) -> None:
         """Open and lift clear (a missed or a failed grasp)."""
         self._move({arm: (self.hands[arm].pos + np.array([0, 0, 0.05]), None, 1.0)}, 0.5, label, hesitate=False)
 
     def _receive(self, rec: int, ins: int, e: int, T: int) -> None:
-        label = 0
+        label = Label.OPTIMAL
         for attempt in range(self.max_attempts):
             t0 = len(self._steps)
             if self._take(rec, e, T, label, attempt):
                 break
-            self._retry(t0, 8)
-            self._let_go(rec, 6)
-            label = 6
+            self._retry(t0, Label.MISSED_GRASP)
+            self._let_go(rec, Label.REGRASP)
+            label = Label.REGRASP
         else:
             self._give_up()
         # the inserter lets go and retreats
         n = self._info()["ring_normals"][T]
         h = self.hands[ins]
-        self._move({ins: (h.pos, h.yaw, 1.0)}, 0.3, 0, hesitate=False)
-        self._move({ins: (h.pos + np.array([0, 0, 0.08]) - n * 0.03, h.yaw, 1.0)}, 0.8, 0, hesitate=False)
+        self._move({ins: (h.pos, h.yaw, 1.0)}, 0.3, Label.OPTIMAL, hesitate=False)
+        self._move({ins: (h.pos + np.array([0, 0, 0.08]) - n * 0.03, h.yaw, 1.0)}, 0.8, Label.OPTIMAL, hesitate=False)
 
-    def _pull(self, rec: int, T: int, label: int) -> None:
+    def _pull(self, rec: int, T: int, label: Label) -> None:
         """Pull the held end up, then inward and up, until the lace is tight.
 
         Closed-loop on the env's own slack measure (the arc test of "pulled
@@ -734,7 +741,7 @@ class ScriptedTeleoperator:
         sim = self.sim
         info = self._info()
         n = info["ring_normals"][T]
-        shoe0 = sim.data.xpos[sim.m.shoe_body][:2].copy()
+        shoe0 = sim.shoe_pose()[0][:2]
         h = self.hands[rec]
         # up first (the tip must clear the opposite row), then inward and up
         self._move({rec: (h.pos + np.array([0, 0, 0.05]), h.yaw, 0.0)}, 0.6, label)
@@ -749,13 +756,13 @@ class ScriptedTeleoperator:
                 return
             slack.append(s)
             stalled = len(slack) >= 3 and slack[-3] - s < 2 * self.pull_progress
-            dragged = np.linalg.norm(sim.data.xpos[sim.m.shoe_body][:2] - shoe0) > self.pull_drag
+            dragged = np.linalg.norm(sim.shoe_pose()[0][:2] - shoe0) > self.pull_drag
             if stalled and (sim.stages[3] or dragged):
                 return
 
     def _pull_and_put_down(self, rec: int, ins: int, e: int, T: int) -> None:
         sim = self.sim
-        puller, label = rec, 0
+        puller, label = rec, Label.OPTIMAL
         for attempt in range(self.max_pull_attempts):
             t0 = len(self._steps)
             self._pull(puller, T, label)
@@ -765,13 +772,13 @@ class ScriptedTeleoperator:
             # just past the eyelet, the puller lets go, and the new one pulls.
             # (Letting go first would leave a threaded lace nobody holds: it
             # comes to rest, which ends the episode as a success.)
-            self._retry(t0, 9)
-            label, other = 6, 1 - puller
+            self._retry(t0, Label.LOOSE_PULL)
+            label, other = Label.REGRASP, 1 - puller
             for k in range(self.max_attempts):
                 t1 = len(self._steps)
                 if self._take(other, e, T, label, k):
                     break
-                self._retry(t1, 8)
+                self._retry(t1, Label.MISSED_GRASP)
                 self._let_go(other, label)
             else:
                 self._give_up()
