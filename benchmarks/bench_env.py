@@ -103,7 +103,8 @@ def run_paired(env, actions):
 
 def profile_breakdown(env, actions):
     """Mean microseconds per step of the parts of a state-only env step (see the module doc)."""
-    import bytemini.task as task_mod
+    import bytemini.loop as loop_mod
+    import bytemini.native.loop as native_loop_mod
 
     sim = env.sim
     acc = dict(total=0.0, env_step=0.0, sim_step=0.0, set_action=0.0, advance=0.0, ticks=0.0, task_obs=0.0, mj_step=0.0)
@@ -126,10 +127,10 @@ def profile_breakdown(env, actions):
     wrap(sim, "step", "sim_step")
     wrap(sim, "set_action", "set_action")
     wrap(sim, "advance", "advance")
-    wrap(sim, "_control_tick", "ticks")  # the Python path only
+    wrap(sim._python_loop, "control_tick", "ticks")  # the Python path only
     wrap(sim, "_after_step", "task_obs")
 
-    class _TimedMujoco:  # the module's mujoco, with mj_step timed
+    class _TimedMujoco:  # the loop modules' mujoco, with mj_step timed
         def __getattr__(self, n):
             return getattr(mujoco, n)
 
@@ -139,7 +140,7 @@ def profile_breakdown(env, actions):
             mujoco.mj_step(m, d, n)
             acc["mj_step"] += pc() - t
 
-    task_mod.mujoco = _TimedMujoco()
+    loop_mod.mujoco = native_loop_mod.mujoco = _TimedMujoco()
     try:
         r_t, scratch = [], {}
         sig = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -165,7 +166,7 @@ def profile_breakdown(env, actions):
             mujoco.mj_step(m, d2, sim.substeps)
             r_t.append(pc() - t2)
     finally:
-        task_mod.mujoco = mujoco
+        loop_mod.mujoco = native_loop_mod.mujoco = mujoco
         for obj, name, old in saved:
             if old is None:
                 del obj.__dict__[name]

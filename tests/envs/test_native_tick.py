@@ -38,7 +38,7 @@ def _record(env, native_on, **kw):
     sim = env.sim
     sim.use_native = native_on
     rows, calls = [], {"native": 0, "grasp_ticks": 0}
-    step, reset, ug = sim.step, sim.reset, sim._update_grasps
+    step, reset, ug = sim.step, sim.reset, sim.grasps.update
 
     def rec(obs):
         d = sim.data
@@ -57,11 +57,11 @@ def _record(env, native_on, **kw):
         rec(obs)
         return obs
 
-    def counted_grasps():
+    def counted_grasps(*a):
         calls["grasp_ticks"] += 1
-        return ug()
+        return ug(*a)
 
-    sim.step, sim.reset, sim._update_grasps = rec_step, rec_reset, counted_grasps
+    sim.step, sim.reset, sim.grasps.update = rec_step, rec_reset, counted_grasps
     nt_cls_advance = native.NativeTick.advance
 
     def counted_advance(self, *a):
@@ -73,7 +73,7 @@ def _record(env, native_on, **kw):
         td, meta = collect_episode(env, **kw)
     finally:
         native.NativeTick.advance = nt_cls_advance
-        del sim.step, sim.reset, sim._update_grasps
+        del sim.step, sim.reset, sim.grasps.update
     return rows, calls, meta
 
 
@@ -285,7 +285,7 @@ def test_bad_state_check_matches_the_python_path(fresh_native, how):
         else:
             d.qvel[5] = 200.0  # at the limit: fine
         obs, reward, term, trunc = sim._after_step()
-        return sim.failure, term, trunc, obs["state"].copy(), obs["privileged"].copy(), sim._kp.copy()
+        return sim.failure, term, trunc, obs["state"].copy(), obs["privileged"].copy(), sim.lace.kp.copy()
 
     a, b = run(False), run(True)
     assert a[:3] == b[:3] and (a[0] == 3) == (how != "fine")
@@ -299,17 +299,17 @@ def _bits(x):
 
 def _numpy_cross(sim, kp, prev_total, prev_tip):
     """The numpy code of _after_step's crossing counts (the Python path)."""
-    sigma = sim._crossings(kp)
+    sigma = sim.lace.crossings(kp)
     total = sigma.sum(1)
     tip = sigma[:, 0] + sigma[:, -1]
     d_total, d_tip = total - prev_total, tip - prev_tip
     tunnel = bool(((d_total != 0) & (d_total != d_tip)).any())
-    ends = sim._count_ends(sigma)
-    return sigma, total, tip, ends, list(sim._lower_piece), tunnel
+    ends = sim.lace.count_ends(sigma)
+    return sigma, total, tip, ends, list(sim.lace.lower_piece), tunnel
 
 
 def _native_cross(sim, nt, kp, prev_total, prev_tip):
-    rel, s = sim._ring_sides(kp)
+    rel, s = sim.lace.ring_sides(kp)
     R, P = s.shape[0], s.shape[1] - 1
     cb = np.empty(R * P + 4 * R)
     r = nt.cross(rel, s, sim.geom.num_eyelets, sim.geom.eyelet_radius, prev_total, prev_tip, cb)
@@ -325,7 +325,7 @@ def _cross_cases(sim, n, seed=0):
     ring centres, near the rims, on the ring planes (sides exactly 0), every
     keypoint on a plane; previous counts in {-1, -0.0, 0, 1}."""
     rng = np.random.default_rng(seed)
-    kp0, c, nrm = sim._kp.copy(), sim._ring_c, sim._ring_n
+    kp0, c, nrm = sim.lace.kp.copy(), sim.lace.ring_c, sim.lace.ring_n
     rad = sim.geom.eyelet_radius
     R = len(c)
     for k in range(n):
@@ -347,12 +347,12 @@ def _cross_cases(sim, n, seed=0):
 
 @needs_cc
 def test_native_crossing_counts_are_bitwise_the_numpy_ones(fresh_native):
-    """bm_cross (tick.c) against _crossings / _count_ends and the tunnelling
+    """bm_cross (tick.c) against LaceTopology.crossings / count_ends and the tunnelling
     check: the same sigma (-0.0 included), totals, tip pieces, end counts,
     lower pieces and tunnel flag over many polylines."""
     sim = ShoeLacingSim(seed=3)
     sim.reset()
-    nt = sim._native_tick()
+    nt = sim._native_loop.tick()
     assert nt is not None
     done = crossing = minus_zero = 0
     for kp, pt, pp in _cross_cases(sim, 600):
@@ -376,7 +376,7 @@ def test_native_crossing_rim_entries_go_to_numpy(fresh_native, monkeypatch):
     numpy branch gives the same steps as the C one."""
     sim = ShoeLacingSim(seed=3)
     sim.reset()
-    nt = sim._native_tick()
+    nt = sim._native_loop.tick()
     rad = sim.geom.eyelet_radius
     rng = np.random.default_rng(0)
     for _ in range(100000):  # a point on the rim where the orders disagree
@@ -389,7 +389,7 @@ def test_native_crossing_rim_entries_go_to_numpy(fresh_native, monkeypatch):
             break
     else:
         pytest.fail("no rim point found")
-    R, P1 = len(sim._ring_c), len(sim._kp)
+    R, P1 = len(sim.lace.ring_c), len(sim.lace.kp)
     rel = np.zeros((R, P1, 3))
     rel[:, :, 2] = 1.0
     rel[2, 4] = rel[2, 5] = x  # piece 4 crosses ring 2's plane at x
@@ -423,7 +423,7 @@ def test_the_crossing_comparison_catches_a_lost_minus_zero(fresh_native, monkeyp
     monkeypatch.setattr(native, "_lib", lib)
     sim = ShoeLacingSim(seed=3)
     sim.reset()
-    nt = sim._native_tick()
+    nt = sim._native_loop.tick()
     assert nt.lib is lib
     differ = 0
     for kp, pt, pp in _cross_cases(sim, 60):
@@ -436,12 +436,12 @@ def test_the_crossing_comparison_catches_a_lost_minus_zero(fresh_native, monkeyp
 @needs_cc
 def test_post_gives_numpys_relative_keypoints(fresh_native):
     """bm_post's keypoints relative to the eyelet centres (the matmul input of
-    _ring_sides) are numpy's kp[None] - ring_c[:, None], bitwise."""
+    LaceTopology.ring_sides) are numpy's kp[None] - ring_c[:, None], bitwise."""
     sim = ShoeLacingSim(seed=3)
     _random_rollout(sim, steps=10)
-    nt = sim._native_tick()
+    nt = sim._native_loop.tick()
     buf, rel = np.empty(nt.post_size), np.empty(nt.rel_shape)
-    assert nt.post(buf, sim._prev_kp, rel) == 0
+    assert nt.post(buf, sim.lace.prev_kp, rel) == 0
     nk = sim.m.nb + 1
     W = buf[: 3 * nt.post_rows].reshape(-1, 3)
     assert np.any(rel != 0) and _bits(rel) == _bits(W[:nk][None] - W[nk:-1][:, None])

@@ -145,8 +145,8 @@ def test_heel_tab_grasp_is_mirrored():
     for k in range(T):
         ob, *_ = b.step(perm_a(td["action"][k].double()).numpy())
         oa, *_ = a.step(td["action"][k].double().numpy())
-        held_a.append(list(a._held_shoe))
-        held_b.append(list(b._held_shoe))
+        held_a.append(list(a.grasps.held_shoe))
+        held_b.append(list(b.grasps.held_shoe))
         ref = perm_p(torch.as_tensor(oa["privileged"]).double()).numpy()
         err.append(np.abs(ob["privileged"][: 3 * 22 + 36] - ref[: 3 * 22 + 36]).max())
     assert any(h[0] or h[1] for h in held_a)  # the tab was held ...

@@ -1,20 +1,24 @@
 """The native control loop: ``tick.c`` compiled at first use, loaded with ctypes.
 
-:meth:`bytemini.task.ShoeLacingSim.advance` runs its 100 Hz controller ticks
-(:meth:`bytemini.controller.DiffIKController.apply_fast`), the grasp fast path
-and the physics steps of a policy step in one call of ``bm_advance`` in
-``tick.c``: a transliteration that calls the same MuJoCo functions in the same
-order, with the same element-wise arithmetic, so trajectories are bitwise the
-same as the Python path's (which stays the reference implementation). Ticks
-that need the grasp logic (a gripper holding something, or closed on something
-lace- or tab-thick) hand back to Python for that tick. ``bm_post`` does the
-start of :meth:`~bytemini.task.ShoeLacingSim._after_step` (bad-state check,
-lace keypoints, their speed and lowest height) the same way, and ``bm_cross``
-its crossing counts after the ring-plane sides (numpy's matmul): the in-ring
-test, the tip pieces, the tunnelling check and the end counts, the same values
-(an entry on a ring's rim to an ulp, where the order of numpy's 3-term sum
-could decide, hands back to the numpy code). ``bm_obs`` fills the entries of
-:meth:`~bytemini.task.ShoeLacingSim._observation` between its matmuls.
+:class:`NativeLoop` (:mod:`bytemini.native.loop`) is the compiled twin of
+:class:`bytemini.loop.PythonLoop`, behind the same four methods that
+:class:`bytemini.task.ShoeLacingSim` calls (the one place that picks either is
+:meth:`~bytemini.task.ShoeLacingSim._loop`). Its ``advance`` runs the 100 Hz
+controller ticks (:meth:`bytemini.controller.DiffIKController.apply_fast`), the
+grasp fast path and the physics steps of a policy step in one call of
+``bm_advance`` in ``tick.c``: a transliteration that calls the same MuJoCo
+functions in the same order, with the same element-wise arithmetic, so
+trajectories are bitwise the same as the Python path's (which stays the
+reference implementation). Ticks that need the grasp logic (a gripper holding
+something, or closed on something lace- or tab-thick) hand back to Python
+(:meth:`bytemini.grasp.Grasps.update`) for that tick. ``post_step`` runs
+``bm_post`` (bad-state check, lace keypoints, their speed and lowest height)
+the same way, ``count_crossings`` ``bm_cross`` after the ring-plane sides
+(numpy's matmul): the in-ring test, the tip pieces, the tunnelling check and
+the end counts, the same values (an entry on a ring's rim to an ulp, where the
+order of numpy's 3-term sum could decide, hands back to the numpy code), and
+``observe`` ``bm_obs`` for the entries of the observation between its matmuls.
+:class:`NativeTick` holds the ctypes arguments of one controller and ``MjData``.
 
 The C source is compiled once per source / MuJoCo version / compiler / flags
 into a cache directory (``$BYTEMINI_NATIVE_CACHE``, else
@@ -41,7 +45,7 @@ import warnings
 import mujoco
 import numpy as np
 
-__all__ = ["NativeTick", "load", "mode", "status", "NativeUnavailable", "FLAGS"]
+__all__ = ["NativeLoop", "NativeTick", "load", "mode", "status", "NativeUnavailable", "FLAGS"]
 
 SOURCE = os.path.join(os.path.dirname(__file__), "tick.c")
 #: compiler flags: no FMA contraction, no sin/cos builtins (a fused sincos
@@ -215,7 +219,7 @@ class NativeTick:
             (:meth:`matches` tells whether they still hold).
         data (mujoco.MjData): the data the calls step.
         grasp_windows: ``(lace_lo, lace_hi, tab_lo, tab_hi)``, the jaw gaps
-            (open intervals) at which :meth:`ShoeLacingSim._update_grasps` acts.
+            (open intervals) at which :meth:`bytemini.grasp.Grasps.update` acts.
         finger_q0, finger_d0: the qpos / dof address of each gripper's first
             finger joint (the second follows it).
         ticks, substeps: controller ticks per policy step (schedule rows),
@@ -320,3 +324,6 @@ class NativeTick:
         """``bm_advance`` (see tick.c): the number of ticks completed."""
         mp, dp, cip, cfp, iop = self._args
         return self._fn(mp, dp, cip, cfp, iop, tick, n, flags)
+
+
+from .loop import NativeLoop  # noqa: E402 (it builds on the names above)

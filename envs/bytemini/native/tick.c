@@ -1,9 +1,10 @@
 /* Native control loop of the ByteMini-v2 shoe-lacing simulator.
  *
  * A transliteration of DiffIKController.apply_fast (controller.py), of the
- * grasp fast path of ShoeLacingSim._update_grasps and of the physics loop of
- * ShoeLacingSim.advance (task.py), and the start of ShoeLacingSim._after_step
- * (bm_post). It calls the same MuJoCo functions in the
+ * grasp fast path of bytemini.grasp.Grasps.update and of the physics loop of
+ * bytemini.loop.PythonLoop.advance, and of its post_step (bm_post), the
+ * crossing counts of LaceTopology.count (bm_cross) and the observation entries
+ * of bytemini.observation.observe (bm_obs). It calls the same MuJoCo functions in the
  * same order on the same operands as the Python path and does the element-wise
  * arithmetic in the same order; built with -O2 -ffp-contract=off (no FMA
  * contraction) and without the sin/cos builtins (no sincos fusion), it gives
@@ -39,7 +40,7 @@ enum {
 };
 
 /* flags of bm_advance */
-#define BM_HOLDING 1   /* a grasp is held: _update_grasps runs in Python every tick */
+#define BM_HOLDING 1   /* a grasp is held: Grasps.update runs in Python every tick */
 #define BM_FIXED_TICK 2 /* every tick uses schedule row `tick` (the reset's settling) */
 #define BM_NO_KINEMATICS 4 /* no mj_kinematics after the last tick */
 #define BM_TAB_ON 8    /* the heel tab is graspable in this episode (ShoeLacingSim._tab_on) */
@@ -139,7 +140,7 @@ static void ctrl_tick(const mjModel* m, mjData* d, const int* ci, const double* 
   cb[2] = wz;
 }
 
-/* Would _update_grasps do anything this tick (nothing held)? Its checks for
+/* Would Grasps.update do anything this tick (nothing held)? Its checks for
  * a closed gripper, up to the point where it acts or looks at the lace: the
  * jaws stopped (finger speeds <= 0.01) on something lace-thick, or tab-thick
  * in an episode with a tab (jaw gap in an open window; _try_grasp_shoe returns
