@@ -13,7 +13,8 @@ task logic, observations, ``step_mdp``) over that raw cost; the goal is
 Usage::
 
     python benchmarks/bench_env.py [--steps 400] [--image-size 64] [--profile] [--clock wall|cpu]
-                                   [--tick auto|native|python] [--repeats 1]
+                                   [--tick auto|native|python|both] [--repeats 1]
+                                   [--plumbing fast|generic|both]
 
 ``--tick``: the controller loop of the env step: ``native`` (compiled,
 :mod:`bytemini.native`), ``python`` (the reference implementation), ``auto``
@@ -21,6 +22,13 @@ Usage::
 python / native runs, ``--repeats`` of each, same actions; the JSON line
 reports the native runs, plus each run's ratio). Trajectories are bitwise the
 same either way. The printout and the JSON say which ran (``tick``).
+
+``--plumbing``: the TorchRL step plumbing around ``_step``: ``fast`` (the
+env's own, :class:`bytemini.torchrl_env.ShoeLacingEnv`), ``generic`` (EnvBase's:
+``step``, ``_step_and_maybe_reset``, ``_step_proc_data`` and ``_step_mdp`` of
+``torchrl.envs.EnvBase``) or ``both`` (alternating generic / fast runs,
+``--repeats`` of each, same actions, on the env's tick; each run's ratio is
+printed and reported under ``plumbing_runs``, the figures below are a fast run).
 
 ``--profile`` adds a breakdown of the state-only env step (a second, timed
 rollout with wrapped methods, so its total is a little above the figures of
@@ -46,7 +54,18 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from torchrl.envs import EnvBase  # noqa: E402
+
 from bytemini import ShoeLacingEnv  # noqa: E402
+
+
+class GenericPlumbingEnv(ShoeLacingEnv):
+    """ShoeLacingEnv with EnvBase's own step plumbing (``--plumbing generic``)."""
+
+    step = EnvBase.step
+    _step_and_maybe_reset = EnvBase._step_and_maybe_reset
+    _step_proc_data = EnvBase._step_proc_data
+    _step_mdp = EnvBase._step_mdp
 
 
 def _actions(env, n, seed):
@@ -220,13 +239,16 @@ def main():
     p.add_argument("--clock", choices=sorted(CLOCKS), default="wall", help="wall time or this thread's CPU time")
     p.add_argument("--tick", choices=("auto", "native", "python", "both"), default="auto",
                    help="controller loop: compiled, Python, the env's choice, or alternating python/native runs")
-    p.add_argument("--repeats", type=int, default=1, help="with --tick both: runs of each")
+    p.add_argument("--repeats", type=int, default=1, help="with --tick both / --plumbing both: runs of each")
+    p.add_argument("--plumbing", choices=("fast", "generic", "both"), default="fast",
+                   help="TorchRL step plumbing: the env's fast path, EnvBase's generic one, or alternating runs")
     args = p.parse_args()
     global _clock
     _clock = CLOCKS[args.clock]
     torch.set_num_threads(1)
 
-    env = ShoeLacingEnv(seed=args.seed)
+    env_cls = GenericPlumbingEnv if args.plumbing == "generic" else ShoeLacingEnv
+    env = env_cls(seed=args.seed)
     actions = _actions(env, args.steps, args.seed)
 
     def fresh():  # every run from the same seeded start: the episode the timed rollout resets to
@@ -247,12 +269,28 @@ def main():
         tick = "native"  # the figures below: a last native run
     else:
         tick = args.tick
+    plumbing_runs = []
+    if args.plumbing == "both":
+        envs = {"generic": GenericPlumbingEnv(seed=args.seed), "fast": env}
+        for r in range(args.repeats):
+            for name, e in envs.items():
+                _set_tick(e, tick)
+                e.set_seed(args.seed)
+                e.rollout(5)
+                e_t, r_t = run_paired(e, actions)
+                plumbing_runs.append({"plumbing": name, "env_over_raw_mjstep_state": round(float(e_t.sum() / r_t.sum()), 4),
+                                      "steps_per_s_state": round(float(1.0 / e_t.mean()), 2),
+                                      "us_per_step": round(float(e_t.mean() * 1e6), 1),
+                                      "raw_us_per_step": round(float(r_t.mean() * 1e6), 1)})
+                pr = plumbing_runs[-1]
+                print(f"run {r} {name:7s}: env/raw = {pr['env_over_raw_mjstep_state']:.3f}, "
+                      f"{pr['us_per_step']:.0f} us/step (raw {pr['raw_us_per_step']:.0f})", flush=True)
     tick = _set_tick(env, tick)
     fresh()
     e_t, r_t = run_paired(env, actions)
     ratio = float(e_t.sum() / r_t.sum())
     ratio_median = float(np.median(e_t / r_t))
-    penv = ShoeLacingEnv(seed=args.seed, pixels=True, image_size=args.image_size)
+    penv = env_cls(seed=args.seed, pixels=True, image_size=args.image_size)
     _set_tick(penv, tick)
     penv.rollout(3)
     pix_steps = args.steps  # same actions as the state-only run
@@ -284,7 +322,9 @@ def main():
         "steps": args.steps,
         "clock": args.clock,
         "tick": tick,
+        "plumbing": "generic" if args.plumbing == "generic" else "fast",
         **({"runs": runs} if runs else {}),
+        **({"plumbing_runs": plumbing_runs} if plumbing_runs else {}),
         "timed_steps_state": int(len(e_t)),
         **({"breakdown_us": {k: round(v, 1) for k, v in breakdown.items()}} if breakdown else {}),
     }))

@@ -209,7 +209,6 @@ class ShoeLacingEnv(EnvBase):
         # device unset and TorchRL moves the output (no fast path there)
         self._td_device = self.device if self.device is not None and self.device.type == "cpu" else None
         self._renderers: dict = {}
-        self._last_done = None  # the done flag of the last _step (read by _step_and_maybe_reset)
         self._make_specs()
 
     # -- specs -------------------------------------------------------------------
@@ -321,48 +320,17 @@ class ShoeLacingEnv(EnvBase):
                 raise ValueError(f"ShoeLacingEnv.step: 'action' entries {bad.tolist()} are outside the action spec.")
         # ShoeLacingSim.step refuses non-finite entries and clips to the bounds
         obs, reward, terminated, truncated = self.sim.step(a)
-        # (through __dict__: EnvBase.__setattr__ costs more than the rest here)
-        self.__dict__["_last_done"] = bool(terminated or truncated)
         return self._pack(obs, (reward, terminated, truncated))
 
     # -- TorchRL step plumbing ------------------------------------------------------
-    def step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        # EnvBase.step for the plain case (a TensorDict on the env's device,
-        # batch size (), no partial-step mask, no preset "next"): _step, then
-        # the output stored under "next" without re-validating what _step built
-        # to the spec (see _pack). Anything else goes to the generic code.
-        if (
-            type(tensordict) is not TensorDict
-            or self.run_type_checks
-            or self._td_device is None
-            or tensordict.batch_size != _NO_BATCH
-            or tensordict.device != self._td_device
-        ):
-            return super().step(tensordict)
-        entries = tensordict._tensordict
-        if "_step" in entries or "next" in entries:
-            return super().step(tensordict)
-        out = self._step(tensordict)
-        tensordict._set_str("next", out, validated=True, inplace=False, non_blocking=False)
-        return tensordict
-
-    def _step_and_maybe_reset(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
-        # EnvBase's version for the plain case (no post-step hooks, no native
-        # autoreset): step, the lean step_mdp, and a reset only when the step
-        # just taken by _step ended the episode (EnvBase asks the torch done
-        # flags with any_done every step; _step knows the answer). Anything
-        # else goes to the generic code.
-        if self._post_step_mdp_hooks is not None or self.__dict__.get("_torchrl_native_autoreset", False):
-            return super()._step_and_maybe_reset(tensordict)
-        if tensordict.device != self.device:
-            tensordict = tensordict.to(self.device)
-        self.__dict__["_last_done"] = None
-        tensordict = self.step(tensordict)
-        tensordict_ = self._step_mdp(tensordict)
-        if self._last_done is not False:  # done, or a step that did not come from _step
-            tensordict_ = self.maybe_reset(tensordict_)
-        return tensordict, tensordict_
-
+    # Two of EnvBase's private hooks are overridden, where a benchmark showed
+    # that it pays (benchmarks/bench_env.py --plumbing, and per call: the lean
+    # step_mdp ~30 us against ~95 us, _step_proc_data ~0.5 us against ~33 us,
+    # of a ~4 ms step); the overrides of step and _step_and_maybe_reset saved
+    # ~10 and ~7 us and were dropped (EnvBase's own run). TorchRL has no public
+    # API for either. tests/envs/test_torchrl_fast_paths.py checks that both
+    # give what EnvBase gives, and that the private TorchRL / TensorDict names
+    # they use still do what they assume.
     def _step_proc_data(self, next_tensordict_out):
         # _step writes the reward ([1]) and all three done flags ([1]) itself:
         # EnvBase's reshaping and completion of missing done keys would be no-ops

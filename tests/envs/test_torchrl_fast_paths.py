@@ -74,53 +74,57 @@ def test_step_proc_data_is_a_no_op_on_the_step_output():
     assert _leaves(ref) == _leaves(out)
 
 
-def test_lean_step_matches_torchrl():
-    # ShoeLacingEnv.step's plain-case path gives what EnvBase.step gives
-    outs = []
-    for generic in (False, True):
-        env = ShoeLacingEnv(seed=3)
-        td = env.reset()
-        torch.manual_seed(0)
-        a = env.action_spec.rand()
-        td = td.set("action", a)
-        outs.append(EnvBase.step(env, td) if generic else env.step(td))
-    fast, ref = outs
-    assert sorted(map(str, fast.keys(True, True))) == sorted(map(str, ref.keys(True, True)))
-    for k in ref.keys(True, True):
-        f, r = fast.get(k), ref.get(k)
-        if isinstance(r, torch.Tensor):
-            assert torch.equal(f, r) and f.dtype == r.dtype, k
-        else:
-            assert f == r, k
-    assert fast["next"].batch_size == ref["next"].batch_size and fast["next"].device == ref["next"].device
-    # inputs the lean path does not handle go to the generic one
-    env = ShoeLacingEnv(seed=3)
-    td = env.reset().set("action", a)
-    td["next"] = TensorDict({"extra": torch.ones(1)}, batch_size=[])
-    out = env.step(td)
-    assert out["next", "extra"].item() == 1.0 and "reward" in out["next"].keys()
+def test_generic_step_plumbing_is_torchrls():
+    # step and _step_and_maybe_reset are EnvBase's own (their overrides did not pay, see
+    # torchrl_env.py); a new override needs a test like the two above
+    assert ShoeLacingEnv.step is EnvBase.step
+    assert ShoeLacingEnv._step_and_maybe_reset is EnvBase._step_and_maybe_reset
 
 
-def test_step_and_maybe_reset_matches_torchrl_across_episode_ends():
-    # the override resets exactly where EnvBase's any-done check would: a 3-step episode limit
-    # makes steps 3 and 6 end episodes; both paths see the same actions and seeds
-    from bytemini import TaskConfig
+def test_private_torchrl_names_do_what_the_fast_paths_assume():
+    """The TensorDict / TorchRL private names that _LeanStepMDP, _place and _pack use,
+    and what they are assumed to do: a TorchRL or TensorDict upgrade that changes
+    one fails here by name (the comparisons above would only show a difference)."""
+    from tensordict.base import _is_tensor_collection
+    from torchrl.envs.utils import _StepMDP
 
-    runs = []
-    for generic in (False, True):
-        env = ShoeLacingEnv(seed=5, config=TaskConfig(difficulty=0.0, max_steps=3))
-        td = env.reset()
-        g = torch.Generator().manual_seed(0)
-        lo, hi = env.action_spec.low, env.action_spec.high
-        outs = []
-        for _ in range(7):
-            a = lo + (hi - lo) * torch.rand(lo.shape, generator=g)
-            step = EnvBase._step_and_maybe_reset if generic else type(env).step_and_maybe_reset
-            out, td = step(env, td.set("action", a))
-            outs.append((out["next", "done"].clone(), out["next", "observation", "state"].clone(),
-                         td["observation", "state"].clone()))
-        runs.append(outs)
-    fast, ref = runs
-    assert [bool(d) for d, _, _ in ref] == [False, False, True, False, False, True, False]
-    for (d1, s1, n1), (d2, s2, n2) in zip(fast, ref):
-        assert torch.equal(d1, d2) and torch.equal(s1, s2) and torch.equal(n1, n2)
+    # TensorDict._tensordict: the entries in order, the very objects get returns
+    t, sub = torch.zeros(2), TensorDict({"a": torch.ones(1)}, batch_size=[])
+    td = TensorDict({"x": t, "sub": sub}, batch_size=[])
+    assert list(td._tensordict) == list(td.keys()) == ["x", "sub"]
+    assert td._tensordict["x"] is td.get("x") is t and td._tensordict["sub"] is td.get("sub")
+    # _set_str(validated=True, inplace=False): stores the object as it is, at the end
+    y = torch.ones(3)
+    td._set_str("y", y, validated=True, inplace=False, non_blocking=False)
+    assert td.get("y") is y and list(td.keys()) == ["x", "sub", "y"]
+    # _is_tensor_collection: TensorDicts and non-tensor data, not tensors
+    assert _is_tensor_collection(TensorDict) and _is_tensor_collection(NonTensorData)
+    assert not _is_tensor_collection(torch.Tensor)
+    # TensorDict._new_unsafe: TensorDict(...) without checks, entries shared
+    u = TensorDict._new_unsafe({"x": t}, batch_size=torch.Size([]), device=torch.device("cpu"))
+    assert type(u) is TensorDict and u.get("x") is t and u.batch_size == () and u.device == torch.device("cpu")
+    # EnvBase._step_mdp: a cached _StepMDP whose key trees _LeanStepMDP reads
+    env = ShoeLacingEnv(seed=0)
+    gen = env._step_mdp.generic
+    assert type(gen) is _StepMDP and gen is EnvBase._step_mdp.fget(env)
+    assert gen.keep_other is True
+    assert set(gen.exclude_from_root) >= {"next", "reward", "done", "terminated", "truncated"}
+    assert all(v is None for v in gen.exclude_from_root.values())
+    tree = gen.keys_from_next
+    assert tree["observation"] == {"state": None, "privileged": None} and tree["stage_flags"] is None
+    assert {"done", "terminated", "truncated", "language_instruction", "failure_code"} <= set(tree)
+    # EnvBase.step stores _step_proc_data's return value under "next"
+    td = env.reset().set("action", env.action_spec.rand())
+    calls = []
+    real = type(env)._step_proc_data
+
+    def spy(self, out):
+        calls.append(out)
+        return real(self, out)
+
+    type(env)._step_proc_data = spy
+    try:
+        out = env.step(td)
+    finally:
+        type(env)._step_proc_data = real
+    assert len(calls) == 1 and out.get("next") is calls[0]
