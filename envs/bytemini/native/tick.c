@@ -186,8 +186,8 @@ int bm_advance(const mjModel* m, mjData* d, const int* ci, const double* cf, con
   return n;
 }
 
-/* The start of ShoeLacingSim._after_step: the bad-state check, then
- * _keypoints_world and the speed / height figures of the lace keypoints.
+/* PythonLoop.post_step (bytemini/loop.py): the bad-state check, then
+ * LaceTopology.keypoints_world and the speed / height figures of the lace keypoints.
  *
  * cp: [nk, ne2, tip0, tip1, shoe_body, warn_lo, warn_hi, poly_body[nk - 2],
  * eyelet_site[ne2]]; ring_sign: [ne2]. Returns 1 for a bad state (a bad-state
