@@ -94,3 +94,29 @@ def check_reduction(reduction: str | None) -> str:
     if reduction not in ("none", "mean", "sum"):
         raise ValueError(f"reduction must be 'none', 'mean' or 'sum', got {reduction!r}.")
     return reduction
+
+
+def check_choice(owner: str, name: str, value, allowed: tuple) -> str:
+    """Raise a ``ValueError`` naming the argument and its allowed values unless ``value in allowed``."""
+    if value not in allowed:
+        pretty = ", ".join(repr(a) for a in allowed)
+        raise ValueError(f"{owner}: {name} must be one of {pretty}, got {value!r}.")
+    return value
+
+
+ENSEMBLE_REDUCTIONS = ("min", "mean")
+
+
+def reduce_ensemble(support: CategoricalSupport, probs: torch.Tensor, how: str) -> torch.Tensor:
+    """Reduce an ensemble of categorical distributions ``[E, *B, N]`` to ``[*B, N]``.
+
+    ``"min"``: per entry, the member with the lowest mean (the distributional
+    form of TD3's clipped double-Q). ``"mean"``: the equal-weight mixture of the
+    members, whose mean is the average of the members' means.
+    """
+    if how == "mean":
+        return probs.mean(0)
+    if how != "min":
+        raise ValueError(f"ensemble reduction must be one of {ENSEMBLE_REDUCTIONS}, got {how!r}.")
+    member = support.probs_mean(probs).argmin(0, keepdim=True)  # [1, *B]
+    return probs.gather(0, member.unsqueeze(-1).expand(1, *probs.shape[1:])).squeeze(0)

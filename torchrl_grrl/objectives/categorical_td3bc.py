@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from torch import nn
 from tensordict.nn import dispatch, TensorDictModule
 from tensordict.utils import is_non_tensor, NestedKey, unravel_key
 from torchrl.data.tensor_specs import Bounded, Composite, TensorSpec
@@ -14,11 +15,14 @@ from torchrl.objectives.utils import _vmap_func
 
 from torchrl_grrl.objectives._utils import (
     as_step,
+    check_choice,
     check_finite,
     check_reduction,
     check_trailing,
     get_entry,
+    ENSEMBLE_REDUCTIONS,
     make_support,
+    reduce_ensemble,
     weighted_reduce,
 )
 from torchrl_grrl.value import CategoricalSupport
@@ -38,15 +42,59 @@ class CategoricalTD3BCLoss(LossModule):
     .. math::
 
         Z_j = \sum_{i \le j} \gamma^i r_{t+i}
-              + \gamma^{j+1} (1 - d_{t+j})\, Z'(s_{t+j+1}, \tilde a),
-        \qquad \tilde a = \mathrm{clip}(\pi'(s_{t+j+1}) + \epsilon),
+              + \gamma^{j+1} (1 - d_{t+j})\, Z'_{j+1},
 
-    where ``d`` is *termination* (a truncated step bootstraps), ``Z'`` is the
-    target critic's full-chunk head (index ``H-1``) and, among the
-    ``num_qvalue_nets`` target critics, the one with the lowest mean is used
-    (the distributional form of TD3's clipped double-Q). With a per-step reward
-    ``r_T = 1`` at the last step of a successful trajectory (0 otherwise) this
-    gives the paper's sparse chunk reward ``γ^{T-t} I(τ)`` for ``t > T - H``.
+    where ``d`` is *termination* (a truncated step bootstraps) and the
+    bootstrap ``Z'_{j+1}`` of state ``s_{t+j+1}`` is chosen by ``bootstrap``:
+
+    .. math::
+
+        \text{"actor"}:\quad Z'_{j+1} = Z'_{H-1}(s_{t+j+1}, \tilde a),
+            \qquad \tilde a = \mathrm{clip}(\pi'(s_{t+j+1}) + \epsilon),
+            \quad \epsilon = \mathrm{clip}(\mathcal N(0, \sigma^2), -c, c)
+
+        \text{"data"}:\quad Z'_{j+1} = Z'_{k}(s_{t+j+1}, a[t+j+1 : t+j+1+H]),
+            \qquad k = \text{last valid head of that chunk}
+
+    ``"actor"`` (the default, the paper's TD3+BC) evaluates the target actor
+    ``π'``; ``"data"`` (SARSA-style) evaluates the behaviour in the data: it
+    bootstraps on the dataset's own next chunk, i.e. the slice's step
+    ``t+j+1`` (its observation and its recorded chunk), read at that chunk's
+    last head that is not padded (a chunk padded past an episode end is thus
+    read at the head that ends with the episode, never over the repeated pad
+    actions). The data bootstrap exists only inside the slice and the
+    episode, so with ``"data"`` a head gets **no loss** when its last step
+    ``t+j`` is the last slice step, is done without being terminated
+    (truncated), or is followed by a masked step — unless ``t+j`` is
+    terminated, where the bootstrap has weight 0. It needs ``("next", "done")``
+    (where episodes end), reads no actor, and by default keeps no target actor
+    (``delay_actor``); the actor term below still trains the actor.
+
+    ``Z'`` is the target critic; the ``num_qvalue_nets`` members are reduced
+    by ``target_ensemble``: ``"min"`` (default, the paper's) takes, per next
+    state, the member with the lowest mean (the distributional form of TD3's
+    clipped double-Q); ``"mean"`` takes the members' equal-weight mixture
+    :math:`\frac1E \sum_e Z'^{(e)}`, whose mean is the members' average mean.
+    With a per-step reward ``r_T = 1`` at the last step of a successful
+    trajectory (0 otherwise) this gives the paper's sparse chunk reward
+    ``γ^{T-t} I(τ)`` for ``t > T - H``.
+
+    .. note:: **A trained critic and the ensemble** (``ensemble_init``). When a
+       *single* module is given, TorchRL's
+       :meth:`~torchrl.objectives.LossModule.convert_to_functional` builds the
+       ensemble by re-sampling every parameter tensor uniformly between its
+       min and max, for *every* member (even with ``num_qvalue_nets=1``) and
+       marks them all trainable: right for a fresh network (members start
+       different), but **no member keeps the module's weights**. That is the
+       default, ``ensemble_init="resample"``. Pass ``ensemble_init="copy"``
+       for a trained critic: every member and its target get the module's
+       own weights and ``requires_grad``. Copies start identical and, as they
+       see the same inputs and targets, stay identical (the ensemble acts as
+       one critic; ``"min"`` and ``"mean"`` then agree); for a diverse
+       ensemble of trained critics pass a list. A **list** of
+       ``num_qvalue_nets`` modules always keeps each member's own weights
+       (``ensemble_init`` is ignored).
+       :func:`~torchrl_grrl.deploy.make_steering_losses` copies.
 
     The actor term is TD3+BC (Fujimoto & Gu, 2021) on the full-chunk head:
 
@@ -76,27 +124,48 @@ class CategoricalTD3BCLoss(LossModule):
     * ``("next", "reward")``, ``("next", "terminated")`` ``[*B, T(, 1)]``;
     * optional ``("collector", "mask")`` ``[*B, T(, 1)]``: ``False`` on the
       repeated padding steps of short slices;
-    * optional ``("next", "done")``: if present, chunks that cross an episode
-      end without being padded raise.
+    * ``("next", "done")``: optional with ``bootstrap="actor"`` (if present,
+      chunks that cross an episode end without being padded raise); required
+      with ``"data"``, where a step that is not done must continue into the
+      slice's next step (with ``check_inputs`` its next observation must equal
+      the next step's observation, which a flat batch of independent
+      transitions fails).
 
-    A flat batch ``[B]`` of independent transitions is valid with ``H = 1``.
+    A flat batch ``[B]`` of independent transitions is valid with ``H = 1``
+    and ``bootstrap="actor"``.
     The bootstrap value of every next state is computed once per slice step
     and shared by all the chunks and heads that need it.
 
     Args:
         actor_network (TensorDictModule): reads observations, writes the chunk
             at the ``action`` key.
-        qvalue_network (TensorDictModule): reads observations and the chunk,
-            writes logits ``[*B, T, H, num_atoms]`` at ``value_logits``. Duplicated
-            ``num_qvalue_nets`` times (vmapped ensemble). The loss does not
-            assume a causal network.
+        qvalue_network (TensorDictModule or list of them): reads observations
+            and the chunk, writes logits ``[*B, T, H, num_atoms]`` at
+            ``value_logits``. One module is expanded to ``num_qvalue_nets``
+            members as ``ensemble_init`` says; a list of ``num_qvalue_nets``
+            modules is stacked with each one's own weights (vmapped ensemble).
+            The loss does not assume a causal network.
 
     Keyword Args:
         num_qvalue_nets (int): ensemble size. Defaults to 2.
+        ensemble_init (str): how a single ``qvalue_network`` becomes the
+            ensemble: ``"resample"`` (TorchRL's behaviour: every member's
+            tensors re-drawn between their min and max, for an untrained
+            network) or ``"copy"`` (every member and target get the module's
+            weights, for a trained critic). Ignored for a list. See the note
+            above. Defaults to ``"resample"``.
         v_min, v_max, num_atoms: the support, ``[0, 1]`` with 51 atoms by default.
         support (CategoricalSupport, optional): overrides the three above.
         gamma (float): discount. Defaults to 0.99.
-        policy_noise (float): std of the target-policy smoothing noise. Defaults to 0.2.
+        bootstrap (str): ``"actor"`` (target actor's smoothed chunk at the next
+            state, the paper's) or ``"data"`` (the slice's own next chunk,
+            SARSA-style; heads without one get no loss, see above). Defaults to
+            ``"actor"``.
+        target_ensemble (str): ``"min"`` (lowest-mean member, the paper's) or
+            ``"mean"`` (mixture of the members) for the bootstrap. Defaults to
+            ``"min"``.
+        policy_noise (float): std of the target-policy smoothing noise
+            (``"actor"`` bootstrap only). Defaults to 0.2.
         noise_clip (float): clip of that noise. Defaults to 0.5.
         alpha (float or None): TD3+BC's α; ``None`` gives plain TD3. Defaults to 2.5.
         bc_coef (float): weight of the BC term. Defaults to 1.0.
@@ -110,7 +179,9 @@ class CategoricalTD3BCLoss(LossModule):
         action_spec (TensorSpec, optional) / bounds (tuple, optional): clamp the
             smoothed target actions (per-step ``[A]`` or per-chunk ``[H, A]``).
             Neither: no clamp.
-        delay_actor (bool): keep target actor params. Defaults to ``True``.
+        delay_actor (bool, optional): keep target actor params. Defaults to
+            ``True`` with ``bootstrap="actor"`` and ``False`` with ``"data"``
+            (nothing reads them; ``True`` still keeps them, e.g. to switch later).
         delay_qvalue (bool): keep target critic params. Defaults to ``True``.
         separate_losses (bool): parameters shared by actor and critic are trained
             by the actor loss only. Defaults to ``False``.
@@ -150,6 +221,29 @@ class CategoricalTD3BCLoss(LossModule):
         >>> sorted(k for k in out.keys() if k.startswith("loss_"))
         ['loss_actor', 'loss_qvalue']
         >>> (out["loss_actor"] + out["loss_qvalue"]).backward()
+
+        A trained critic keeps its weights in every member with ``ensemble_init="copy"``:
+
+        >>> trained = CategoricalTD3BCLoss(actor, critic, num_atoms=11, ensemble_init="copy")
+        >>> weights = TensorDict.from_module(critic).expand(2)
+        >>> bool((trained.qvalue_network_params == weights).all())
+        True
+        >>> bool((trained.target_qvalue_network_params == weights).all())
+        True
+
+        SARSA-style targets on the data's own next chunk, mixing the ensemble
+        (contiguous slices: each next observation is the next step's):
+
+        >>> states = torch.randn(B, T + 1, obs_dim)
+        >>> data["observation"] = states[:, :-1]
+        >>> data["next", "observation"] = states[:, 1:]
+        >>> data["next", "done"] = data["next", "terminated"].clone()
+        >>> sarsa = CategoricalTD3BCLoss(actor, critic, num_atoms=11, gamma=0.9,
+        ...     bootstrap="data", target_ensemble="mean")
+        >>> target, valid, _ = sarsa.target_distribution(data)
+        >>> bool(valid[:, -1].any())  # the last step has no next chunk in the slice
+        False
+        >>> sarsa(data)["loss_qvalue"].backward()
     """
 
     @dataclass
@@ -213,11 +307,14 @@ class CategoricalTD3BCLoss(LossModule):
         qvalue_network: TensorDictModule | list[TensorDictModule],
         *,
         num_qvalue_nets: int = 2,
+        ensemble_init: str = "resample",
         v_min: float = 0.0,
         v_max: float = 1.0,
         num_atoms: int = 51,
         support: CategoricalSupport | None = None,
         gamma: float = 0.99,
+        bootstrap: str = "actor",
+        target_ensemble: str = "min",
         policy_noise: float = 0.2,
         noise_clip: float = 0.5,
         alpha: float | None = 2.5,
@@ -226,7 +323,7 @@ class CategoricalTD3BCLoss(LossModule):
         action_scale: float | torch.Tensor = 1.0,
         action_spec: TensorSpec | None = None,
         bounds: tuple | None = None,
-        delay_actor: bool = True,
+        delay_actor: bool | None = None,
         delay_qvalue: bool = True,
         separate_losses: bool = False,
         check_inputs: bool = True,
@@ -245,6 +342,13 @@ class CategoricalTD3BCLoss(LossModule):
             raise ValueError(f"CategoricalTD3BCLoss: alpha must be >= 0 or None, got {alpha}.")
         if bc_coef < 0 or max_lmbd <= 0:
             raise ValueError("CategoricalTD3BCLoss: bc_coef must be >= 0 and max_lmbd > 0.")
+        owner = type(self).__name__
+        self.ensemble_init = check_choice(owner, "ensemble_init", ensemble_init, self.ENSEMBLE_INITS)
+        self.bootstrap = check_choice(owner, "bootstrap", bootstrap, self.BOOTSTRAPS)
+        self.target_ensemble = check_choice(owner, "target_ensemble", target_ensemble, ENSEMBLE_REDUCTIONS)
+        if delay_actor is None:
+            # the target actor is read only by the actor bootstrap
+            delay_actor = bootstrap == "actor"
         self.reduction = check_reduction(reduction)
         self.use_prioritized_weights = use_prioritized_weights
         self.support = make_support(support, v_min, v_max, num_atoms)
@@ -262,24 +366,54 @@ class CategoricalTD3BCLoss(LossModule):
             )
         self.register_buffer("action_scale", action_scale)
         self.num_qvalue_nets = int(num_qvalue_nets)
-        self.delay_actor = delay_actor
+        self.delay_actor = bool(delay_actor)
         self.delay_qvalue = delay_qvalue
         self.deactivate_vmap = deactivate_vmap
         self.check_inputs = check_inputs
 
         self.convert_to_functional(actor_network, "actor_network", create_target_params=delay_actor)
         policy_params = list(actor_network.parameters()) if separate_losses else None
-        self.convert_to_functional(
-            qvalue_network,
-            "qvalue_network",
-            num_qvalue_nets,
-            create_target_params=delay_qvalue,
-            compare_against=policy_params,
-        )
+        copy_weights = self.ensemble_init == "copy" and not isinstance(qvalue_network, (list, tuple))
+        devices = sorted({p.device.index or 0 for p in qvalue_network.parameters() if p.device.type == "cuda"}) if copy_weights else []
+        # "copy" overwrites what TorchRL re-samples; it leaves the global RNG where it was
+        with torch.random.fork_rng(devices=devices, enabled=copy_weights):
+            self.convert_to_functional(
+                qvalue_network,
+                "qvalue_network",
+                num_qvalue_nets,
+                create_target_params=delay_qvalue,
+                compare_against=policy_params,
+            )
+        if copy_weights:
+            self._copy_into_ensemble(qvalue_network)
         self._set_bounds(action_spec, bounds)
         self._make_vmap()
 
+    ENSEMBLE_INITS = ("resample", "copy")
+    BOOTSTRAPS = ("actor", "data")
+
     # -- construction helpers -------------------------------------------------
+    @torch.no_grad()
+    def _copy_into_ensemble(self, module) -> None:
+        """``ensemble_init="copy"``: every member (online and target) gets ``module``'s own weights.
+
+        TorchRL's expansion re-sampled each parameter (and made it trainable);
+        here each one is overwritten with the module's value and keeps the
+        module's ``requires_grad`` (a frozen backbone stays frozen). Buffers are
+        already copies, and parameters shared with the actor
+        (``separate_losses``) already read the actor's values.
+        """
+        online = self.qvalue_network_params
+        target = self._modules.get("target_qvalue_network_params")
+        for key, value in TensorDict.from_module(module).items(True, True):
+            member = online.get(key)
+            if not isinstance(member, nn.Parameter):
+                continue
+            member.copy_(value.detach().expand_as(member))
+            member.requires_grad_(value.requires_grad)
+            if target is not None:
+                target.get(key).copy_(member)
+
     def _set_bounds(self, action_spec, bounds) -> None:
         if action_spec is not None and bounds is not None:
             raise ValueError("CategoricalTD3BCLoss: pass action_spec or bounds, not both.")
@@ -329,7 +463,10 @@ class CategoricalTD3BCLoss(LossModule):
         actor_in = list(self.actor_network.in_keys)
         qvalue_in = [k for k in self.qvalue_network.in_keys if unravel_key(k) != unravel_key(keys.action)]
         current = [keys.action, keys.action_is_pad, *actor_in, *qvalue_in]
-        following = [unravel_key(("next", k)) for k in [*actor_in, *qvalue_in, keys.reward, keys.terminated]]
+        if self.bootstrap == "actor":
+            following = [unravel_key(("next", k)) for k in [*actor_in, *qvalue_in, keys.reward, keys.terminated]]
+        else:  # the bootstrap reads the slice's own next step; next observations only for the input check
+            following = [unravel_key(("next", k)) for k in [keys.reward, keys.terminated, keys.done]]
         return list(dict.fromkeys(unravel_key(k) for k in current + following))
 
     def export_qvalue_network(self, index: int = 0) -> TensorDictModule:
@@ -432,6 +569,68 @@ class CategoricalTD3BCLoss(LossModule):
             )
         return out
 
+    def _check_continuity(self, tensordict: TensorDictBase, done: torch.Tensor) -> None:
+        """``bootstrap="data"``: where a step is not done, its next observation is the next step's."""
+        owner = type(self).__name__
+        names = [k for k in self.qvalue_network.in_keys if unravel_key(k) != unravel_key(self.tensor_keys.action)]
+        following = tensordict.get("next", default=None)
+        continuing = ~done[..., :-1]
+        for key in names:
+            now = tensordict.get(key, default=None)
+            then = following.get(key, default=None) if following is not None else None
+            if not isinstance(now, torch.Tensor) or not isinstance(then, torch.Tensor) or is_non_tensor(now):
+                continue
+            if now.shape != then.shape or now.shape[: tensordict.batch_dims] != tensordict.batch_size:
+                continue
+            time, steps = tensordict.batch_dims - 1, tensordict.batch_size[-1]
+            a, b = then.narrow(time, 0, steps - 1), now.narrow(time, 1, steps - 1)
+            same = torch.isclose(a, b, rtol=1e-5, atol=1e-6) if a.is_floating_point() else a == b
+            same = same.reshape(*continuing.shape, -1).all(-1)
+            if not bool((same | ~continuing).all()):
+                raise ValueError(
+                    f"{owner}: bootstrap='data' bootstraps on the slice's next step, but ('next', {key!r}) at a "
+                    f"step that is not done differs from {key!r} at the following step: the input is not made "
+                    "of time-contiguous slices (a flat batch of independent transitions?) or ('next', "
+                    f"{self.tensor_keys.done!r}) misses an episode end. Pass check_inputs=False if the "
+                    "observations are augmented independently per step."
+                )
+
+    def _actor_bootstrap(self, tensordict: TensorDictBase, smoothing: torch.Tensor, horizon: int) -> torch.Tensor:
+        """``[E, *B, T, N]``: the target critic's full-chunk head at ``(s_{t+1}, π'(s_{t+1}) + ε)``."""
+        keys = self.tensor_keys
+        following = self._next_inputs(tensordict, self.actor_network.in_keys)
+        actor_params = self.target_actor_network_params if self.delay_actor else self.actor_network_params
+        next_chunk = self._actor_chunk(following, actor_params).get(keys.action) + smoothing
+        if self.min_action is not None:
+            next_chunk = next_chunk.clamp(self.min_action, self.max_action)
+        next_critic = self._critic_input(self._next_inputs(tensordict, self.qvalue_network.in_keys), next_chunk)
+        critic_params = self.target_qvalue_network_params if self.delay_qvalue else self.qvalue_network_params
+        return self._logits(next_critic, critic_params, horizon)[..., -1, :].softmax(-1)
+
+    def _data_bootstrap(
+        self, tensordict: TensorDictBase, chunk: torch.Tensor, valid: torch.Tensor, done: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``bootstrap="data"``: per step ``t``, the target critic on slice step ``t+1``'s own data.
+
+        Returns ``(probs [E, *B, T, N], available [*B, T])``: ``probs[..., t, :]``
+        is the target critic at ``(s_{t+1}, a[t+1:t+1+H])`` read at that
+        chunk's last valid head; ``available`` is ``False`` where step ``t+1``
+        lies past the slice, is masked, or starts another episode (``t`` done).
+        There ``probs`` is uniform, a placeholder that only terminated steps
+        read (with weight 0).
+        """
+        horizon, atoms = chunk.shape[-2], self.support.num_atoms
+        critic_params = self.target_qvalue_network_params if self.delay_qvalue else self.qvalue_network_params
+        logits = self._logits(self._critic_input(tensordict, chunk), critic_params, horizon)  # [E, *B, T, H, N]
+        last = (valid.sum(-1) - 1).clamp_min(0)  # the last head of each step's own chunk that has data
+        last = last.reshape(1, *last.shape, 1, 1).expand(logits.shape[0], *last.shape, 1, atoms)
+        own = logits.gather(-2, last).squeeze(-2).softmax(-1)  # [E, *B, T, N]
+        fill = torch.full_like(own[..., :1, :], 1.0 / atoms)
+        probs = torch.cat([own[..., 1:, :], fill], -2)
+        start = valid[..., 0]
+        available = torch.cat([start[..., 1:], torch.zeros_like(start[..., :1])], -1) & ~done
+        return probs, available
+
     # -- loss terms -------------------------------------------------------------
     def target_distribution(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The projected per-head targets, without gradient.
@@ -440,7 +639,8 @@ class CategoricalTD3BCLoss(LossModule):
             ``(target, valid, next_probs)``: target probabilities
             ``[*B, T, H, num_atoms]``, the ``[*B, T, H]`` mask of heads that get
             a loss, and the bootstrap distribution ``[*B, T, num_atoms]`` of every
-            next state (the chosen target-ensemble member's full-chunk head).
+            step's next state (the target ensemble reduced by ``target_ensemble``;
+            with ``bootstrap="data"``, uniform at steps with no next data chunk).
         """
         owner = type(self).__name__
         keys = self.tensor_keys
@@ -451,19 +651,23 @@ class CategoricalTD3BCLoss(LossModule):
         if self.check_inputs:
             self._check_values(tensordict, chunk, reward, tensordict.get(keys.action_is_pad), index)
 
-        smoothing = (torch.randn_like(chunk) * self.policy_noise).clamp(-self.noise_clip, self.noise_clip)
+        if self.bootstrap == "actor":
+            smoothing = (torch.randn_like(chunk) * self.policy_noise).clamp(-self.noise_clip, self.noise_clip)
+        else:
+            done = get_entry(tensordict, ("next", keys.done), owner, "bootstrap='data' reads it to find episode ends")
+            done = as_step(done, batch, owner, "('next', done)").bool()
+            if self.check_inputs:
+                self._check_continuity(tensordict, done)
         with torch.no_grad():
             # One bootstrap distribution per next state, shared by every chunk and head.
-            following = self._next_inputs(tensordict, self.actor_network.in_keys)
-            actor_params = self.target_actor_network_params if self.delay_actor else self.actor_network_params
-            next_chunk = self._actor_chunk(following, actor_params).get(keys.action) + smoothing
-            if self.min_action is not None:
-                next_chunk = next_chunk.clamp(self.min_action, self.max_action)
-            next_critic = self._critic_input(self._next_inputs(tensordict, self.qvalue_network.in_keys), next_chunk)
-            critic_params = self.target_qvalue_network_params if self.delay_qvalue else self.qvalue_network_params
-            next_probs = self._logits(next_critic, critic_params, horizon)[..., -1, :].softmax(-1)
-            member = self.support.probs_mean(next_probs).argmin(0, keepdim=True)  # [1, *B, T]
-            next_probs = next_probs.gather(0, member.unsqueeze(-1).expand(1, *next_probs.shape[1:])).squeeze(0)
+            if self.bootstrap == "actor":
+                next_probs = self._actor_bootstrap(tensordict, smoothing, horizon)
+                loss_valid = valid
+            else:
+                next_probs, available = self._data_bootstrap(tensordict, chunk, valid, done)
+                # a head needs its bootstrap unless its last step terminates
+                loss_valid = valid & (terminated.bool() | available)[..., index]
+            next_probs = reduce_ensemble(self.support, next_probs, self.target_ensemble)
 
             reward_j = torch.where(valid, reward[..., index], torch.zeros((), dtype=reward.dtype, device=reward.device))
             powers = torch.arange(horizon + 1, device=chunk.device, dtype=reward.dtype)
@@ -471,7 +675,7 @@ class CategoricalTD3BCLoss(LossModule):
             shift = (reward_j * discounts[:-1]).cumsum(-1)
             scale = discounts[1:] * (~terminated.bool()[..., index]).to(reward.dtype)
             target = self.support.project(next_probs[..., index, :], shift, scale)
-        return target, valid, next_probs
+        return target, loss_valid, next_probs
 
     def qvalue_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """Cross-entropy of every critic head against its projected n-step target."""

@@ -10,7 +10,16 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import _vmap_func
 
-from torchrl_grrl.objectives._utils import check_reduction, check_trailing, get_entry, make_support, weighted_reduce
+from torchrl_grrl.objectives._utils import (
+    check_choice,
+    check_reduction,
+    check_trailing,
+    ENSEMBLE_REDUCTIONS,
+    get_entry,
+    make_support,
+    reduce_ensemble,
+    weighted_reduce,
+)
 from torchrl_grrl.value import CategoricalSupport
 
 __all__ = ["NoiseDistillationLoss"]
@@ -27,8 +36,11 @@ class NoiseDistillationLoss(LossModule):
             \pi_{\theta'}(s) & \text{otherwise} \end{cases}
 
     ``Q_φ`` is read at its full-chunk head (index ``H-1``); when it is an
-    ensemble, the member with the lowest mean is the target (the rule of the
-    TD3 target). Sampling half of the noise from ``N(0, I)`` keeps the
+    ensemble (``qvalue_params`` stacked), ``target_ensemble`` reduces it the
+    way :class:`~torchrl_grrl.objectives.CategoricalTD3BCLoss` reduces its
+    bootstrap: the member with the lowest mean (``"min"``, the default) or the
+    members' mixture (``"mean"``). Use the same choice as the loss that trains
+    ``Q_φ`` (:func:`~torchrl_grrl.deploy.make_steering_losses` does). Sampling half of the noise from ``N(0, I)`` keeps the
     distilled critic accurate over the whole noise space, not only where the
     predictor currently points (GR-RL's change to DSRL). Only ``Q_φ'`` is
     trained: the flow policy ``π_θ``, the action critic and the noise
@@ -51,6 +63,11 @@ class NoiseDistillationLoss(LossModule):
             ``qvalue_network`` with, e.g. ``td3_loss.qvalue_network_params``
             (stacked ensemble, leading dim = members). Read at every call, so
             they track training. Defaults to the network's own parameters.
+        target_ensemble (str): how an ensemble ``qvalue_params`` is reduced to
+            one target distribution: ``"min"``, per state the member whose mean
+            is lowest, or ``"mean"``, the equal-weight mixture of the members
+            (its mean is the average of their means). No effect without
+            ``qvalue_params``. Defaults to ``"min"``.
         gaussian_prob (float): ``p``, the probability of a ``N(0, I)`` sample.
             Defaults to 0.5.
         v_min, v_max, num_atoms, support: the categorical support (must match
@@ -123,6 +140,7 @@ class NoiseDistillationLoss(LossModule):
         noise_predictor: TensorDictModuleBase,
         *,
         qvalue_params: TensorDictBase | None = None,
+        target_ensemble: str = "min",
         gaussian_prob: float = 0.5,
         v_min: float = 0.0,
         v_max: float = 1.0,
@@ -135,6 +153,7 @@ class NoiseDistillationLoss(LossModule):
         if not 0.0 <= gaussian_prob <= 1.0:
             raise ValueError(f"NoiseDistillationLoss: gaussian_prob must be in [0, 1], got {gaussian_prob}.")
         self.gaussian_prob = float(gaussian_prob)
+        self.target_ensemble = check_choice(type(self).__name__, "target_ensemble", target_ensemble, ENSEMBLE_REDUCTIONS)
         self.reduction = check_reduction(reduction)
         self.use_prioritized_weights = use_prioritized_weights
         self.support = make_support(support, v_min, v_max, num_atoms)
@@ -167,8 +186,7 @@ class NoiseDistillationLoss(LossModule):
         logits = get_entry(self._vmap_qvalue(inputs, self.qvalue_params.detach()), key, owner)
         check_trailing(logits, (horizon, self.support.num_atoms), owner, "the action-critic logits")
         probs = logits[..., -1, :].softmax(-1)  # [E, *B, N]
-        member = self.support.probs_mean(probs).argmin(0, keepdim=True)
-        return probs.gather(0, member.unsqueeze(-1).expand(1, *probs.shape[1:])).squeeze(0)
+        return reduce_ensemble(self.support, probs, self.target_ensemble)
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
