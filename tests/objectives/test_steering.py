@@ -188,6 +188,28 @@ def test_distillation_uses_the_lowest_ensemble_member(bimodal_flow):
     torch.testing.assert_close(out["loss_noise_qvalue"], CategoricalSupport.cross_entropy(logits, target))
 
 
+def test_distillation_can_target_the_ensembles_mixture(bimodal_flow):
+    policy, _, predictor, noise_critic = modules(bimodal_flow)
+    critic = Mod(MLPChunkCritic(D, A, H, num_atoms=N, hidden=(8,)), ["observation", CHUNK], ["state_action_value_logits"])
+    members = [MLPChunkCritic(D, A, H, num_atoms=N, hidden=(8,)) for _ in range(2)]
+    with torch.no_grad():
+        members[0].net[-1].bias[-1] = 10.0
+    params = TensorDict.from_modules(*[Mod(m, ["observation", CHUNK], ["state_action_value_logits"]) for m in members], as_module=True)
+    batch = TensorDict({"observation": torch.randn(8, D)}, [8])
+    with torch.no_grad():
+        eps = predictor(batch.clone())["noise"]
+        chunk = policy(batch.clone().set("noise", eps))[CHUNK]
+        probs = [m(batch["observation"], chunk)[..., -1, :].softmax(-1) for m in members]
+        logits = noise_critic(batch.clone().set("noise", eps))["noise_value_logits"]
+    for how, target in (("min", probs[1]), ("mean", (probs[0] + probs[1]) / 2)):
+        distill = NoiseDistillationLoss(noise_critic, critic, policy, predictor, num_atoms=N, gaussian_prob=0.0,
+                                        qvalue_params=params, target_ensemble=how, reduction="none")
+        out = distill(batch)
+        torch.testing.assert_close(out["loss_noise_qvalue"], CategoricalSupport.cross_entropy(logits, target))
+    with pytest.raises(ValueError, match="target_ensemble must be one of 'min', 'mean'"):
+        NoiseDistillationLoss(noise_critic, critic, policy, predictor, num_atoms=N, target_ensemble="median")
+
+
 def test_bad_inputs(bimodal_flow):
     policy, critic, predictor, noise_critic = modules(bimodal_flow)
     with pytest.raises(ValueError, match="gaussian_prob"):
