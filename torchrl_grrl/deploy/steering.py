@@ -146,6 +146,8 @@ def make_steering_losses(
     num_qvalue_nets: int = 2,
     support: CategoricalSupport | None = None,
     gamma: float = 0.99,
+    bootstrap: str = "actor",
+    target_ensemble: str = "min",
     policy_noise: float = 0.0,
     noise_clip: float = 0.5,
     gaussian_prob: float = 0.5,
@@ -157,13 +159,25 @@ def make_steering_losses(
 
     The TD3 target actor is the steered policy itself (noise predictor ->
     flow, deterministic), so ``Q_φ`` evaluates the policy being improved; the
-    distillation reads the TD3 loss's trained ensemble (lowest-mean member).
+    distillation reads the TD3 loss's trained ensemble (reduced by ``target_ensemble``).
     ``policy_noise`` defaults to 0: exploration happens in noise space, and
     target smoothing in action space would evaluate actions the steered
     policy cannot produce.
 
-    ``qvalue_network`` may be a list of critics (e.g. ``GRRLModel.qvalue_networks()``):
-    TorchRL then stacks their own weights instead of re-initialising copies.
+    ``qvalue_network`` is a *trained* critic (the offline progress model whose
+    values steering starts from), so its weights are kept: one module is
+    copied into every ensemble member and target
+    (``CategoricalTD3BCLoss(ensemble_init="copy")``; the copies start and, on
+    the same batches, stay identical), a list of critics (e.g.
+    ``GRRLModel.qvalue_networks()``) is stacked with each member's own weights.
+    The distillation reads the same stacked parameters.
+
+    ``bootstrap`` (``"actor"``: the steered policy's chunk, the paper's TD3;
+    ``"data"``: the executed next chunk, SARSA-style) and ``target_ensemble``
+    (``"min"``: lowest-mean member, the paper's; ``"mean"``: the members'
+    mixture, used by both the TD3 target and the distillation target) are
+    passed to :class:`~torchrl_grrl.objectives.CategoricalTD3BCLoss` (and
+    ``target_ensemble`` to :class:`~torchrl_grrl.objectives.NoiseDistillationLoss`).
 
     Returns:
         ``(qvalue_loss, distillation_loss, steering_loss)``.
@@ -175,7 +189,10 @@ def make_steering_losses(
         steered,
         qvalue_network,
         num_qvalue_nets=num_qvalue_nets,
+        ensemble_init="copy",  # a trained critic: never re-sampled
         gamma=gamma,
+        bootstrap=bootstrap,
+        target_ensemble=target_ensemble,
         alpha=None,
         policy_noise=policy_noise,
         noise_clip=noise_clip,
@@ -190,6 +207,7 @@ def make_steering_losses(
         flow_policy,
         noise_predictor,
         qvalue_params=qvalue_loss.qvalue_network_params,
+        target_ensemble=target_ensemble,
         gaussian_prob=gaussian_prob,
         **kwargs,
     )

@@ -1,0 +1,84 @@
+"""make_steering_losses keeps the trained critic it is given (issue 19)."""
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule as Mod
+from torch import nn
+
+from torchrl_grrl.deploy import make_steering_losses
+from torchrl_grrl.modules.mlp_chunk import MLPChunkCritic, MLPChunkFlow
+from torchrl_grrl.value import CategoricalSupport
+
+OBS, A, H, N = 3, 2, 4, 11
+CHUNK = ("vla_action", "chunk")
+
+
+class Predictor(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.lin = nn.Linear(OBS, H * A)
+
+    def forward(self, obs):
+        return self.lin(obs).unflatten(-1, (H, A))
+
+
+class NoiseCritic(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.lin = nn.Linear(OBS + H * A, N)
+
+    def forward(self, obs, noise):
+        return self.lin(torch.cat([obs, noise.flatten(-2)], -1))
+
+
+def trained_critic(seed):
+    torch.manual_seed(seed)
+    critic = Mod(MLPChunkCritic(OBS, A, H, num_atoms=N, hidden=(16,)), ["observation", CHUNK], ["state_action_value_logits"])
+    with torch.no_grad():  # weights no re-sampling would produce: "trained"
+        for p in critic.parameters():
+            p.copy_(torch.randn_like(p))
+    return critic
+
+
+def build(qvalue_network, **kwargs):
+    torch.manual_seed(0)
+    flow = Mod(MLPChunkFlow(OBS, A, H, hidden=(16,)), ["observation", "noise"], [CHUNK])
+    predictor = Mod(Predictor(), ["observation"], ["noise"])
+    noise_critic = Mod(NoiseCritic(), ["observation", "noise"], ["noise_value_logits"])
+    losses = make_steering_losses(flow_policy=flow, noise_predictor=predictor, noise_critic=noise_critic,
+                                  qvalue_network=qvalue_network, support=CategoricalSupport(num_atoms=N), **kwargs)
+    return losses, flow, predictor
+
+
+def test_a_single_trained_critic_is_kept_in_every_member_target_and_the_distillation():
+    critic = trained_critic(1)
+    trained = TensorDict.from_module(critic).clone()
+    (qvalue_loss, distill, _), flow, predictor = build(critic, num_qvalue_nets=2)
+    assert (qvalue_loss.qvalue_network_params == trained.expand(2)).all()
+    assert (qvalue_loss.target_qvalue_network_params == trained.expand(2)).all()
+    assert distill.qvalue_params is qvalue_loss.qvalue_network_params
+    # the distillation's target is the trained critic's own distribution
+    distill.gaussian_prob, distill.reduction = 0.0, "none"
+    batch = TensorDict({"observation": torch.randn(6, OBS)}, [6])
+    with torch.no_grad():
+        noise = predictor(batch.clone())["noise"]
+        chunk = flow(batch.clone().set("noise", noise))[CHUNK]
+        expected = critic(batch.clone().set(CHUNK, chunk))["state_action_value_logits"][..., -1, :].softmax(-1)
+        logits = distill.noise_critic(batch.clone().set("noise", noise))["noise_value_logits"]
+    torch.testing.assert_close(distill(batch)["loss_noise_qvalue"], CategoricalSupport.cross_entropy(logits, expected))
+
+
+def test_a_list_of_trained_critics_keeps_each_members_weights():
+    critics = [trained_critic(1), trained_critic(2)]
+    (qvalue_loss, distill, _), _, _ = build(critics)
+    for e, critic in enumerate(critics):
+        assert (qvalue_loss.qvalue_network_params[e] == TensorDict.from_module(critic)).all()
+        assert (qvalue_loss.target_qvalue_network_params[e] == TensorDict.from_module(critic)).all()
+    assert distill.qvalue_params is qvalue_loss.qvalue_network_params
+
+
+@pytest.mark.parametrize("bootstrap,how", [("actor", "min"), ("data", "mean")])
+def test_bootstrap_and_target_ensemble_reach_both_losses(bootstrap, how):
+    (qvalue_loss, distill, _), _, _ = build(trained_critic(1), bootstrap=bootstrap, target_ensemble=how)
+    assert qvalue_loss.bootstrap == bootstrap and qvalue_loss.ensemble_init == "copy"
+    assert qvalue_loss.target_ensemble == how and distill.target_ensemble == how
