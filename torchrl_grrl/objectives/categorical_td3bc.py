@@ -374,8 +374,10 @@ class CategoricalTD3BCLoss(LossModule):
         self.convert_to_functional(actor_network, "actor_network", create_target_params=delay_actor)
         policy_params = list(actor_network.parameters()) if separate_losses else None
         copy_weights = self.ensemble_init == "copy" and not isinstance(qvalue_network, (list, tuple))
-        devices = sorted({p.device.index or 0 for p in qvalue_network.parameters() if p.device.type == "cuda"}) if copy_weights else []
         # "copy" overwrites what TorchRL re-samples; it leaves the global RNG where it was
+        devices = []
+        if copy_weights:
+            devices = sorted({p.device.index or 0 for p in qvalue_network.parameters() if p.device.type == "cuda"})
         with torch.random.fork_rng(devices=devices, enabled=copy_weights):
             self.convert_to_functional(
                 qvalue_network,
