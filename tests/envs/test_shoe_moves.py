@@ -93,7 +93,7 @@ def _shoe_base(td, t):
 #: clean-operator episodes with a far shoe; the lace work after the pull is
 #: chaotic (which seeds succeed moves with the MuJoCo release: 5 of 5 on 4.0.1,
 #: 3 of 5 on 4.1.0), so success is asserted as a rate: the operator's own is
-#: about 75% (bench_teleop, 4.1.0: 6 of 8)
+#: about 75% (clean, seeds 0-7: 6 of 8 on 4.1.0, 8 of 8 on 4.0.1)
 FAR_SEEDS, FAR_MIN_SUCCESSES = range(5), 2
 
 
