@@ -1,0 +1,90 @@
+"""The evaluation statistics (recipes/shoelace/stats.py) against hand-computed cases."""
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from recipes.shoelace import stats
+
+
+def test_success_matrix_orders_by_layout_and_refuses_different_layouts():
+    recs = [[{"layout": 1, "success": True}, {"layout": 0, "success": False}],
+            [{"layout": 0, "success": True}, {"layout": 1, "success": True}]]
+    np.testing.assert_array_equal(stats.success_matrix(recs), [[0.0, 1.0], [1.0, 1.0]])
+    with pytest.raises(ValueError, match="same layouts"):
+        stats.success_matrix([recs[0], [{"layout": 0, "success": True}]])
+
+
+def test_per_seed_rates():
+    assert stats.per_seed_rates(np.array([[1, 0, 0, 1], [1, 1, 1, 1]])) == [0.5, 1.0]
+
+
+def test_paired_test_one_seed_is_the_exact_mcnemar_test():
+    # b succeeds where a failed on 3 layouts, never the other way: 3 discordant pairs, all one way.
+    # Exact two-sided: the sign patterns of (1, 1, 1) with |sum| >= 3 are 2 of 8 -> p = 0.25 = 2 * 0.5^3.
+    a = np.array([[0, 0, 0, 1, 0]])
+    b = np.array([[1, 1, 1, 1, 0]])
+    t = stats.paired_test(a, b)
+    assert t["method"] == "exact" and t["nonzero"] == 3 and t["layouts"] == 5
+    assert t["p"] == pytest.approx(0.25)
+    assert t["diff"] == pytest.approx(3 / 5)
+    assert stats.mcnemar_exact(3, 0) == pytest.approx(0.25)
+    # 6 vs 1 discordant: McNemar 2 * (1 + 7) / 128 = 0.125
+    a = np.array([[0] * 6 + [1] + [1] * 3])
+    b = np.array([[1] * 6 + [0] + [1] * 3])
+    assert stats.paired_test(a, b)["p"] == pytest.approx(0.125)
+    assert stats.mcnemar_exact(6, 1) == pytest.approx(0.125)
+
+
+def test_paired_test_averages_over_each_rows_seeds_first():
+    # per-layout means: a = [1, .5, 0], b = [1, 1, 1] -> d = [0, .5, 1]; the non-zero (.5, 1) signed:
+    # |sums| = 1.5, .5, .5, 1.5 -> two of four reach the observed 1.5: p = 0.5
+    a = np.array([[1, 0, 0], [1, 1, 0]])
+    b = np.array([[1, 1, 1], [1, 1, 1], [1, 1, 1]])  # seed counts may differ
+    t = stats.paired_test(a, b)
+    assert t["p"] == pytest.approx(0.5) and t["diff"] == pytest.approx(0.5) and t["nonzero"] == 2
+    assert stats.paired_test(b, a)["p"] == pytest.approx(0.5)  # two-sided: symmetric
+    assert stats.paired_test(a, a)["p"] == 1.0
+    with pytest.raises(ValueError, match="layouts"):
+        stats.paired_test(a, b[:, :2])
+
+
+def test_paired_test_monte_carlo_beyond_the_exact_limit():
+    n = stats.EXACT_MAX + 14  # 30 layouts, all better: exact p would be 2 / 2^30
+    t = stats.paired_test(np.zeros((1, n)), np.ones((1, n)), n_perm=20_000)
+    assert t["method"] == "monte_carlo"
+    assert t["p"] == pytest.approx(1 / 20_001)  # no draw reaches the observed sum
+    # half better, half worse: a difference of 0 is never significant
+    a = np.array([[0, 1] * 15])
+    assert stats.paired_test(a, 1 - a, n_perm=5000)["p"] == pytest.approx(1.0)
+
+
+def test_exact_enumeration_agrees_with_brute_force():
+    rng = np.random.default_rng(3)
+    a, b = rng.integers(0, 2, (2, 9)), rng.integers(0, 2, (3, 9))
+    d = b.mean(0) - a.mean(0)
+    obs = abs(d.sum())
+    brute = np.mean([abs(np.dot(s, d)) >= obs - 1e-9 for s in itertools.product((1, -1), repeat=9)])
+    assert stats.paired_test(a, b)["p"] == pytest.approx(brute)
+
+
+def test_bootstrap_ci_hand_computed_and_both_levels_count():
+    assert stats.bootstrap_ci(np.ones((3, 5))) == (1.0, 1.0)
+    # one seed, two layouts (0, 1): resampled means 0, .5, 1 with probabilities 1/4, 1/2, 1/4 -> [0, 1]
+    assert stats.bootstrap_ci(np.array([[0.0, 1.0]]), n_boot=4000) == (0.0, 1.0)
+    # layouts identical across seeds but seeds differ: only seed resampling can make the interval wide
+    seeds_differ = np.array([[1.0] * 50, [0.0] * 50, [1.0] * 50])
+    lo, hi = stats.bootstrap_ci(seeds_differ)
+    assert lo == 0.0 and hi == 1.0
+    # the interval holds the mean and narrows with more layouts
+    rng = np.random.default_rng(0)
+    small, big = rng.random((3, 20)) < 0.4, rng.random((3, 400)) < 0.4
+    lo_s, hi_s = stats.bootstrap_ci(small)
+    lo_b, hi_b = stats.bootstrap_ci(big)
+    assert lo_s <= small.mean() <= hi_s and lo_b <= big.mean() <= hi_b
+    assert hi_b - lo_b < hi_s - lo_s
+    # a binomial's 95% interval: 400 layouts at 0.4, one seed -> about +-1.96 * sqrt(.24 / 400) = +-0.048
+    one = (np.arange(400) % 5 < 2).astype(float)[None]
+    lo, hi = stats.bootstrap_ci(one)
+    assert (hi - lo) / 2 == pytest.approx(1.96 * math.sqrt(0.24 / 400), rel=0.15)
