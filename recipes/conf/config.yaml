@@ -46,7 +46,8 @@ filter:
   label_horizon: 10     # ground-truth labels are dilated over this many steps for the quality table
 
 train_policy:
-  variants: [all, filtered, filtered_mirror]  # the paper's three offline rows (any subset, in this order)
+  variants: [all, filtered, oracle_filtered, filtered_mirror]  # offline rows (any subset, in this order); oracle_filtered: ground-truth failed attempts removed
+  seeds: [0]            # training seeds per variant (each trained and evaluated; outputs per seed, resumable per (variant, seed))
   steps: 8000           # gradient steps of flow-matching BC per variant (in-RAM batches: ~5 ms a step on one idle core)
   batch_size: 256       # chunks per batch
   lr: 0.001             # Adam learning rate
@@ -62,10 +63,11 @@ executor:
   jerk_weight: 0.0      # trajectory optimiser jerk weight (0 disables the optimiser)
 
 evaluate:
-  episodes: 20          # evaluation episodes per policy (same seeds for every policy)
+  episodes: 20          # evaluation episodes (fixed layouts) per policy and seed: the same layouts for every row
   workers: 2            # ParallelEnv workers
   seed: 1000            # seed of the evaluation layouts (fixed across policies and stages)
-  noise: zero           # flow noise at evaluation: zero (ε = 0, the prior's mode; where steering starts) | sample (ε ~ N(0, I))
+  noise: [zero]         # evaluation passes, in order: zero (ε = 0, the prior's mode; where steering starts; the headline) and/or sample (ε ~ N(0, I))
+  time_limit_min: null  # stop (resumably, no done.json) after the evaluation that passes this many minutes; null: no limit. For running the study in parts
 
 warmup:
   episodes: 8           # rollouts of the best offline policy into the off-policy buffer

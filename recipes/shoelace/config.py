@@ -24,7 +24,11 @@ from omegaconf.errors import OmegaConfBaseException
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 STAGES = ("collect_demos", "train_progress", "filter", "train_policy", "evaluate", "warmup", "steer", "report")
-VARIANTS = ("all", "filtered", "filtered_mirror")
+#: the offline rows, in the report's order; ``oracle_filtered`` is BC on the demos with the ground-truth
+#: failed-attempt steps removed (what filtering can give at all), read against ``filtered``
+VARIANTS = ("all", "filtered", "oracle_filtered", "filtered_mirror")
+#: flow noise of an evaluation pass: ε = 0 (the prior's mode) or ε ~ N(0, I)
+NOISE_MODES = ("zero", "sample")
 LOGGERS = ("csv", "tensorboard", "wandb")
 
 
@@ -210,6 +214,7 @@ class FilterSchema:
 @dataclass
 class TrainPolicySchema:
     variants: List[str] = items(list(VARIANTS), 1, each_choices=VARIANTS)
+    seeds: List[int] = items([0], 1, each_range=(0, None, False, False))
     steps: int = num(8000, 1)
     batch_size: int = num(256, 1)
     lr: float = num(1e-3, 0.0, lo_open=True)
@@ -232,7 +237,8 @@ class EvaluateSchema:
     episodes: int = num(20, 1)
     workers: int = num(2, 1)
     seed: int = num(1000, 0)
-    noise: str = choice("zero", ("zero", "sample"))
+    noise: List[str] = items(["zero"], 1, each_choices=NOISE_MODES)
+    time_limit_min: Optional[float] = num(None, 0.0, lo_open=True)
 
 
 @dataclass
@@ -333,6 +339,11 @@ def _stages(cfg) -> None:
     variants = list(cfg.train_policy.variants)
     _rule(variants == [v for v in VARIANTS if v in variants] and len(set(variants)) == len(variants),
           "train_policy.variants", f"must be distinct and in the order {list(VARIANTS)}", variants)
+    seeds = list(cfg.train_policy.seeds)
+    _rule(len(set(seeds)) == len(seeds), "train_policy.seeds", "must be distinct", seeds)
+    noise = list(cfg.evaluate.noise)
+    _rule(noise == [m for m in NOISE_MODES if m in noise] and len(set(noise)) == len(noise), "evaluate.noise",
+          f"must be distinct and in the order {list(NOISE_MODES)} (the first is the headline pass)", noise)
 
 
 def _logger(cfg) -> None:

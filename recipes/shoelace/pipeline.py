@@ -17,7 +17,7 @@ import sys
 import time
 
 from recipes.shoelace.config import load_config, validate
-from recipes.shoelace.rundir import run_stage
+from recipes.shoelace.rundir import run_stage, StagePaused
 
 
 def stage_functions() -> dict:
@@ -36,7 +36,12 @@ def run_pipeline(cfg) -> dict:
     redo = False
     for stage in cfg.stages:
         # an upstream stage was redone: this one's inputs changed, so it is redone too
-        info = run_stage(cfg, stage, fns[stage], skip_done=True, force=redo)
+        try:
+            info = run_stage(cfg, stage, fns[stage], skip_done=True, force=redo)
+        except StagePaused as paused:  # a resumable stop (a time limit): the later stages wait for it
+            wall = time.perf_counter() - t0
+            print(f"[pipeline] paused in {stage} after {wall / 60:.1f} min; the same command continues", flush=True)
+            return {"wall_s": wall, "stages": infos, "paused": stage, "reason": str(paused)}
         infos[stage] = info
         redo = redo or not info.get("skipped", False)
     wall = time.perf_counter() - t0

@@ -179,12 +179,50 @@ def episode_records(rollout) -> list[dict]:
     return out
 
 
+def worker_seeds(seed: int, workers: int) -> list[int]:
+    """The seed each worker of a batched env gets from ``env.set_seed(seed)``.
+
+    TorchRL seeds its workers in a chain: worker 0 gets ``seed``, worker ``i + 1`` the
+    ``seed_generator`` of worker ``i``'s seed (``SerialEnv`` / ``ParallelEnv.set_seed``)."""
+    from torchrl._utils import seed_generator
+
+    out = [int(seed)]
+    for _ in range(workers - 1):
+        out.append(int(seed_generator(out[-1])))
+    return out
+
+
+def encode_actions(actions: torch.Tensor) -> dict:
+    """``[T, A]`` actions as JSON: float32 bytes in base64 (exact, ~4/3 of the binary size)."""
+    import base64
+
+    a = actions.detach().cpu().to(torch.float32).contiguous().numpy()
+    return {"shape": list(a.shape), "dtype": "float32", "b64": base64.b64encode(a.tobytes()).decode("ascii")}
+
+
+def decode_actions(blob: dict) -> torch.Tensor:
+    """The inverse of :func:`encode_actions`."""
+    import base64
+
+    import numpy as np
+
+    if blob.get("dtype") != "float32":
+        raise ValueError(f"decode_actions: expected float32 actions, got {blob.get('dtype')!r}.")
+    a = np.frombuffer(base64.b64decode(blob["b64"]), dtype=np.float32).reshape(blob["shape"])
+    return torch.from_numpy(a.copy())
+
+
 @torch.no_grad()
-def run_episodes(cfg, executor, *, episodes: int, seed: int, workers: int, desc: str, keep_frames: bool = False):
+def run_episodes(cfg, executor, *, episodes: int, seed: int, workers: int, desc: str, keep_frames: bool = False,
+                 actions_out: list | None = None):
     """``episodes`` episodes of ``executor`` on ``workers`` parallel envs seeded from ``seed``.
 
     Rounds of ``workers`` episodes; round ``r`` seeds its envs with ``seed + r * workers`` so the
     same ``seed`` gives the same layouts for every policy. Deterministic exploration mode.
+    Every record names its ``layout`` (the episode's index: the same index is the same layout for
+    every policy) and ``env_seed`` (the seed its env was given before the reset: the layout can be
+    rebuilt from it, see :func:`replay_episode`). ``actions_out``, when given, receives each
+    episode's executed actions ``[length, A]``, in the order of the records.
     Returns ``(records, frames)``; ``frames`` holds the head-camera images of the first episode
     (pixel mode and ``keep_frames`` only).
     """
@@ -202,6 +240,10 @@ def run_episodes(cfg, executor, *, episodes: int, seed: int, workers: int, desc:
                 ro = env.rollout(int(cfg.task.max_steps), executor, break_when_any_done=False,
                                  break_when_all_done=True)
             recs = episode_records(ro)[: episodes - len(records)]
+            for i, (rec, env_seed) in enumerate(zip(recs, worker_seeds(seed + r * workers, workers))):
+                rec.update(layout=len(records) + i, env_seed=env_seed)
+                if actions_out is not None:
+                    actions_out.append(ro["action"][i, : rec["length"]].clone())
             if keep_frames and frames is None and cfg.env.pixels:
                 cam = cfg.env.cameras[0]
                 frames = ro["next", "observation", "image", cam][0, : recs[0]["length"]].clone()
@@ -266,10 +308,79 @@ def save_frame_strip(frames: torch.Tensor, path, *, count: int = 8, title: str =
     plt.close(fig)
 
 
+def pick_clips(records: list[dict], actions: list) -> dict:
+    """The first successful and the first failed episode (by layout), with their actions, for videos."""
+    clips = {"success": None, "failure": None}
+    for rec, a in zip(records, actions):
+        kind = "success" if rec["success"] else "failure"
+        if clips[kind] is None:
+            clips[kind] = {"layout": rec["layout"], "env_seed": rec["env_seed"], "length": rec["length"],
+                           "success": rec["success"], "actions": encode_actions(a)}
+    return clips
+
+
 def evaluate_policy(cfg, policy, facts, *, name: str, episodes: int, seed: int, frames_path=None) -> dict:
+    """``{"summary", "episodes", "clips"}``: per-stage rates, the per-episode records (one per fixed
+    layout), and the actions of one success and one failure (``None`` where there is none) for videos."""
     executor = make_executor(cfg, policy, facts)
+    actions = []
     records, frames = run_episodes(cfg, executor, episodes=episodes, seed=seed, workers=int(cfg.evaluate.workers),
-                                   desc=f"evaluate ({name})", keep_frames=frames_path is not None)
+                                   desc=f"evaluate ({name})", keep_frames=frames_path is not None,
+                                   actions_out=actions)
     if frames is not None and frames_path is not None:
         save_frame_strip(frames, frames_path, title=f"{name}: first evaluation episode")
-    return {"summary": summarize_records(records), "episodes": records}
+    return {"summary": summarize_records(records), "episodes": records, "clips": pick_clips(records, actions)}
+
+
+@torch.no_grad()
+def replay_episode(cfg, actions: torch.Tensor, *, env_seed: int, camera: str = "head", image_size: int = 96,
+                   every: int = 1):
+    """Re-run one evaluation episode from its layout seed and executed actions with a camera rendering.
+
+    The simulator is deterministic given the seed (the layout is drawn at reset) and the actions, so
+    the episode is the same whatever the policy read (state-only policies included). Rendering uses
+    the env's fast settings (no shadows, reflections or skybox). Returns ``(frames, outcome)``:
+    ``frames`` uint8 ``[K, H, W, 3]`` (the reset frame, then every ``every``-th step and the last),
+    ``outcome`` the replay's record (``success`` and stage flags), to check it against the original.
+    """
+    from bytemini import make_env
+
+    kw = env_kwargs(cfg)
+    kw.update(pixels=True, cameras=(camera,), image_size=int(image_size))
+    env = make_env(**kw)
+    try:
+        env.set_seed(int(env_seed))
+        td = env.reset()
+        frames = [td["observation", "image", camera].clone()]
+        T = actions.shape[0]
+        for t in range(T):
+            td = env.step(td.set("action", actions[t].to(torch.float32)))
+            nxt = td["next"]
+            if (t + 1) % every == 0 or t == T - 1 or bool(nxt["done"].any()):
+                frames.append(nxt["observation", "image", camera].clone())
+            last = nxt
+            if bool(nxt["done"].any()):
+                break
+            td = nxt
+    finally:
+        env.close()
+    flags = last["stage_flags"].tolist()
+    outcome = {n: bool(f) for n, f in zip(STAGE_FLAG_NAMES[:4], flags[:4])}
+    outcome.update(success=bool(last["reward"].sum() > 0), length=t + 1)
+    return torch.stack(frames).permute(0, 2, 3, 1).contiguous(), outcome
+
+
+def save_clip_gif(frames: torch.Tensor, path, *, fps: float = 10.0, max_bytes: int = 1_000_000) -> int:
+    """Write ``[K, H, W, 3]`` uint8 frames as an animated GIF (atomically) under ``max_bytes``: when the
+    file is larger, every second frame is dropped (at half the frame rate) until it fits. Returns the size."""
+    from pathlib import Path
+
+    from bytemini.video import save_gif
+
+    arr = [f.numpy() for f in frames]
+    while True:
+        save_gif(arr, path, fps=fps)
+        size = Path(path).stat().st_size
+        if size <= max_bytes or len(arr) <= 2:
+            return size
+        arr, fps = arr[::2] + ([arr[-1]] if len(arr) % 2 == 0 else []), max(fps / 2, 1.0)

@@ -31,8 +31,13 @@ _OWN_SECTIONS = {
     "steer": ["steer"],
     "report": [],
 }
-# settings that change how fast a stage runs, not what it produces
-_NEUTRAL = {"workers", "checkpoint_every", "device", "torch_threads"}
+# settings that change how fast a stage runs (or how much of it one invocation does), not what it produces
+_NEUTRAL = {"workers", "checkpoint_every", "device", "torch_threads", "time_limit_min"}
+
+
+class StagePaused(Exception):
+    """A stage stopped at a resumable point before it was done (e.g. ``evaluate.time_limit_min``): no
+    ``done.json`` is written; the same command continues it. The pipeline stops there without an error."""
 
 
 def run_dir(cfg) -> Path:
@@ -139,7 +144,12 @@ def run_stage(cfg, stage: str, fn: Callable[[DictConfig], dict], *, skip_done: b
     torch.set_num_threads(int(cfg.torch_threads))
     torch.manual_seed(int(cfg.seed) + STAGES.index(stage))
     t0 = time.perf_counter()
-    summary = fn(cfg)
+    try:
+        summary = fn(cfg)
+    except StagePaused as paused:
+        print(f"[{stage}] paused after {time.perf_counter() - t0:.0f}s: {paused} -- run the same command again to "
+              f"continue", flush=True)
+        raise
     wall = time.perf_counter() - t0
     line = summary.pop("line", "")
     command = f"python -m recipes.shoelace.{Path(sys.argv[0]).stem} " + " ".join(sys.argv[1:])
@@ -165,6 +175,9 @@ def package_versions() -> dict:
 def stage_main(stage: str, fn: Callable[[DictConfig], dict], argv=None) -> dict:
     """``python -m recipes.shoelace.<stage> [key=value ...]``: compose, validate, run one stage."""
     cfg = validate(load_config(list(sys.argv[1:] if argv is None else argv)))
-    return run_stage(cfg, stage, fn)
+    try:
+        return run_stage(cfg, stage, fn)
+    except StagePaused as paused:
+        return {"stage": stage, "paused": str(paused)}
 
 

@@ -1,8 +1,10 @@
-"""Stage 4: flow-matching BC on (a) all demos, (b) filtered demos, (c) filtered + mirror augmentation.
+"""Stage 4: flow-matching BC on (a) all demos, (b) filtered demos, (c) oracle-filtered demos, (d) filtered + mirror.
 
     python -m recipes.shoelace.train_policy [key=value ...]
 
-The paper's three offline rows. Batches come from a TorchRL ``TensorDictReplayBuffer`` over the
+The paper's three offline rows and an oracle: ``oracle_filtered`` removes the ground-truth
+failed-attempt steps (the dataset's ``"failed_attempt_label"`` column) exactly as ``filtered``
+removes the steps the progress filter flags, so the two rows differ only in which steps go. Batches come from a TorchRL ``TensorDictReplayBuffer`` over the
 dataset's memory-mapped storage with :class:`torchrl_grrl.data.FilteredChunkSampler` (the
 filter's mask is honoured without copying data; the hindsight copies are always excluded) and,
 for ``filtered_mirror``, :class:`torchrl_grrl.data.MirrorTransform` with the robot's published
@@ -10,18 +12,55 @@ for ``filtered_mirror``, :class:`torchrl_grrl.data.MirrorTransform` with the rob
 The loss is :class:`torchrl_grrl.objectives.FlowMatchingChunkLoss` on normalised chunks (Adam, an
 optional cosine learning-rate decay, and an exponential moving average of the weights that becomes
 the saved policy, as diffusion-policy training does).
-Outputs ``<run>/train_policy/<variant>/policy_model.pt``; each variant resumes from its
-``checkpoint.pt``, and finished variants are not retrained.
+Every variant is trained once per ``train_policy.seeds`` entry (the seed sets the initial weights and
+the batch order; the same seed gives every variant the same initial weights). Outputs
+``<run>/train_policy/<variant>/seed_<s>/policy_model.pt``; each (variant, seed) resumes from its
+``checkpoint.pt`` and finished ones are not retrained. ``<run>/train_policy/<variant>/policy_model.pt``
+is a copy of the first seed's policy: the variant's policy for the online stages.
 """
 from __future__ import annotations
 
 import torch
+
+import shutil
 
 from recipes.shoelace.demos import dataset_path, keep_mask, teleop_rows
 from recipes.shoelace.models import build_model, dataset_transform, model_class, NORM_CHUNK
 from recipes.shoelace.rollouts import env_facts, robot_symmetry
 from recipes.shoelace.rundir import require_done, stage_dir, stage_main
 from recipes.shoelace.training import make_logger, train_loop
+from torchrl_grrl.io import atomic_path
+
+
+#: the dataset column of the ground-truth failed-attempt steps (``bytemini.teleop.FAILED_ATTEMPT_KEY``,
+#: written per trajectory by ``collect_demos``)
+FAILED_ATTEMPT_COLUMN = "failed_attempt_label"
+
+
+def oracle_keep_mask(ds) -> torch.Tensor:
+    """``[N]`` bool: teleop rows that are not labelled as part of a failed attempt (the oracle filter)."""
+    if FAILED_ATTEMPT_COLUMN not in ds.data.keys():
+        raise KeyError(
+            f"train_policy: variant 'oracle_filtered' needs the dataset column '{FAILED_ATTEMPT_COLUMN}' "
+            f"(ground-truth failed-attempt steps), which the demos in {ds.root} do not have; collect the demos "
+            f"again with a collect_demos that writes it (force=[collect_demos]) or drop 'oracle_filtered' from "
+            f"train_policy.variants.")
+    failed = ds.data[FAILED_ATTEMPT_COLUMN].clone().reshape(len(ds)).bool()
+    return teleop_rows(ds) & ~failed
+
+
+def variant_keep(ds, variant: str) -> torch.Tensor:
+    """``[N]`` bool: the rows a variant's BC samples chunk starts from."""
+    if variant == "all":
+        return teleop_rows(ds)
+    if variant == "oracle_filtered":
+        return oracle_keep_mask(ds)
+    return keep_mask(ds)  # filtered, filtered_mirror: the distributional filter's keep mask
+
+
+def seed_dir(cfg, variant: str, seed: int):
+    """``<run>/train_policy/<variant>/seed_<seed>``: one training's outputs."""
+    return stage_dir(cfg, "train_policy") / variant / f"seed_{int(seed)}"
 
 
 def make_bc_sampler(cfg, ds, variant: str):
@@ -35,7 +74,7 @@ def make_bc_sampler(cfg, ds, variant: str):
 
     from torchrl_grrl.data import FilteredChunkSampler, MirrorTransform
 
-    keep = teleop_rows(ds) if variant == "all" else keep_mask(ds)
+    keep = variant_keep(ds, variant)
     mirror = None
     if variant == "filtered_mirror":
         mirror = MirrorTransform(robot_symmetry(), p=float(cfg.train_policy.mirror_p))
@@ -53,12 +92,18 @@ def make_bc_sampler(cfg, ds, variant: str):
     return sample, keep
 
 
-def train_variant(cfg, ds, facts, variant: str, logger) -> dict:
+def train_variant(cfg, ds, facts, variant: str, logger, seed: int = 0) -> dict:
+    """Train one (variant, seed); a finished one (its ``policy_model.pt`` exists) is not retrained."""
     from torchrl_grrl.objectives import FlowMatchingChunkLoss
 
-    out = stage_dir(cfg, "train_policy") / variant
-    out.mkdir(exist_ok=True)
+    out = seed_dir(cfg, variant, seed)
+    out.mkdir(parents=True, exist_ok=True)
     final = out / "policy_model.pt"
+    keep = variant_keep(ds, variant)
+    if final.is_file():
+        return {"loss_flow": None, "rows": int(keep.sum()), "seed": int(seed), "resumed": True}
+    # the seed decides the initial weights and the batches (a resumed run restores the RNG from its checkpoint)
+    torch.manual_seed(int(cfg.seed) * 100_003 + int(seed))
     device = torch.device(cfg.device)
     sample, keep = make_bc_sampler(cfg, ds, variant)
     model = build_model(cfg, **{k: facts[k] for k in ("state_dim", "privileged_dim", "action_dim", "cameras",
@@ -102,13 +147,13 @@ def train_variant(cfg, ds, facts, variant: str, logger) -> dict:
             ema.update_parameters(model)
         return {"loss_flow": value.detach()}
 
-    last = train_loop(desc=f"train_policy ({variant})", steps=steps, step_fn=step, state=state,
+    last = train_loop(desc=f"train_policy ({variant}, seed {seed})", steps=steps, step_fn=step, state=state,
                       ckpt_path=out / "checkpoint.pt", checkpoint_every=int(tp.checkpoint_every), logger=logger,
-                      prefix=f"{variant}/")
+                      prefix=f"{variant}/seed_{seed}/")
     if ema is not None:  # parameters averaged; buffers (the fitted normalisers) never change
         model.load_state_dict(ema.module.state_dict())
     model.cpu().save(final)
-    return {"loss_flow": last.get("loss_flow"), "rows": int(keep.sum())}
+    return {"loss_flow": last.get("loss_flow"), "rows": int(keep.sum()), "seed": int(seed)}
 
 
 def run(cfg) -> dict:
@@ -118,9 +163,23 @@ def run(cfg) -> dict:
     ds = TrajectoryDataset(dataset_path(cfg))
     facts = env_facts(cfg)
     logger = make_logger(cfg, "train_policy")
-    results = {v: train_variant(cfg, ds, facts, v, logger) for v in cfg.train_policy.variants}
-    parts = ", ".join(f"{v}: {r['rows']} rows, loss {r['loss_flow']:.3f}" for v, r in results.items())
-    return {"line": f"flow BC ({int(cfg.train_policy.steps)} steps each) -- {parts}", "variants": results}
+    seeds = [int(s) for s in cfg.train_policy.seeds]
+    if "oracle_filtered" in cfg.train_policy.variants:
+        oracle_keep_mask(ds)  # fail before any training when the ground-truth column is missing
+    results = {}
+    for v in cfg.train_policy.variants:
+        per_seed = {str(s): train_variant(cfg, ds, facts, v, logger, seed=s) for s in seeds}
+        # the variant's policy for the online stages: the first seed's (fixed in advance, not picked by evaluation)
+        first = seed_dir(cfg, v, seeds[0]) / "policy_model.pt"
+        with atomic_path(first.parent.parent / "policy_model.pt") as tmp:
+            shutil.copyfile(first, tmp)
+        losses = [r["loss_flow"] for r in per_seed.values() if r["loss_flow"] is not None]
+        results[v] = {"rows": per_seed[str(seeds[0])]["rows"], "seeds": per_seed,
+                      "loss_flow": sum(losses) / len(losses) if losses else None}
+    parts = ", ".join(f"{v}: {r['rows']} rows" + (f", loss {r['loss_flow']:.3f}" if r["loss_flow"] is not None else "")
+                      for v, r in results.items())
+    return {"line": f"flow BC ({int(cfg.train_policy.steps)} steps each, seeds {seeds}) -- {parts}",
+            "variants": results}
 
 
 def main(argv=None):

@@ -55,6 +55,13 @@ def test_full_preset_composes_validates_and_builds_the_grrl_model():
     ("executor.ensemble_decay=fast", "executor.ensemble_decay"),
     ("train_policy.variants=[filtered,all]", "train_policy.variants"),
     ("train_policy.variants=[mirror]", "train_policy.variants"),
+    ("train_policy.variants=[filtered_mirror,oracle_filtered]", "train_policy.variants"),
+    ("train_policy.seeds=[0,0]", "train_policy.seeds"),
+    ("train_policy.seeds=[-1]", "train_policy.seeds"),
+    ("train_policy.seeds=[]", "train_policy.seeds"),
+    ("evaluate.noise=[sample,zero]", "evaluate.noise"),
+    ("evaluate.noise=[zero,zero]", "evaluate.noise"),
+    ("evaluate.time_limit_min=0", "evaluate.time_limit_min"),
     ("train_policy.ema_decay=1.0", "train_policy.ema_decay"),
     ("train_policy.lr_schedule=linear", "train_policy.lr_schedule"),
     ("model.command_features=maybe", "model.command_features"),
@@ -68,6 +75,22 @@ def test_full_preset_composes_validates_and_builds_the_grrl_model():
 def test_bad_values_fail_before_any_work_naming_the_field(override, field):
     with pytest.raises(ConfigError, match=f"'{field}'"):
         validate(load_config([override]))
+
+
+def test_the_study_preset_has_the_protocols_power_and_quick_stays_small():
+    study = validate(load_config(["preset=study"]))
+    assert study.run.name == "study" and study.model.kind == "mlp" and study.env.pixels is False
+    assert study.evaluate.episodes >= 100 and len(study.train_policy.seeds) >= 3
+    assert list(study.evaluate.noise) == ["zero", "sample"]
+    assert list(study.train_policy.variants) == ["all", "filtered", "oracle_filtered", "filtered_mirror"]
+    quick = validate(load_config([]))
+    assert list(quick.train_policy.seeds) == [0] and quick.evaluate.episodes <= 20
+    assert list(quick.evaluate.noise) == ["zero"]
+    # a study part's time limit is not part of what evaluate produces: changing it never invalidates a run
+    from recipes.shoelace.rundir import fingerprint
+
+    limited = validate(load_config(["preset=study", "evaluate.time_limit_min=80"]))
+    assert fingerprint(limited, "evaluate") == fingerprint(study, "evaluate")
 
 
 def test_bad_grrl_sizes_name_the_field():
@@ -195,8 +218,9 @@ def test_the_best_offline_policy_is_ranked_by_success_then_by_the_stages_it_reac
         base = dict(success=0.0, pulled_tight=0.0, handed_over=0.0, threaded=0.0, picked=0.0)
         return {k: {"rate": v} for k, v in {**base, **rates}.items()}
 
-    order = ["all", "filtered", "filtered_mirror"]
-    res = {"all": summary(picked=0.2), "filtered": summary(), "filtered_mirror": summary()}
+    order = ["all", "filtered", "oracle_filtered", "filtered_mirror"]
+    res = {"all": summary(picked=0.2), "filtered": summary(), "oracle_filtered": summary(),
+           "filtered_mirror": summary()}
     assert max(order, key=lambda v: best_key(res[v], order.index(v))) == "all"
     res["filtered"] = summary(success=0.05)
     assert max(order, key=lambda v: best_key(res[v], order.index(v))) == "filtered"
