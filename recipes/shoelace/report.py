@@ -1,31 +1,63 @@
-"""Stage 8: one self-contained Markdown report (+ PNG plots) of the run.
+"""Stage 8: one self-contained Markdown report (+ PNG plots, GIF videos, ``summary.json``) of the run.
 
     python -m recipes.shoelace.report [key=value ...]
 
-Reads every stage's outputs and writes ``<run>/report/report.md`` with: the success table of every
-stage next to the paper's (45.7 / 61.6 / 72.7 / 83.3), the stage-wise success chart, progress
-curves along example demonstrations with their retry keyframes, the online success curve
-(per-episode dots and a moving average), the filter-quality table, the task calibration, frame
-strips of rollouts (pixel mode) and the wall time of every stage. It states the numbers the run
-produced and says plainly where a stage did not improve on the previous one.
+Reads the stages' outputs and writes into ``<run>/report/``:
+
+* ``report.md``: the results table next to the paper's (45.7 / 61.6 / 72.7 / 83.3) -- per row the
+  success over every training seed and fixed layout, a 95% bootstrap interval over seeds and layouts,
+  the per-seed rates, for each evaluation pass (ε = 0, sampled ε) -- the paired tests between
+  consecutive rows (:mod:`recipes.shoelace.stats`), the stage-wise table and chart, the filter-quality
+  tables (all labels; failed-attempt labels), the progress check, the online steering curve and the
+  critic re-alignment check, progress curves along example demos, one success and one failure video
+  per row, the task settings and the wall time of every stage;
+* ``summary.json`` (issue 19, item 8)::
+
+    {"rows": {"all"|"filtered"|"oracle_filtered"|"filtered_mirror"|"steered":
+                 {"success": p, "ci95": [lo, hi], "episodes": n, "seeds": k}},
+     "paired_p": {"filtered_vs_all": p, "filtered_mirror_vs_filtered": p, "steered_vs_filtered_mirror": p},
+     "filter": {"auroc_failed_attempt": {"distributional": a, "scalar": a, "regression": a},
+                "f1_failed_attempt": {...}, "progress_mae_heldout": e}}
+
+  at ε = 0 (the headline pass); ``episodes`` is the number of evaluation layouts per seed; a row,
+  test or figure the run did not produce is ``null`` (never a made-up number);
+* ``videos/<row>_success.gif``, ``videos/<row>_failure.gif``: head-camera replays of an evaluation
+  episode (the layout re-created from its seed, the recorded actions replayed; state-only policies too).
+
+Only the run's own outputs are stated. Inputs other helpers' stages write and a run may lack
+(``warmup``, ``steer``, ``train_progress/progress_check.json``, ``filter_quality.json``'s
+``"models_failed_attempt"``, ``steer/online_curve.json``, ``warmup/realign_check.json``) are reported
+as *not run*. The calibration history is hand-written in ``docs/calibration-2026-12.md``.
 """
 from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
+from recipes.shoelace import stats
 from recipes.shoelace.config import STAGES
-from recipes.shoelace.rollouts import STAGE_FLAG_NAMES
+from recipes.shoelace.rollouts import decode_actions, replay_episode, save_clip_gif, STAGE_FLAG_NAMES, summarize_records
 from recipes.shoelace.rundir import read_done, require_done, run_dir, stage_dir, stage_main
-from torchrl_grrl.io import savefig_atomic, write_text_atomic
+from torchrl_grrl.io import savefig_atomic, write_json_atomic, write_text_atomic
 
 PAPER = {"all": 45.7, "filtered": 61.6, "filtered_mirror": 72.7, "steered": 83.3}
+ROWS = ("all", "filtered", "oracle_filtered", "filtered_mirror", "steered")
 ROW_NAMES = {
     "all": "BC on all demos",
     "filtered": "BC on filtered demos",
+    "oracle_filtered": "BC on oracle-filtered demos (ground-truth failed attempts removed)",
     "filtered_mirror": "BC filtered + mirror augmentation",
     "steered": "+ online steering (latent-noise RL)",
 }
+#: the paired tests of summary.json: (key, row, the row it is read against)
+PAIRED = (("filtered_vs_all", "filtered", "all"), ("filtered_mirror_vs_filtered", "filtered_mirror", "filtered"),
+          ("steered_vs_filtered_mirror", "steered", "filtered_mirror"))
+#: the oracle row is read against plain BC and against the learned filter (report only)
+ORACLE_PAIRED = (("oracle_filtered_vs_all", "oracle_filtered", "all"),
+                 ("oracle_filtered_vs_filtered", "oracle_filtered", "filtered"))
+NOISE_NAMES = {"zero": "ε = 0", "sample": "sampled ε"}
+FILTER_MODELS = ("distributional", "scalar", "regression")
 COLUMN_NAMES = {"picked": "picked lace", "threaded": "threaded eyelet", "handed_over": "handed over",
                 "pulled_tight": "pulled tight", "success": "success"}
 
@@ -118,37 +150,158 @@ def online_curve(online: dict, path, *, offline_rate: float | None, final_rate: 
 
 
 def _pct(x):
-    return f"{100 * x:.1f}"
+    return "not run" if x is None else f"{100 * x:.1f}"
 
 
 def _cell(s):
     return f"{_pct(s['rate'])} [{_pct(s['ci95'][0])}, {_pct(s['ci95'][1])}]"
 
 
-def build_report(cfg) -> tuple[str, dict]:
+def _p(x):
+    return "not run" if x is None else (f"{x:.3f}" if x >= 0.001 else f"{x:.1e}")
+
+
+def read_json(path) -> dict | None:
+    """The JSON at ``path``, or ``None`` when the file does not exist (an optional input not run)."""
+    path = Path(path)
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+# ----------------------------------------------------------------------------- the rows
+def load_rows(cfg) -> dict:
+    """Every row's evaluations: ``{row: {"seeds": [...], "passes": {noise: {"records": [per-seed lists],
+    "clips": [per-seed clips], "matrix", "rate", "ci95", "per_seed"}}, "source": str}}``.
+
+    Offline rows come from ``evaluate/results.json`` (every seed, every pass), the steered row from
+    ``steer/final.json`` (one policy, ε = 0: the predicted noise) when steering ran."""
+    run = run_dir(cfg)
+    evaluation = json.loads((run / "evaluate" / "results.json").read_text())
+    rows = {}
+    for variant in [v for v in cfg.train_policy.variants if v in evaluation["policies"]]:
+        pol = evaluation["policies"][variant]
+        seeds = [int(s) for s in pol["seeds"]]
+        passes = {}
+        for noise in evaluation["noise"]:
+            res = [json.loads((run / pol["seeds"][str(s)]["noise"][noise]["file"]).read_text()) for s in seeds]
+            passes[noise] = {"records": [r["episodes"] for r in res], "clips": [r.get("clips") for r in res],
+                             "labels": [f"seed {s}, {NOISE_NAMES[noise]}" for s in seeds]}
+        rows[variant] = {"seeds": seeds, "passes": passes}
+    final = read_json(run / "steer" / "final.json") if read_done(cfg, "steer") else None
+    if final is not None:
+        rows["steered"] = {"seeds": [int(cfg.seed)], "passes": {"zero": {
+            "records": [final["episodes"]], "clips": [final.get("clips")], "labels": ["steered policy, predicted ε"]}}}
+    for row in rows.values():
+        for ps in row["passes"].values():
+            m = stats.success_matrix(ps["records"])
+            ps.update(matrix=m, rate=float(m.mean()), ci95=list(stats.bootstrap_ci(m)),
+                      per_seed=stats.per_seed_rates(m), layouts=int(m.shape[1]))
+    return {"rows": rows, "evaluation": evaluation}
+
+
+def paired(rows: dict, row: str, ref: str, noise: str = "zero") -> dict | None:
+    """:func:`stats.paired_test` of ``row`` against ``ref`` on their common pass ``noise`` (``None``: not run)."""
+    if row not in rows or ref not in rows or noise not in rows[row]["passes"] or noise not in rows[ref]["passes"]:
+        return None
+    a, b = rows[ref]["passes"][noise], rows[row]["passes"][noise]
+    if a["layouts"] != b["layouts"]:
+        return None
+    return stats.paired_test(a["matrix"], b["matrix"])
+
+
+def build_summary(cfg, rows: dict, headline: str, fq: dict | None, check: dict | None) -> dict:
+    """``summary.json`` (issue 19, item 8): the headline pass; ``null`` for whatever the run did not produce."""
+    out_rows = {}
+    for name in ROWS:
+        ps = rows.get(name, {}).get("passes", {}).get(headline if name != "steered" else "zero")
+        out_rows[name] = ({"success": ps["rate"], "ci95": ps["ci95"], "episodes": ps["layouts"],
+                           "seeds": len(ps["records"])} if ps else
+                          {"success": None, "ci95": None, "episodes": None, "seeds": None})
+    paired_p = {}
+    for key, row, ref in PAIRED:
+        t = paired(rows, row, ref, "zero" if "steered" in (row, ref) else headline)
+        paired_p[key] = None if t is None else t["p"]
+    fa = (fq or {}).get("models_failed_attempt") or {}
+    filt = {"auroc_failed_attempt": {m: fa.get(m, {}).get("auroc") for m in FILTER_MODELS},
+            "f1_failed_attempt": {m: fa.get(m, {}).get("f1") for m in FILTER_MODELS},
+            "progress_mae_heldout": (check or {}).get("mae_heldout")}
+    return {"rows": out_rows, "paired_p": paired_p, "filter": filt}
+
+
+# ----------------------------------------------------------------------------- videos
+def make_videos(cfg, rows: dict, out: Path, *, image_size: int = 128, every: int = 4) -> dict:
+    """Per row, a head-camera GIF of one success and one failure (the first found, headline pass and first
+    seed first). Returns ``{row: {"success"|"failure": {"file", "source", "layout", "replayed", "bytes"} or None}}``."""
+    videos = {}
+    (out / "videos").mkdir(exist_ok=True)
+    for name, row in rows.items():
+        videos[name] = {}
+        for kind in ("success", "failure"):
+            found = None
+            for noise, ps in row["passes"].items():
+                for label, clips in zip(ps["labels"], ps["clips"]):
+                    if clips and clips.get(kind):
+                        found = (label, clips[kind])
+                        break
+                if found:
+                    break
+            if found is None:
+                videos[name][kind] = None
+                continue
+            label, clip = found
+            frames, outcome = replay_episode(cfg, decode_actions(clip["actions"]), env_seed=int(clip["env_seed"]),
+                                             image_size=image_size, every=every)
+            rel = f"videos/{name}_{kind}.gif"
+            size = save_clip_gif(frames, out / rel, fps=25.0 / every)
+            videos[name][kind] = {"file": rel, "source": label, "layout": int(clip["layout"]),
+                                  "replayed": outcome["success"] == clip["success"], "bytes": size,
+                                  "frames": int(frames.shape[0])}
+    return videos
+
+
+# ----------------------------------------------------------------------------- the report
+def _steer_source(cfg, evaluation) -> str:
+    info = read_done(cfg, "steer") or {}
+    s = info.get("summary", {})
+    for key in ("variant", "start_variant", "policy"):
+        if s.get(key):
+            return f"`{s[key]}` (the steer stage's record)"
+    return "not named in the steer stage's record"
+
+
+def build_report(cfg) -> tuple[str, dict, dict]:
     out = stage_dir(cfg, "report")
     run = run_dir(cfg)
     done = {s: read_done(cfg, s) for s in STAGES}
     demos = done["collect_demos"]["summary"]
     filt = done["filter"]["summary"]
-    evaluation = json.loads((run / "evaluate" / "results.json").read_text())
-    final = json.loads((run / "steer" / "final.json").read_text())
-    online = json.loads((run / "steer" / "online.json").read_text())
-    rows = {v: evaluation["policies"][v]["summary"] for v in cfg.train_policy.variants}
-    rows["steered"] = final["summary"]
-    best = evaluation["best"]
-    n_eval = int(cfg.evaluate.episodes)
+    loaded = load_rows(cfg)
+    rows, evaluation = loaded["rows"], loaded["evaluation"]
+    headline = evaluation["noise"][0]
+    fq = read_json(run / "filter" / "filter_quality.json")
+    check = read_json(run / "train_progress" / "progress_check.json")
+    online = read_json(run / "steer" / "online.json")
+    curve = read_json(run / "steer" / "online_curve.json")
+    realign = read_json(run / "warmup" / "realign_check.json")
+    summary = build_summary(cfg, rows, headline, fq, check)
+    pooled = {n: summarize_records([r for recs in row["passes"][headline if n != "steered" else "zero"]["records"]
+                                    for r in recs]) for n, row in rows.items()}
 
-    stage_chart(rows, out / "stage_success.png")
-    online_curve(online, out / "online_success.png", offline_rate=rows[best]["success"]["rate"],
-                 final_rate=rows["steered"]["success"]["rate"])
+    stage_chart(pooled, out / "stage_success.png")
+    if online is not None:
+        best_rate = pooled.get(evaluation["best"], {}).get("success", {}).get("rate")
+        online_curve(online, out / "online_success.png", offline_rate=best_rate,
+                     final_rate=pooled["steered"]["success"]["rate"] if "steered" in pooled else None)
+    if (run / "steer" / "online_curve.png").is_file():
+        shutil.copy(run / "steer" / "online_curve.png", out / "online_curve.png")
     progress_pngs = sorted((run / "filter").glob("progress_*.png"))
     for p in progress_pngs:
         shutil.copy(p, out / p.name)
     frames = sorted(list((run / "evaluate").glob("frames_*.png")) + list((run / "steer").glob("frames_*.png")))
     for p in frames:
         shutil.copy(p, out / p.name)
+    videos = make_videos(cfg, rows, out)
 
+    n_eval, seeds = int(evaluation["episodes"]), evaluation["seeds"]
     L = []
     L.append(f"# GR-RL on ByteMini-v2 shoe lacing: `{cfg.preset_name}` run `{cfg.run.name}`\n")
     total = sum(d["wall_s"] for d in done.values() if d)
@@ -160,105 +313,172 @@ def build_report(cfg) -> tuple[str, dict]:
         L.append("Produced by: " + "; then ".join(f"`{c}`" for c in commands) + f", {_versions_text(done)}.  ")
     L.append(f"Model: `{cfg.model.kind}`, observations: "
              f"{'cameras ' + ', '.join(cfg.env.cameras) + ' + state' if cfg.env.pixels else 'state + privileged (no cameras)'}"
-             f", device `{cfg.device}`, seed {cfg.seed}. Stage wall time so far: {total / 60:.1f} min.\n")
+             f", device `{cfg.device}`, seed {cfg.seed}. Stage wall time so far: {total / 60:.1f} min. "
+             f"Machine-readable figures: `summary.json`.\n")
 
-    L.append("## Success of every stage\n")
-    L.append(f"{n_eval} evaluation episodes per policy, the same fixed seeds (`evaluate.seed={cfg.evaluate.seed}`) "
-             f"for every row; rates in %, 95% Wilson intervals in brackets. A stage column counts the episodes "
-             "that reached it (picked the correct lace end, threaded the correct eyelet, handed the end over, "
-             "pulled it tight, succeeded). Success is the task's reward: the correct end threaded through the "
-             "correct eyelet and the lace at rest on the table with no gripper holding it -- it does not need the "
-             "hand-over or the pull, so a policy that lets go right after threading can succeed with those "
-             "columns at 0.\n")
-    head = "| policy | " + " | ".join(COLUMN_NAMES[k] for k in STAGE_FLAG_NAMES) + " | paper success |"
-    L.append(head)
+    # ---- results
+    L.append("## Results\n")
+    L.append(f"Every offline row: {len(seeds)} training seed(s) ({', '.join(map(str, seeds))}), each evaluated on the "
+             f"same {n_eval} fixed layouts (`evaluate.seed={evaluation['seed']}`; layout j is the same episode "
+             f"start for every row and pass), passes: "
+             f"{', '.join(NOISE_NAMES[x] for x in evaluation['noise'])}. The steered row is one policy, "
+             f"evaluated on the same layouts with its predicted noise. Success in % over seeds x layouts; "
+             f"95% interval: percentile bootstrap resampling the seeds, then the layouts (10,000 draws); "
+             f"per-seed rates in seed order.\n")
+    head = "| policy | " + " | ".join(f"success, {NOISE_NAMES[x]} [95% CI] | per seed" for x in evaluation["noise"])
+    L.append(head + " | paper success |")
+    L.append("|---|" + "---|---|" * len(evaluation["noise"]) + "---|")
+    for name in ROWS:
+        row = rows.get(name)
+        cells = []
+        for x in evaluation["noise"]:
+            ps = row["passes"].get(x) if row else None
+            if ps is None:
+                cells += ["not run" if row is None else "not evaluated", ""]
+            else:
+                cells += [f"{_pct(ps['rate'])} [{_pct(ps['ci95'][0])}, {_pct(ps['ci95'][1])}]",
+                          " / ".join(_pct(r) for r in ps["per_seed"])]
+        L.append(f"| {ROW_NAMES[name]} | " + " | ".join(cells) + f" | {PAPER.get(name, '')} |")
+    L.append("")
+    L.append("### Paired tests between consecutive rows\n")
+    L.append("Per layout, success averaged over a row's seeds; the difference of the two rows averaged over the "
+             "layouts; two-sided sign-flip permutation test on the per-layout differences (exact enumeration up "
+             f"to {stats.EXACT_MAX} non-zero differences, else 100,000 Monte Carlo sign draws; with one seed per "
+             "row this is the exact McNemar test). Significant: p < 0.05.\n")
+    L.append("| comparison | pass | success (%) | difference (points) | layouts that differ | p | verdict |")
+    L.append("|---|---|---|---|---|---|---|")
+    for key, row, ref in (*PAIRED[:2], *ORACLE_PAIRED, PAIRED[2]):
+        passes = ["zero"] if "steered" in (row, ref) else evaluation["noise"]
+        for x in passes:
+            t = paired(rows, row, ref, x)
+            if t is None:
+                L.append(f"| {ROW_NAMES[row]} vs {ROW_NAMES[ref]} | {NOISE_NAMES[x]} | not run | | | | |")
+                continue
+            a, b = rows[ref]["passes"][x]["rate"], rows[row]["passes"][x]["rate"]
+            if t["p"] < 0.05:
+                verdict = "**better**, significant" if t["diff"] > 0 else "**worse**, significant"
+            else:
+                verdict = "no significant difference" + (" (higher)" if t["diff"] > 0 else
+                                                           " (lower)" if t["diff"] < 0 else "")
+            L.append(f"| {ROW_NAMES[row]} vs {ROW_NAMES[ref]} | {NOISE_NAMES[x]} | {_pct(a)} -> {_pct(b)} | "
+                     f"{100 * t['diff']:+.1f} | {t['nonzero']} of {t['layouts']} | {_p(t['p'])} ({t['method']}) | "
+                     f"{verdict} |")
+    L.append("")
+    if "steered" in rows:
+        L.append(f"The steered policy started from: {_steer_source(cfg, evaluation)}; `evaluate` ranked "
+                 f"`{evaluation['best']}` best.\n")
+
+    L.append(f"### Stage-wise ({NOISE_NAMES[headline]}, pooled over seeds)\n")
+    L.append("A stage column counts the episodes that reached it (picked the correct lace end, threaded the "
+             "correct eyelet, handed the end over, pulled it tight, succeeded: the task's reward); Wilson 95% "
+             "intervals of the pooled episodes in brackets (they ignore the seed-to-seed spread; the bootstrap "
+             "above does not).\n")
+    L.append("| policy | " + " | ".join(COLUMN_NAMES[k] for k in STAGE_FLAG_NAMES) + " | successes not pulled tight |")
     L.append("|" + "---|" * (len(STAGE_FLAG_NAMES) + 2))
-    for name, s in rows.items():
-        L.append(f"| {ROW_NAMES.get(name, name)} | " + " | ".join(_cell(s[k]) for k in STAGE_FLAG_NAMES)
-                 + f" | {PAPER.get(name, '')} |")
+    for name, s in pooled.items():
+        recs = [r for recs in rows[name]["passes"][headline if name != "steered" else "zero"]["records"] for r in recs]
+        loose = sum(1 for r in recs if r["success"] and not r["pulled_tight"])
+        L.append(f"| {ROW_NAMES[name]} | " + " | ".join(_cell(s[k]) for k in STAGE_FLAG_NAMES)
+                 + f" | {loose} of {s['success']['count']} |")
     dr = demos["demo_stage_rates"]
     L.append(f"| *teleoperator (the {demos['demos']} demos)* | "
              + " | ".join(_pct(dr[k if k != 'success' else 'put_down']) for k in STAGE_FLAG_NAMES) + " | |")
     L.append("")
     L.append("![stage-wise success](stage_success.png)\n")
+    if all(p["success"]["rate"] == 0 for p in pooled.values()):
+        L.append("**No policy completed the task in this run**: every success rate is 0, so the success column "
+                 "cannot rank the rows; the earlier stage columns are the only signal.\n")
 
-    L.append("### What improved and what did not\n")
-    order = list(rows)
-    # each offline row against the one before it; the steered policy against the policy it steered
-    pairs = [(p, c) if c != "steered" else (best, c) for p, c in zip(order, order[1:])]
-    for prev, cur in pairs:
-        a, b = rows[prev]["success"], rows[cur]["success"]
-        overlap = not (b["ci95"][0] > a["ci95"][1] or a["ci95"][0] > b["ci95"][1])
-        if b["rate"] > a["rate"]:
-            verdict = "improved on"
-        elif b["rate"] == a["rate"]:
-            verdict = "did **not** improve on"
-        else:
-            verdict = "did **not** improve on (it is worse than)"
-        sig = " (the intervals overlap: not a significant difference at this sample size)" if overlap else ""
-        earlier = [f"{COLUMN_NAMES[k]} {_pct(rows[prev][k]['rate'])}% -> {_pct(rows[cur][k]['rate'])}%"
-                   for k in STAGE_FLAG_NAMES[:-1] if rows[prev][k]["rate"] or rows[cur][k]["rate"]]
-        more = f"; earlier stages: {', '.join(earlier)}" if earlier else ""
-        L.append(f"- *{ROW_NAMES.get(cur, cur)}* {verdict} *{ROW_NAMES.get(prev, prev)}*: "
-                 f"success {_pct(a['rate'])}% -> {_pct(b['rate'])}%{sig}{more}.")
-    if all(r["success"]["rate"] == 0 for r in rows.values()):
-        L.append("- **No policy completed the task in this run**: every success rate is 0, so the success "
-                 "column cannot rank the stages; the earlier stage columns (picked, threaded, ...) are the "
-                 "only signal. See *Calibration* below.")
-    L.append(f"- The online stage steered the best offline policy, `{best}`.")
-    L.append("")
-
+    # ---- online
     L.append("## Online steering\n")
-    eps = online["episodes"]
-    k = int(online["episodes_per_round"])
-    rate = lambda rs: sum(r["success"] for r in rs) / max(len(rs), 1)  # noqa: E731
-    L.append(f"{len(eps)} online episodes, {int(cfg.steer.rounds)} rounds of {int(cfg.steer.updates_per_round)} "
-             f"updates every {k} episodes (the paper: 50 updates per 12 episodes); exploration std in noise space "
-             f"{cfg.steer.sigma_init} -> {cfg.steer.sigma_end}. Success of the first round's episodes "
-             f"{_pct(rate(eps[:k]))}%, of the last round's {_pct(rate(eps[-k:]))}%; the steered policy's final "
-             f"evaluation: {_pct(rows['steered']['success']['rate'])}% (offline `{best}`: "
-             f"{_pct(rows[best]['success']['rate'])}%).\n")
-    L.append("![online success](online_success.png)\n")
+    if online is None:
+        L.append("Steering: not run.\n")
+    else:
+        eps = online["episodes"]
+        k = int(online["episodes_per_round"])
+        rate = lambda rs: sum(r["success"] for r in rs) / max(len(rs), 1)  # noqa: E731
+        fin = f"{_pct(pooled['steered']['success']['rate'])}%" if "steered" in pooled else "not run"
+        L.append(f"{len(eps)} online episodes, {int(cfg.steer.rounds)} rounds of {int(cfg.steer.updates_per_round)} "
+                 f"updates every {k} episodes (the paper: 50 updates per 12 episodes); exploration std in noise "
+                 f"space {cfg.steer.sigma_init} -> {cfg.steer.sigma_end}. Success of the first round's episodes "
+                 f"{_pct(rate(eps[:k]))}%, of the last round's {_pct(rate(eps[-k:]))}%; the steered policy's final "
+                 f"evaluation: {fin}.\n")
+        L.append("![online success](online_success.png)\n")
+    if curve is None:
+        L.append("Online curve per round (`steer/online_curve.json`): not run.\n")
+    else:
+        L.append("Success per round (`steer/online_curve.json`; evaluation success where evaluated):\n")
+        L.append("| round | env steps | episodes | success (%) | evaluation success (%) |")
+        L.append("|---|---|---|---|---|")
+        for i, r in enumerate(curve.get("round", [])):
+            ev = (curve.get("eval_success") or [None] * (i + 1))[i]
+            L.append(f"| {r} | {curve['env_steps'][i]} | {curve['episodes'][i]} | {_pct(curve['success'][i])} | "
+                     f"{'' if ev is None else _pct(ev)} |")
+        L.append("")
+        if (out / "online_curve.png").is_file():
+            L.append("![online curve](online_curve.png)\n")
+    if realign is None:
+        L.append("Critic re-alignment check (`warmup/realign_check.json`): not run.\n")
+    else:
+        b, a = realign.get("heldout_loss_before"), realign.get("heldout_loss_after")
+        verdict = "went down" if (a is not None and b is not None and a < b) else "did **not** go down"
+        L.append(f"Critic re-alignment on held-out warm-up rollouts: loss {b:.4g} before, {a:.4g} after ({verdict}).\n")
 
+    # ---- progress and filter
     L.append("## Progress model and filter quality\n")
-    L.append(f"δ = {cfg.filter.delta}, window H = {cfg.chunk_len}; labels (the simulator's ground truth of "
-             f"the operator's suboptimal steps) dilated over {cfg.filter.label_horizon} steps; hindsight copies "
-             f"excluded. The distributional filter kept {_pct(filt['kept_fraction'])}% of the demo steps.\n")
-    L.append("| progress model | precision | recall | F1 | AUROC | flagged steps | labelled steps |")
-    L.append("|---|---|---|---|---|---|---|")
-    for name, r in filt["table"].items():
-        L.append(f"| {name} | {r['precision']:.3f} | {r['recall']:.3f} | {r['f1']:.3f} | {r['auroc']:.3f} | "
-                 f"{r['flagged']} | {r['positives']} of {r['steps']} |")
-    L.append("")
-    ex_path = run / "filter" / "progress_examples.pt"
-    if ex_path.is_file():
-        import torch
-
-        examples = torch.load(ex_path, weights_only=False)
-        spans = [float(e["progress"]["distributional"].max() - e["progress"]["distributional"].min())
-                 for e in examples]
-        if spans and max(spans) < 2 * float(cfg.filter.delta):
-            L.append(f"**The distributional progress critic did not learn state-dependent progress in this run**: "
-                     f"along the example demonstrations ρ spans at most {max(spans):.3f} (less than 2δ), so the "
-                     f"δ-drop filter flags (almost) nothing and *BC on filtered demos* trains on (almost) the same "
-                     f"steps as *BC on all demos*. Its chunk targets are right (the terminal reward reaches the "
-                     f"last heads) but its predictions stay near the mean; the regression baseline, trained on the "
-                     f"same data, does rise along the demos.\n")
+    if check is None:
+        L.append("Progress check (`train_progress/progress_check.json`): not run.\n")
+    else:
+        L.append(f"Progress check on {check.get('episodes', '?')} held-out successful demos (gamma "
+                 f"{check.get('gamma', '?')}): mean absolute error of ρ against the discounted Monte-Carlo success "
+                 f"{check['mae_heldout']:.4f}, threshold {check.get('threshold', '?')}: "
+                 f"{'passed' if check.get('passed') else '**failed**'}.\n")
+    L.append(f"δ = {cfg.filter.delta}, window H = {cfg.chunk_len}; labels dilated over {cfg.filter.label_horizon} "
+             f"steps; hindsight copies excluded. The distributional filter kept {_pct(filt['kept_fraction'])}% of "
+             f"the demo steps.\n")
+    tables = [("models", "against all suboptimal labels"),
+              ("models_failed_attempt", "against the failed-attempt labels")]
+    for key, what in tables:
+        table = (fq or {}).get(key)
+        if not table:
+            L.append(f"Filter quality {what} (`filter_quality.json` `\"{key}\"`): not run.\n")
+            continue
+        L.append(f"Filter quality {what}:\n")
+        L.append("| progress model | precision | recall | F1 | AUROC | flagged steps | labelled steps |")
+        L.append("|---|---|---|---|---|---|---|")
+        for name, r in table.items():
+            L.append(f"| {name} | {r['precision']:.3f} | {r['recall']:.3f} | {r['f1']:.3f} | {r['auroc']:.3f} | "
+                     f"{r['flagged']} | {r['positives']} of {r['steps']} |")
+        L.append("")
     L.append("Progress ρ along example demonstrations (dashed: retry keyframes; red: labelled mistakes; "
              "ticks: steps the filter flags):\n")
     for p in progress_pngs:
         L.append(f"![{p.stem}]({p.name})\n")
 
-    L.append("## Rollouts\n")
+    # ---- videos
+    L.append("## Videos\n")
+    L.append("Head camera, one success and one failure per row: the evaluation episode's layout re-created from "
+             "its seed and its recorded actions replayed (state-only policies included; fast rendering, "
+             f"every 4th step).\n")
+    L.append("| policy | success | failure |")
+    L.append("|---|---|---|")
+    for name, v in videos.items():
+        cells = []
+        for kind in ("success", "failure"):
+            c = v[kind]
+            if c is None:
+                cells.append(f"no {kind} in its evaluations")
+            else:
+                note = "" if c["replayed"] else " (**the replay's outcome differs from the evaluation's**)"
+                cells.append(f"![{name} {kind}]({c['file']}) {c['source']}, layout {c['layout']}{note}")
+        L.append(f"| {ROW_NAMES[name]} | " + " | ".join(cells) + " |")
+    L.append("")
     if frames:
         for p in frames:
             L.append(f"![{p.stem}]({p.name})\n")
-    else:
-        L.append("This preset is **state-only** (`env=state`: proprioception + privileged lace/eyelet facts, "
-                 "nothing rendered), so there are no camera frames to show. `preset=full` (cameras) writes "
-                 "frame strips of the first evaluation episode of every policy here.\n")
 
-    L.append("## Calibration\n")
+    # ---- settings
+    L.append("## Task settings and demonstrations\n")
     t, n = cfg.task, cfg.teleop
     L.append(f"Task: `difficulty={t.difficulty}`, `target_eyelets={list(t.target_eyelets)}`, "
              f"`target_ends={list(t.target_ends)}`, `max_steps={t.max_steps}`, "
@@ -269,18 +489,19 @@ def build_report(cfg) -> tuple[str, dict]:
              f"{demos['demo_steps']} steps, {demos['retry_keyframes']} retry keyframes, "
              f"{_pct(demos['suboptimal_fraction'])}% of the steps labelled suboptimal, "
              f"{demos['hindsight_failures']} hindsight failures added.\n")
-    L.append(CALIBRATION_NOTE)
-    bc = rows[order[0]]["success"]["rate"]
-    if bc == 0:
-        L.append(f"**In this run plain BC (*{ROW_NAMES[order[0]]}*) completed no episode (0%)**: the "
-                 "calibration target (plain BC neither near 0% nor near 100%) was not reached; the per-stage "
-                 "columns show how far the policies get.\n")
-    elif bc >= 0.9:
-        L.append(f"In this run plain BC succeeded in {_pct(bc)}% of the episodes: near the ceiling, so later "
-                 "stages have little room to show; raise `task.difficulty` or the operator noise.\n")
-    else:
-        L.append(f"In this run plain BC succeeded in {_pct(bc)}% of the episodes, inside the range where the "
-                 "later stages can show an improvement.\n")
+    first = cfg.train_policy.variants[0]
+    if first in pooled:
+        bc = pooled[first]["success"]["rate"]
+        if bc == 0:
+            L.append(f"In this run *{ROW_NAMES[first]}* completed no episode (0%).\n")
+        elif bc >= 0.9:
+            L.append(f"In this run *{ROW_NAMES[first]}* succeeded in {_pct(bc)}% of the episodes: near the "
+                     "ceiling, so later rows have little room to show.\n")
+        else:
+            L.append(f"In this run *{ROW_NAMES[first]}* succeeded in {_pct(bc)}% of the episodes, inside the range "
+                     "where later rows can show an improvement.\n")
+    L.append("How these values were chosen (hand-written, dated, with the commands behind each figure; not "
+             "figures of this run): `docs/calibration-2026-12.md`.\n")
 
     L.append("## Stages\n")
     L.append("| stage | wall time (s) | summary |")
@@ -289,54 +510,28 @@ def build_report(cfg) -> tuple[str, dict]:
         d = done[s]
         if d:
             L.append(f"| {s} | {d['wall_s']:.0f} | {d['line']} |")
+        elif s != "report":
+            L.append(f"| {s} | | not run |")
     L.append(f"| **total** | **{total:.0f}** ({total / 60:.1f} min) | sum of the stage wall times |")
     L.append("")
-    return "\n".join(L) + "\n", rows
+    return "\n".join(L) + "\n", summary, videos
 
 
-CALIBRATION_NOTE = (
-    "How the knobs were chosen (measured on the 2-core CPU while calibrating, 20 fixed-seed episodes per "
-    "setting, see the comments in `recipes/conf/config.yaml` and `recipes/conf/model/mlp.yaml`): with the "
-    "default task (`difficulty=0.5`, eyelets 1-4) the demos succeed about half of the time; `difficulty=0` with "
-    "one target eyelet (2) raises demo success to 70-90% and makes layouts repeatable (only the shoe size, "
-    "colour and the lace end vary). Operator pauses, drops and fumbles are calibrated down (a pause in the demos "
-    "is a state BC can stall in) while the missed insertions (retries) stay for the filter to find. Plain BC, in "
-    "the order the fixes were found: absolute wrist-pose targets left it 1-3 cm off (it never grasped), so "
-    "targets are relative to the measured pinch pose (`model.relative_actions=measured`); with the last command "
-    "as an input it copied that command and froze (picked the lace in 0% of the episodes, 90-100% without: "
-    "`model.command_features=false`); executing 5 of the 10 steps of each chunk made every pause a fixed point "
-    "(threaded 0%), executing whole chunks (`executor.execute_steps=10`) threaded 0-55% in calibration runs (most 15-30%); "
-    "an exponential moving average of the weights (`train_policy.ema_decay`) did not clearly narrow the "
-    "spread between training seeds (picked 30-100% with it, 25-100% without). Threading was fragile with 150 "
-    "demos (0-55% threaded across trainings); 300 demos and 8000 BC steps threaded 30-70%, but success stayed "
-    "at 0-15% in five trainings: BC rarely completed the hand-over (traced episodes: the receiving arm shut its "
-    "jaws 1-2 cm above the end that came through, where the operator descends to 2 mm, and took nothing). The "
-    "grasp wants millimetre precision: 3 mm of slowly varying offset on the operator's commanded pinch (a scratch "
-    "DART-style test) cut its own hand-overs from 94% to 44% of 16 episodes. A forgiving grasp "
-    "(`task.grasp_capture=0.015`: closed jaws take a lace segment within 1.5 cm of the pinch point) lifted plain "
-    "BC to 0, 40 and 70% success with 300 demos and 30 and 60% with 150 (20 episodes each), so the preset "
-    "records 150. Training seeds still swing the rate by tens of points, and most successes let go right "
-    "after threading (the inserter opens, the threaded lace comes to rest); a hand-over followed by a pull "
-    "rarely finishes within `task.max_steps`. The progress critic needs "
-    "`train_progress.alpha` far below TD3+BC's 2.5 on this sparse 400-step task: with 2.5 the actor leaves the "
-    "data and ρ rises to 0.7-0.8 everywhere; with 0.05 and a critic initialised at value 0, ρ follows the "
-    "demos' discounted success. With `gamma=0.99` that is only ~0.05 in mid-episode (0.99^230), so a drop of "
-    "δ=0.05 cannot happen there; `gamma=0.998` lifts mid-episode ρ to ~0.4, but the δ-drop filter still "
-    "misses the operator's mistakes (AUROC 0.47): the hindsight failures are exact prefixes of successful "
-    "demos, so the critic lowers the whole prefix instead of the failed attempt, and ρ rises at the retry "
-    "keyframe rather than dropping at the mistake.\n"
-)
+#: stages the report cannot do without; warm-up and steering are reported as "not run" when missing
+REQUIRED = ("collect_demos", "train_progress", "filter", "train_policy", "evaluate")
 
 
 def run(cfg) -> dict:
-    for s in ("collect_demos", "train_progress", "filter", "train_policy", "evaluate", "warmup", "steer"):
+    for s in REQUIRED:
         require_done(cfg, s, "report")
-    text, rows = build_report(cfg)
-    path = stage_dir(cfg, "report") / "report.md"
+    text, summary, videos = build_report(cfg)
+    out = stage_dir(cfg, "report")
+    write_json_atomic(out / "summary.json", summary)
+    path = out / "report.md"
     write_text_atomic(path, text)
-    parts = ", ".join(f"{k} {100 * r['success']['rate']:.0f}%" for k, r in rows.items())
+    parts = ", ".join(f"{k} {_pct(r['success'])}%" for k, r in summary["rows"].items() if r["success"] is not None)
     return {"line": f"report at {path} (success: {parts})", "report": str(path),
-            "success": {k: r["success"]["rate"] for k, r in rows.items()}}
+            "success": {k: r["success"] for k, r in summary["rows"].items()}, "paired_p": summary["paired_p"]}
 
 
 def main(argv=None):

@@ -27,3 +27,36 @@ TINY = [
 
 def tiny(root, *extra):
     return [f"run.root={root}", "run.name=tiny", *TINY, *extra]
+
+
+#: the rows and keys of report/summary.json (issue 19, item 8)
+SUMMARY_ROWS = ("all", "filtered", "oracle_filtered", "filtered_mirror", "steered")
+SUMMARY_PAIRED = ("filtered_vs_all", "filtered_mirror_vs_filtered", "steered_vs_filtered_mirror")
+FILTER_MODELS = ("distributional", "scalar", "regression")
+
+
+def check_summary_schema(summary: dict) -> None:
+    """``summary`` has exactly the schema of issue 19, item 8 (values: numbers, or null where not run)."""
+    def number_or_none(x, lo=0.0, hi=1.0):
+        assert x is None or (isinstance(x, (int, float)) and lo <= x <= hi), x
+
+    assert set(summary) == {"rows", "paired_p", "filter"}
+    assert set(summary["rows"]) == set(SUMMARY_ROWS)
+    for name, r in summary["rows"].items():
+        assert set(r) == {"success", "ci95", "episodes", "seeds"}, name
+        number_or_none(r["success"])
+        if r["success"] is None:
+            assert r["ci95"] is None and r["episodes"] is None and r["seeds"] is None
+        else:
+            lo, hi = r["ci95"]
+            assert 0.0 <= lo <= r["success"] <= hi <= 1.0
+            assert isinstance(r["episodes"], int) and isinstance(r["seeds"], int) and r["seeds"] >= 1
+    assert set(summary["paired_p"]) == set(SUMMARY_PAIRED)
+    for p in summary["paired_p"].values():
+        number_or_none(p)
+    assert set(summary["filter"]) == {"auroc_failed_attempt", "f1_failed_attempt", "progress_mae_heldout"}
+    for k in ("auroc_failed_attempt", "f1_failed_attempt"):
+        assert set(summary["filter"][k]) == set(FILTER_MODELS)
+        for v in summary["filter"][k].values():
+            number_or_none(v)
+    number_or_none(summary["filter"]["progress_mae_heldout"], hi=float("inf"))

@@ -8,7 +8,7 @@ from recipes.shoelace import collect_demos, demos, filter as filter_stage, pipel
 from recipes.shoelace.config import load_config, STAGES, validate
 from recipes.shoelace.rundir import run_stage
 
-from recipes_helpers import tiny
+from recipes_helpers import check_summary_schema, tiny
 
 
 def test_first_stages_produce_their_outputs_and_resume(tmp_path):
@@ -38,34 +38,75 @@ def test_first_stages_produce_their_outputs_and_resume(tmp_path):
     assert list((tmp_path / "tiny" / "filter").glob("progress_*.png"))
 
 
+#: the ground-truth failed-attempt labels the oracle row needs (issue 19: written by collect_demos once the
+#: teleoperator labels failed attempts; without them the pipeline runs the other rows)
+HAS_FAILED_ATTEMPTS = hasattr(__import__("bytemini.teleop", fromlist=["_"]), "FAILED_ATTEMPT_KEY")
+#: the evaluation protocol on tiny sizes: two training seeds, both noise passes (one worker: no spawn per pass)
+PROTOCOL = ["train_policy.seeds=[0,1]", "evaluate.noise=[zero,sample]", "evaluate.workers=1"]
+if not HAS_FAILED_ATTEMPTS:
+    PROTOCOL.append("train_policy.variants=[all,filtered,filtered_mirror]")
+
+
 def test_the_whole_pipeline_end_to_end(tmp_path):
-    """The CI smoke test of the README's main job: every stage on tiny settings (about a minute)."""
-    cfg = validate(load_config(tiny(tmp_path)))
+    """The CI smoke test of the README's main job: every stage on tiny settings (a minute or two)."""
+    cfg = validate(load_config(tiny(tmp_path, *PROTOCOL)))
     result = pipeline.run_pipeline(cfg)
     run = tmp_path / "tiny"
     for stage in STAGES:
         assert (run / stage / "done.json").is_file(), stage
+    results = json.loads((run / "evaluate" / "results.json").read_text())
+    assert results["seeds"] == [0, 1] and results["noise"] == ["zero", "sample"]
+    assert results["best"] in cfg.train_policy.variants
     for v in cfg.train_policy.variants:
-        assert (run / "train_policy" / v / "policy_model.pt").is_file()
-        res = json.loads((run / "evaluate" / f"{v}.json").read_text())
-        assert len(res["episodes"]) == cfg.evaluate.episodes
-        s = res["summary"]
-        # stage flags are latched in order: a later stage never exceeds an earlier one
-        rates = [s[k]["rate"] for k in ("picked", "threaded", "pulled_tight")]
-        assert rates == sorted(rates, reverse=True)
-        assert s["success"]["ci95"][0] <= s["success"]["rate"] <= s["success"]["ci95"][1]
+        # one policy per training seed; the variant's own path is its first seed's (the online stages read it)
+        for seed in (0, 1):
+            assert (run / "train_policy" / v / f"seed_{seed}" / "policy_model.pt").is_file()
+        assert (run / "train_policy" / v / "policy_model.pt").read_bytes() == \
+            (run / "train_policy" / v / "seed_0" / "policy_model.pt").read_bytes()
+        pol = results["policies"][v]
+        assert pol["policy"] == f"train_policy/{v}/policy_model.pt" and pol["steer_seed"] == 0
+        for seed in (0, 1):
+            entry = pol["seeds"][str(seed)]
+            assert (run / entry["policy"]).is_file()
+            for noise in ("zero", "sample"):
+                res = json.loads((run / entry["noise"][noise]["file"]).read_text())
+                # one record per fixed layout, the same layouts for every policy and pass
+                assert [r["layout"] for r in res["episodes"]] == list(range(cfg.evaluate.episodes))
+                assert [r["env_seed"] for r in res["episodes"]] == \
+                    [r["env_seed"] for r in json.loads((run / pol["seeds"]["0"]["noise"]["zero"]["file"])
+                                                       .read_text())["episodes"]]
+                s = res["summary"]
+                # stage flags are latched in order: a later stage never exceeds an earlier one
+                rates = [s[k]["rate"] for k in ("picked", "threaded", "pulled_tight")]
+                assert rates == sorted(rates, reverse=True)
+                assert s["success"]["ci95"][0] <= s["success"]["rate"] <= s["success"]["ci95"][1]
+                assert set(res["clips"]) == {"success", "failure"}
+        assert pol["summary"]["episodes"] == 2 * cfg.evaluate.episodes  # pooled over the two seeds
     online = json.loads((run / "steer" / "online.json").read_text())
     assert len(online["episodes"]) >= cfg.steer.rounds * cfg.steer.episodes_per_round
     assert len(online["evals"]) == cfg.steer.rounds  # eval_every=1
     assert sorted(run.glob("warmup/rollouts/batch_*.pt")) and (run / "warmup" / "agent.pt").is_file()
-    # the report parses: its sections, one success-table row per policy, every image it links exists
+    # summary.json: exactly the issue's schema; the rows this run made are filled in, the others null
+    summary = json.loads((run / "report" / "summary.json").read_text())
+    check_summary_schema(summary)
+    for name in (*cfg.train_policy.variants, "steered"):
+        row = summary["rows"][name]
+        assert row["episodes"] == cfg.evaluate.episodes and row["seeds"] == (1 if name == "steered" else 2)
+    if not HAS_FAILED_ATTEMPTS:
+        assert summary["rows"]["oracle_filtered"]["success"] is None
+    assert summary["paired_p"]["filtered_vs_all"] is not None
+    assert summary["paired_p"]["steered_vs_filtered_mirror"] is not None
+    # the report parses: its sections, one results-table row per row of the issue, every image it links exists
     text = (run / "report" / "report.md").read_text()
-    for heading in ("## Success of every stage", "## Online steering", "## Progress model and filter quality",
-                    "## Rollouts", "## Calibration", "## Stages"):
+    for heading in ("## Results", "### Paired tests between consecutive rows", "## Online steering",
+                    "## Progress model and filter quality", "## Videos", "## Task settings and demonstrations",
+                    "## Stages"):
         assert heading in text
-    rows = [line for line in text.splitlines() if line.startswith("| BC") or line.startswith("| + online")]
-    assert len(rows) == 4 and all(line.count("|") == 8 for line in rows)
-    assert "45.7" in text and "83.3" in text and "state-only" in text
+    lines = text.splitlines()
+    table = lines[lines.index(next(line for line in lines if line.startswith("| policy | success, ε = 0"))) + 2:]
+    table = table[: table.index("")]
+    assert len(table) == 5 and all(line.count("|") == 7 for line in table)
+    assert "45.7" in text and "83.3" in text and "CALIBRATION" not in text
     # the "Produced by" line names the stack every stage ran with
     from importlib.metadata import version
 
@@ -75,11 +116,22 @@ def test_the_whole_pipeline_end_to_end(tmp_path):
     import re
 
     from matplotlib.image import imread
+    from PIL import Image
 
     images = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)
     assert "stage_success.png" in images and "online_success.png" in images
-    for name in images:
+    for name in [i for i in images if i.endswith(".png")]:
         assert imread(run / "report" / name).ndim == 3
+    # videos: every row has a head-camera GIF of a success and/or a failure, each small, replaying its episode
+    gifs = [i for i in images if i.endswith(".gif")]
+    for name in (*cfg.train_policy.variants, "steered"):
+        assert any(g.startswith(f"videos/{name}_") for g in gifs), name
+    for g in gifs:
+        path = run / "report" / g
+        assert path.stat().st_size < 1_000_000
+        with Image.open(path) as im:
+            assert im.n_frames >= 2 and im.size == (128, 128)
+    assert "the replay's outcome differs" not in text
     # mirrored BC batches: the chunk target is mirrored with the state and action (its first step is the action)
     from torchrl_grrl.data import TrajectoryDataset
 
@@ -93,6 +145,49 @@ def test_the_whole_pipeline_end_to_end(tmp_path):
     # everything is done: a second pipeline run skips every stage
     again = pipeline.run_pipeline(cfg)
     assert all(info.get("skipped") for info in again["stages"].values())
+    if not HAS_FAILED_ATTEMPTS:  # the oracle row without its labels: a clear error naming the column
+        from recipes.shoelace import train_policy
+
+        oracle = validate(load_config(tiny(tmp_path, "run.name=tiny", "train_policy.variants=[oracle_filtered]")))
+        with pytest.raises(KeyError, match="failed_attempt_label"):
+            train_policy.run(oracle)
+
+
+def test_evaluate_pauses_at_its_time_limit_and_the_same_command_continues(tmp_path, monkeypatch):
+    """A study part: ``evaluate.time_limit_min`` stops the stage resumably (no done.json, later stages wait)."""
+    from recipes.shoelace import evaluate as evaluate_stage, rundir
+
+    calls = []
+
+    def fake_evaluate(cfg, policy, facts, *, name, episodes, seed, frames_path=None):
+        from recipes.shoelace.rollouts import summarize_records
+
+        calls.append(name)
+        recs = [{"layout": j, "env_seed": j, "picked": False, "threaded": False, "handed_over": False,
+                 "pulled_tight": False, "success": False, "length": 1, "finished": True, "failure": "none"}
+                for j in range(episodes)]
+        return {"summary": summarize_records(recs), "episodes": recs, "clips": {"success": None, "failure": None}}
+
+    monkeypatch.setattr(evaluate_stage, "evaluate_policy", fake_evaluate)
+    monkeypatch.setattr(evaluate_stage, "load_model", lambda path: torch.nn.Identity())
+    monkeypatch.setattr(evaluate_stage, "env_facts", lambda cfg: {})
+    monkeypatch.setattr("torchrl_grrl.modules.flow_policy", lambda model, noise: None)
+    base = tiny(tmp_path, "train_policy.seeds=[0,1]", "evaluate.noise=[zero,sample]")
+    def dummy(stage):
+        return lambda cfg: rundir.stage_dir(cfg, stage) and {"line": "ok"}
+
+    fns = {s: dummy(s) for s in STAGES}
+    fns["evaluate"] = evaluate_stage.run
+    monkeypatch.setattr(pipeline, "stage_functions", lambda: fns)
+    cfg = validate(load_config(base + ["evaluate.time_limit_min=0.000001"]))
+    out = pipeline.run_pipeline(cfg)
+    assert out["paused"] == "evaluate" and "1 of 16" in out["reason"]
+    assert rundir.read_done(cfg, "evaluate") is None and rundir.read_done(cfg, "warmup") is None
+    # the next part continues where it stopped (the limit is not part of the stage's fingerprint)
+    out = pipeline.run_pipeline(validate(load_config(base)))
+    assert "paused" not in out and len(calls) == 16 and len(set(calls)) == 16
+    assert calls[:8] == [c for c in calls if c.endswith("ε=zero")]  # every ε = 0 pass before any sampled one
+    assert rundir.read_done(cfg, "report") is not None
 
 
 FULL_TINY = [

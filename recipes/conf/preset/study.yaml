@@ -1,0 +1,35 @@
+# @package _global_
+# study: the issue-19 evaluation protocol on the 2-core CPU -- state observations, MLP chunk models (as quick),
+# every offline row trained with 3 seeds and evaluated on 100 fixed layouts at ε = 0 and with sampled ε;
+# report.md + summary.json + videos in runs/study/report/ (committed copy: docs/reports/study/).
+#
+# Resumable and run in parts (each part <= 90 min on the idle 2-core machine, all parts <= 3 h); every part
+# is the same preset, so each one resumes what the last left (done stages are skipped, an interrupted stage
+# resumes from its checkpoints / per-(variant, seed, noise) evaluation files):
+#   part 1: python -m recipes.shoelace.pipeline preset=study stages=[collect_demos,train_progress,filter,train_policy]
+#   part 2: python -m recipes.shoelace.pipeline preset=study stages=[evaluate] evaluate.time_limit_min=80
+#           (ε = 0 passes of all 12 policies first, then sampled ε; stops resumably after ~80-85 min)
+#   part 3: python -m recipes.shoelace.pipeline preset=study stages=[evaluate,warmup,steer,report]
+#           (the rest of the sampled-ε passes, warm-up, steering, its final evaluation, the report and its videos)
+# evaluate.time_limit_min changes how much one invocation does, not what it produces (not in the fingerprint).
+# Evaluation budget, from the quick run's stage times (~2.5 s per episode with 2 workers on the idle machine;
+# measure again when the task changes): 4 variants x 3 seeds x 100 layouts x 2 passes = 2400 episodes ~ 100 min,
+# the steered final evaluation 100 episodes ~ 4 min, the report's 10 videos ~ 3 min. Training 12 BC policies
+# (8000 steps each, ~5 ms a step) ~ 10-15 min.
+preset_name: study      # names the run directory (runs/study)
+
+collect_demos:          # slot (envs / progress helpers): demos for the study; quick's 150 until set
+  num_demos: 150
+
+train_progress: {}      # slot (progress helper): gamma / steps / targets / baseline budget chosen by measurement
+
+train_policy:
+  seeds: [0, 1, 2]      # training seeds per offline row (>= 3): per-seed rates and the bootstrap over seeds
+
+evaluate:
+  episodes: 100         # fixed layouts per policy (>= 100), the same for every row and pass
+  noise: [zero, sample] # both evaluation passes: ε = 0 (the headline, summary.json) and sampled ε
+
+warmup: {}              # slot (steering helper): warm-up episodes / sigma so the off-policy buffer holds successes
+
+steer: {}               # slot (steering helper): rounds, episodes per round, trust region

@@ -1,0 +1,241 @@
+"""The evaluation protocol's pieces: the oracle row's keep mask, the layout seeds and episode replays (videos),
+and the report's summary.json and 'not run' rows on a synthetic run directory."""
+import json
+from types import SimpleNamespace
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from recipes.shoelace.config import load_config, validate
+
+from recipes_helpers import check_summary_schema, tiny
+
+
+def _fake_dataset(with_column: bool):
+    # trajectories 0, 1 teleoperated, 2 a hindsight copy; 3 + 3 + 2 rows
+    episode = torch.tensor([0, 0, 0, 1, 1, 1, 2, 2])
+    data = {"episode": episode}
+    if with_column:
+        data["failed_attempt_label"] = torch.tensor([0, 1, 0, 0, 0, 1, 1, 0], dtype=torch.bool)
+    flagged = torch.tensor([1, 0, 0, 0, 0, 0, 0, 0], dtype=torch.bool)
+    meta = [SimpleNamespace(source="teleop"), SimpleNamespace(source="teleop"), SimpleNamespace(source="hindsight")]
+    return SimpleNamespace(data=TensorDict(data, batch_size=[8]), metadata=meta, root="demos",
+                           annotation=lambda key: {"suboptimal_distributional": flagged}[key])
+
+
+class _DS(SimpleNamespace):
+    def __len__(self):
+        return self.data.shape[0]
+
+
+def test_the_oracle_removes_the_labelled_failed_attempt_steps_as_the_filter_removes_flagged_ones():
+    from recipes.shoelace.train_policy import variant_keep
+
+    ds = _DS(**vars(_fake_dataset(True)))
+    teleop = torch.tensor([1, 1, 1, 1, 1, 1, 0, 0], dtype=torch.bool)
+    assert variant_keep(ds, "all").tolist() == teleop.tolist()
+    # the learned filter: teleop rows minus the flagged ones; the oracle: teleop rows minus the labelled ones
+    assert variant_keep(ds, "filtered").tolist() == [0, 1, 1, 1, 1, 1, 0, 0]
+    assert variant_keep(ds, "filtered_mirror").tolist() == variant_keep(ds, "filtered").tolist()
+    assert variant_keep(ds, "oracle_filtered").tolist() == [1, 0, 1, 1, 1, 0, 0, 0]
+
+
+def test_the_oracle_names_the_missing_column():
+    from recipes.shoelace.train_policy import variant_keep
+
+    ds = _DS(**vars(_fake_dataset(False)))
+    with pytest.raises(KeyError, match="failed_attempt_label"):
+        variant_keep(ds, "oracle_filtered")
+    assert variant_keep(ds, "filtered").sum() == 5  # the other variants do not need it
+
+
+def _replay_check(parallel: bool):
+    from functools import partial
+
+    from bytemini import make_env
+    from torchrl.envs import SerialEnv
+
+    from recipes.shoelace.rollouts import (decode_actions, encode_actions, env_kwargs, make_batched_env,
+                                           replay_episode, worker_seeds)
+
+    cfg = validate(load_config(["task.max_steps=25"]))
+    # SerialEnv seeds its workers in the same chain as ParallelEnv (which also records the seeds it sent)
+    env = make_batched_env(cfg, 2, 7) if parallel else SerialEnv(2, partial(make_env, **env_kwargs(cfg)))
+    try:
+        env.set_seed(1234)
+        if parallel:
+            assert env.base_env._seeds == worker_seeds(1234, 2)  # TorchRL's own record of its workers' seeds
+        torch.manual_seed(0)
+        ro = env.rollout(25, break_when_any_done=False)
+    finally:
+        env.close()
+    for i, s in enumerate(worker_seeds(1234, 2)):
+        actions = decode_actions(json.loads(json.dumps(encode_actions(ro["action"][i]))))
+        assert torch.equal(actions, ro["action"][i])  # exact through JSON
+        frames, outcome = replay_episode(cfg, actions, env_seed=s, image_size=32, every=5)
+        assert frames.dtype == torch.uint8 and frames.shape == (1 + 5, 32, 32, 3)
+        assert outcome["length"] == 25 and outcome["success"] is False
+        # the replay is the episode: the state after the last action equals the rollout's
+        e = make_env(**env_kwargs(cfg))
+        e.set_seed(s)
+        td = e.reset()
+        assert torch.equal(td["observation", "privileged"], ro["observation", "privileged"][i, 0])
+        for t in range(25):
+            td = e.step(td.set("action", actions[t]))["next"]
+        assert torch.equal(td["observation", "privileged"], ro["next", "observation", "privileged"][i, -1])
+        e.close()
+
+
+def test_an_evaluation_episode_is_rebuilt_from_its_layout_seed_and_actions():
+    _replay_check(parallel=False)
+
+
+@pytest.mark.slow
+def test_parallel_env_workers_get_the_seeds_the_replay_assumes():
+    _replay_check(parallel=True)
+
+
+def test_gif_clips_stay_under_the_size_limit(tmp_path):
+    from PIL import Image
+
+    from recipes.shoelace.rollouts import save_clip_gif
+
+    frames = torch.randint(0, 255, (40, 48, 48, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    size = save_clip_gif(frames, tmp_path / "a.gif", max_bytes=40_000)
+    assert size <= 40_000 and (tmp_path / "a.gif").stat().st_size == size
+    with Image.open(tmp_path / "a.gif") as im:
+        assert im.n_frames < 40 and im.size == (48, 48)
+
+
+# ----------------------------------------------------------------------------- the report on a synthetic run
+def _write(path, obj):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj))
+
+
+def _records(successes):
+    return [{"layout": j, "env_seed": 100 + j, "picked": True, "threaded": bool(s), "handed_over": bool(s),
+             "pulled_tight": bool(s), "success": bool(s), "length": 50, "finished": True, "failure": "none"}
+            for j, s in enumerate(successes)]
+
+
+def _summary(recs):
+    from recipes.shoelace.rollouts import summarize_records
+
+    return summarize_records(recs)
+
+
+def synthetic_run(root, *, optional: bool, outcomes: dict, steered=None):
+    """A run directory with the files the report reads; ``outcomes[variant][seed][noise]`` = successes per layout."""
+    from recipes.shoelace.config import STAGES
+
+    run = root / "tiny"
+    done = {"wall_s": 1.0, "line": "x", "command": "python -m recipes.shoelace.pipeline", "versions": {}}
+    demos = {"demos": 3, "demo_success": 1.0, "demo_steps": 300, "retry_keyframes": 1, "suboptimal_fraction": 0.1,
+             "hindsight_failures": 1, "demo_stage_rates": {k: 1.0 for k in ("picked", "threaded", "handed_over",
+                                                                             "pulled_tight", "put_down")}}
+    for s in STAGES[:5]:
+        _write(run / s / "done.json", {**done, "stage": s, "summary": {"kept_fraction": 0.9} if s == "filter" else
+                                       demos if s == "collect_demos" else {}})
+    policies = {}
+    for v, per_seed in outcomes.items():
+        policies[v] = {"seeds": {}}
+        for seed, passes in per_seed.items():
+            entry = policies[v]["seeds"][str(seed)] = {"policy": f"train_policy/{v}/seed_{seed}/policy_model.pt",
+                                                       "noise": {}}
+            for noise, succ in passes.items():
+                rel = f"evaluate/{v}/seed_{seed}_{noise}.json"
+                recs = _records(succ)
+                _write(run / rel, {"summary": _summary(recs), "episodes": recs,
+                                   "clips": {"success": None, "failure": None}})
+                entry["noise"][noise] = {"file": rel, "success": sum(succ) / len(succ)}
+    noises = list(next(iter(next(iter(outcomes.values())).values())))
+    _write(run / "evaluate" / "results.json", {"best": "all", "episodes": 10, "seed": 1000, "noise": noises,
+                                               "seeds": [0, 1], "policies": policies})
+    fq = {"models": {m: {"precision": 0.5, "recall": 0.4, "f1": 0.44, "auroc": 0.6, "steps": 300, "positives": 30,
+                         "flagged": 20} for m in ("distributional", "scalar", "regression")}}
+    if optional:
+        fq["models_failed_attempt"] = {m: {**fq["models"][m], "auroc": a, "f1": f}
+                                       for m, a, f in (("distributional", 0.81, 0.61), ("scalar", 0.7, 0.5),
+                                                       ("regression", 0.6, 0.4))}
+        _write(run / "train_progress" / "progress_check.json",
+               {"mae_heldout": 0.042, "threshold": 0.05, "passed": True, "episodes": 5, "gamma": 0.998})
+        _write(run / "warmup" / "realign_check.json", {"heldout_loss_before": 3.5, "heldout_loss_after": 2.25})
+        _write(run / "steer" / "online_curve.json", {"round": [1, 2], "env_steps": [500, 1000], "episodes": [2, 4],
+                                                     "success": [0.5, 1.0], "eval_success": [None, 0.75]})
+    _write(run / "filter" / "filter_quality.json", fq)
+    if steered is not None:
+        recs = _records(steered)
+        _write(run / "steer" / "done.json", {**done, "stage": "steer", "summary": {}})
+        _write(run / "steer" / "final.json", {"summary": _summary(recs), "episodes": recs,
+                                              "clips": {"success": None, "failure": None}})
+        _write(run / "steer" / "online.json", {"episodes": recs[:4], "evals": [], "episodes_per_round": 2})
+    return run
+
+
+def _check_schema(summary):
+    check_summary_schema(summary)
+
+
+def test_the_report_states_its_own_figures_and_summary_json_follows_the_schema(tmp_path):
+    from recipes.shoelace import report, stats
+
+    ones, zeros = [1] * 10, [0] * 10
+    half = [1, 0] * 5
+    outcomes = {"all": {0: {"zero": zeros, "sample": half}, 1: {"zero": half, "sample": zeros}},
+                "filtered": {0: {"zero": half, "sample": half}, 1: {"zero": ones, "sample": half}},
+                "oracle_filtered": {0: {"zero": ones, "sample": ones}, 1: {"zero": ones, "sample": ones}},
+                "filtered_mirror": {0: {"zero": ones, "sample": half}, 1: {"zero": ones, "sample": half}}}
+    run = synthetic_run(tmp_path, optional=True, outcomes=outcomes, steered=half)
+    cfg = validate(load_config(tiny(tmp_path)))
+    report.run(cfg)
+    summary = json.loads((run / "report" / "summary.json").read_text())
+    _check_schema(summary)
+    rows = summary["rows"]
+    assert rows["all"] == {"success": 0.25, "ci95": rows["all"]["ci95"], "episodes": 10, "seeds": 2}
+    assert rows["filtered"]["success"] == 0.75 and rows["filtered_mirror"]["success"] == 1.0
+    assert rows["steered"]["seeds"] == 1 and rows["steered"]["success"] == 0.5
+    lo, hi = rows["all"]["ci95"]
+    assert 0.0 <= lo <= 0.25 <= hi <= 1.0
+    # filtered vs all on the same layouts: per-layout means a = [.5, 0] * 5, b = [1, .5] * 5 -> d = .5 on
+    # every layout: 10 non-zero equal differences, exact p = 2 / 2^10
+    assert summary["paired_p"]["filtered_vs_all"] == pytest.approx(2 / 2 ** 10)
+    m_fm, m_st = stats.success_matrix([_records(ones)] * 2), stats.success_matrix([_records(half)])
+    assert summary["paired_p"]["steered_vs_filtered_mirror"] == pytest.approx(stats.paired_test(m_fm, m_st)["p"])
+    assert summary["filter"]["auroc_failed_attempt"]["distributional"] == 0.81
+    assert summary["filter"]["f1_failed_attempt"]["regression"] == 0.4
+    assert summary["filter"]["progress_mae_heldout"] == 0.042
+    text = (run / "report" / "report.md").read_text()
+    assert "45.7" in text and "83.3" in text and "sampled ε" in text
+    assert "0.0420" in text and "passed" in text  # the progress check
+    assert "loss 3.5 before, 2.25 after (went down)" in text
+    assert "| 2 | 1000 | 4 | 100.0 | 75.0 |" in text  # the online curve's rows
+    assert "CALIBRATION" not in text and "0.47" not in text and "docs/calibration-2026-12.md" in text
+    per_seed = next(line for line in text.splitlines() if line.startswith("| BC on all demos |"))
+    assert "0.0 / 50.0" in per_seed and "50.0 / 0.0" in per_seed  # per-seed rates of both passes
+    assert "no success in its evaluations" in text  # no clips were recorded in this synthetic run
+
+
+def test_the_report_says_not_run_for_missing_optional_inputs(tmp_path):
+    from recipes.shoelace import report
+
+    outcomes = {v: {0: {"zero": [1, 0, 0, 1]}} for v in ("all", "filtered", "filtered_mirror")}
+    run = synthetic_run(tmp_path, optional=False, outcomes=outcomes, steered=None)
+    cfg = validate(load_config(tiny(tmp_path)))
+    report.run(cfg)
+    summary = json.loads((run / "report" / "summary.json").read_text())
+    _check_schema(summary)
+    for row in ("oracle_filtered", "steered"):
+        assert summary["rows"][row] == {"success": None, "ci95": None, "episodes": None, "seeds": None}
+    assert summary["paired_p"]["steered_vs_filtered_mirror"] is None
+    assert summary["paired_p"]["filtered_vs_all"] == 1.0  # identical rows
+    assert summary["filter"]["progress_mae_heldout"] is None
+    assert all(v is None for v in summary["filter"]["auroc_failed_attempt"].values())
+    text = (run / "report" / "report.md").read_text()
+    for what in ("Steering: not run", "Progress check (`train_progress/progress_check.json`): not run",
+                 "`\"models_failed_attempt\"`): not run", "`steer/online_curve.json`): not run",
+                 "`warmup/realign_check.json`): not run", "| steer | | not run |"):
+        assert what in text, what
+    oracle = next(line for line in text.splitlines() if line.startswith("| BC on oracle-filtered"))
+    assert "not run" in oracle
