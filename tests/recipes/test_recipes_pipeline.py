@@ -198,6 +198,7 @@ FULL_TINY = [
     "evaluate.workers=1", "torch_threads=1", "warmup.episodes=1", "warmup.workers=1", "warmup.realign_updates=2",
     "steer.rounds=1", "steer.episodes_per_round=1", "steer.updates_per_round=2", "steer.workers=1",
     "steer.batch_slices=2", "steer.steps_per_batch=20", "steer.eval_every=0",
+    *([] if HAS_FAILED_ATTEMPTS else ["train_policy.variants=[all,filtered,filtered_mirror]"]),
 ]
 
 
@@ -216,3 +217,4 @@ def test_the_full_preset_code_path_runs_with_a_tiny_transformer_and_cameras(tmp_
 
     for v in (*cfg.train_policy.variants, "steered"):
         assert imread(run / "report" / f"frames_{v}.png").ndim == 3
+        assert f"videos/{v}_failure.gif" in text or f"videos/{v}_success.gif" in text
