@@ -81,6 +81,8 @@ def run(cfg) -> dict:
                     path.parent.mkdir(parents=True, exist_ok=True)
                     model = load_model(run_root / policy_rel).to(device).eval()
                     first = seed == seeds[0] and noise == noises[0]
+                    # the sampled-ε draws: the same stream for every policy, whatever was evaluated (or resumed) before
+                    torch.manual_seed(layout_seed)
                     res = evaluate_policy(cfg, flow_policy(model, noise=noise), facts,
                                           name=f"{variant} seed {seed} ε={noise}", episodes=episodes, seed=layout_seed,
                                           frames_path=out / f"frames_{variant}.png" if cfg.env.pixels and first

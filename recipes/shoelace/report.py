@@ -334,7 +334,8 @@ def build_report(cfg) -> tuple[str, dict, dict]:
         for x in evaluation["noise"]:
             ps = row["passes"].get(x) if row else None
             if ps is None:
-                cells += ["not run" if row is None else "not evaluated", ""]
+                cells += ["not run" if row is None else "ε = 0 only (its noise is predicted)" if name == "steered"
+                          else "not evaluated", ""]
             else:
                 cells += [f"{_pct(ps['rate'])} [{_pct(ps['ci95'][0])}, {_pct(ps['ci95'][1])}]",
                           " / ".join(_pct(r) for r in ps["per_seed"])]
