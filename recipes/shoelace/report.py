@@ -259,13 +259,24 @@ def make_videos(cfg, rows: dict, out: Path, *, image_size: int = 128, every: int
 
 
 # ----------------------------------------------------------------------------- the report
-def _steer_source(cfg, evaluation) -> str:
-    info = read_done(cfg, "steer") or {}
-    s = info.get("summary", {})
-    for key in ("variant", "start_variant", "policy"):
-        if s.get(key):
-            return f"`{s[key]}` (the steer stage's record)"
-    return "not named in the steer stage's record"
+def steer_start(cfg) -> tuple[str | None, int | None]:
+    """``(variant, seed)`` the steer stage records it started from (``start_from`` / ``start_seed``), or Nones."""
+    s = (read_done(cfg, "steer") or {}).get("summary", {})
+    variant = s.get("start_from") or s.get("variant")
+    seed = s.get("start_seed")
+    return variant, (int(seed) if seed is not None else None)
+
+
+def paired_with_start(rows: dict, cfg) -> tuple[str, dict] | None:
+    """The steered policy against the very policy it started from (that variant's seed), on the same layouts."""
+    variant, seed = steer_start(cfg)
+    if "steered" not in rows or variant not in rows or seed not in rows[variant]["seeds"]:
+        return None
+    ps = rows[variant]["passes"].get("zero")
+    if ps is None:
+        return None
+    i = rows[variant]["seeds"].index(seed)
+    return f"{variant} seed {seed}", stats.paired_test(ps["matrix"][i: i + 1], rows["steered"]["passes"]["zero"]["matrix"])
 
 
 def build_report(cfg) -> tuple[str, dict, dict]:
@@ -366,8 +377,18 @@ def build_report(cfg) -> tuple[str, dict, dict]:
                      f"{verdict} |")
     L.append("")
     if "steered" in rows:
-        L.append(f"The steered policy started from: {_steer_source(cfg, evaluation)}; `evaluate` ranked "
-                 f"`{evaluation['best']}` best.\n")
+        variant, seed = steer_start(cfg)
+        start = (f"`{variant}`" + (f", training seed {seed}" if seed is not None else "")) if variant else \
+            "not named in the steer stage's record"
+        L.append(f"The steered policy started from: {start} (the steer stage's record); `evaluate` ranked "
+                 f"`{evaluation['best']}` best.")
+        own = paired_with_start(rows, cfg)
+        if own is not None:
+            name, t = own
+            L.append(f"Against the very policy it started from ({name}, ε = 0, same layouts): difference "
+                     f"{100 * t['diff']:+.1f} points, {t['nonzero']} of {t['layouts']} layouts differ, p = "
+                     f"{_p(t['p'])} ({t['method']}).")
+        L.append("")
 
     L.append(f"### Stage-wise ({NOISE_NAMES[headline]}, pooled over seeds)\n")
     L.append("A stage column counts the episodes that reached it (picked the correct lace end, threaded the "

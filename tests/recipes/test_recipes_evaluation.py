@@ -167,7 +167,8 @@ def synthetic_run(root, *, optional: bool, outcomes: dict, steered=None):
     _write(run / "filter" / "filter_quality.json", fq)
     if steered is not None:
         recs = _records(steered)
-        _write(run / "steer" / "done.json", {**done, "stage": "steer", "summary": {}})
+        _write(run / "steer" / "done.json", {**done, "stage": "steer",
+                                             "summary": {"start_from": "filtered_mirror", "start_seed": 1}})
         _write(run / "steer" / "final.json", {"summary": _summary(recs), "episodes": recs,
                                               "clips": {"success": None, "failure": None}})
         _write(run / "steer" / "online.json", {"episodes": recs[:4], "evals": [], "episodes_per_round": 2})
@@ -215,6 +216,9 @@ def test_the_report_states_its_own_figures_and_summary_json_follows_the_schema(t
     per_seed = next(line for line in text.splitlines() if line.startswith("| BC on all demos |"))
     assert "0.0 / 50.0" in per_seed and "50.0 / 0.0" in per_seed  # per-seed rates of both passes
     assert "no success in its evaluations" in text  # no clips were recorded in this synthetic run
+    # the steered policy against the policy it started from (filtered_mirror seed 1: all ones; steered: half)
+    assert "started from: `filtered_mirror`, training seed 1" in text
+    assert f"difference -50.0 points, 5 of 10 layouts differ, p = {2 / 2 ** 5:.3f} (exact)" in text
 
 
 def test_the_report_says_not_run_for_missing_optional_inputs(tmp_path):
