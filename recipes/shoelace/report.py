@@ -480,7 +480,7 @@ def build_report(cfg) -> tuple[str, dict, dict]:
     # ---- videos
     L.append("## Videos\n")
     L.append("Head camera, one success and one failure per row: the evaluation episode's layout re-created from "
-             "its seed and its recorded actions replayed (state-only policies included; fast rendering, "
+             "its seed and its recorded actions replayed (also for policies that read no camera; fast rendering, "
              f"every 4th step).\n")
     L.append("| policy | success | failure |")
     L.append("|---|---|---|")

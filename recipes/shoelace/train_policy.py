@@ -4,8 +4,8 @@
 
 The paper's three offline rows and an oracle: ``oracle_filtered`` removes the ground-truth
 failed-attempt steps (the dataset's ``"failed_attempt_label"`` column) exactly as ``filtered``
-removes the steps the progress filter flags, so the two rows differ only in which steps go. Batches come from a TorchRL ``TensorDictReplayBuffer`` over the
-dataset's memory-mapped storage with :class:`torchrl_grrl.data.FilteredChunkSampler` (the
+removes the steps the progress filter flags, so the two rows differ only in which steps go.
+Batches come from a TorchRL ``TensorDictReplayBuffer`` over the dataset's memory-mapped storage with :class:`torchrl_grrl.data.FilteredChunkSampler` (the
 filter's mask is honoured without copying data; the hindsight copies are always excluded) and,
 for ``filtered_mirror``, :class:`torchrl_grrl.data.MirrorTransform` with the robot's published
 :func:`bytemini.symmetry.make_symmetry` (plus the last-action observation; each sample mirrored with probability ``mirror_p``).
@@ -20,9 +20,9 @@ is a copy of the first seed's policy: the variant's policy for the online stages
 """
 from __future__ import annotations
 
-import torch
-
 import shutil
+
+import torch
 
 from recipes.shoelace.demos import dataset_path, keep_mask, teleop_rows
 from recipes.shoelace.models import build_model, dataset_transform, model_class, NORM_CHUNK
@@ -99,9 +99,12 @@ def train_variant(cfg, ds, facts, variant: str, logger, seed: int = 0) -> dict:
     out = seed_dir(cfg, variant, seed)
     out.mkdir(parents=True, exist_ok=True)
     final = out / "policy_model.pt"
-    keep = variant_keep(ds, variant)
-    if final.is_file():
-        return {"loss_flow": None, "rows": int(keep.sum()), "seed": int(seed), "resumed": True}
+    # rows BC samples from (filtered_mirror: both mirror images of each)
+    rows_used = int(variant_keep(ds, variant).sum()) * (2 if variant == "filtered_mirror" else 1)
+    if final.is_file():  # done before (an interrupted stage's finished seeds): its last logged loss
+        ck = torch.load(out / "checkpoint.pt", weights_only=False) if (out / "checkpoint.pt").is_file() else {}
+        return {"loss_flow": ck.get("metrics", {}).get("loss_flow"), "rows": rows_used, "seed": int(seed),
+                "resumed": True}
     # the seed decides the initial weights and the batches (a resumed run restores the RNG from its checkpoint)
     torch.manual_seed(int(cfg.seed) * 100_003 + int(seed))
     device = torch.device(cfg.device)
@@ -153,7 +156,7 @@ def train_variant(cfg, ds, facts, variant: str, logger, seed: int = 0) -> dict:
     if ema is not None:  # parameters averaged; buffers (the fitted normalisers) never change
         model.load_state_dict(ema.module.state_dict())
     model.cpu().save(final)
-    return {"loss_flow": last.get("loss_flow"), "rows": int(keep.sum()), "seed": int(seed)}
+    return {"loss_flow": last.get("loss_flow"), "rows": rows_used, "seed": int(seed)}
 
 
 def run(cfg) -> dict:

@@ -145,6 +145,23 @@ def test_the_whole_pipeline_end_to_end(tmp_path):
     # everything is done: a second pipeline run skips every stage
     again = pipeline.run_pipeline(cfg)
     assert all(info.get("skipped") for info in again["stages"].values())
+    # resumable per (variant, seed): an interrupted train_policy retrains only the policy it had not finished,
+    # an interrupted evaluate evaluates only the (policy, pass) files it had not written
+    from recipes.shoelace import evaluate as evaluate_stage, train_policy as train_stage
+
+    for stage in ("train_policy", "evaluate"):
+        (run / stage / "done.json").unlink()
+    (run / "train_policy" / "all" / "seed_1" / "policy_model.pt").unlink()
+    (run / "train_policy" / "all" / "seed_1" / "checkpoint.pt").unlink()
+    kept = (run / "evaluate" / "filtered" / "seed_0_zero.json").stat().st_mtime_ns
+    (run / "evaluate" / "filtered" / "seed_1_sample.json").unlink()
+    info = run_stage(cfg, "train_policy", train_stage.run)
+    resumed = {(v, s): r.get("resumed", False) for v, vr in info["summary"]["variants"].items()
+               for s, r in vr["seeds"].items()}
+    assert [k for k, done in resumed.items() if not done] == [("all", "1")]
+    run_stage(cfg, "evaluate", evaluate_stage.run)
+    assert (run / "evaluate" / "filtered" / "seed_1_sample.json").is_file()
+    assert (run / "evaluate" / "filtered" / "seed_0_zero.json").stat().st_mtime_ns == kept  # not evaluated again
     if not HAS_FAILED_ATTEMPTS:  # the oracle row without its labels: a clear error naming the column
         from recipes.shoelace import train_policy
 
