@@ -60,6 +60,18 @@ end's own lower eyelet is "the end"; the end is threaded through an eyelet
 when its count there is +1. A change of a ring's total count that is not the
 change of the two tip pieces' crossings (the tip went through) is the lace
 passing through the ring's rod: a tunnelling event (a physics failure).
+
+Stages and success: the stage flags (:data:`STAGE_NAMES`) latch once reached
+within an episode: ``picked`` (a gripper holds the instructed end), ``threaded``
+(the end through the instructed eyelet, nothing else crossed), ``handed_over``
+(the other gripper holds the threaded end), ``pulled_tight`` (threaded and the
+lace between the end's lower eyelet and the instructed one tight,
+:meth:`ShoeLacingSim.lace_slack` below :attr:`ShoeLacingSim.taut_allowance`),
+``put_down`` (the success step). Success -- reward 1, the episode terminates
+-- is the paper's last stage: the end threaded now, ``pulled_tight`` reached,
+the lace at rest on the table and nobody holding it. A threaded end let go
+before it was pulled tight comes to rest too, but is no success: the episode
+goes on (the robot may still take it and pull).
 """
 from __future__ import annotations
 
@@ -95,7 +107,7 @@ __all__ = [
     "ORDINALS",
 ]
 
-#: Stage flags, in order (latched once reached within an episode).
+#: Stage flags, in order (latched once reached within an episode; success needs ``pulled_tight``).
 STAGE_NAMES = ("picked", "threaded", "handed_over", "pulled_tight", "put_down")
 #: Termination reasons.
 FAILURE_CODES = {0: "none", 1: "lace_off_table", 2: "wrong_eyelet", 3: "physics_instability", 4: "tunnelling"}
@@ -498,7 +510,9 @@ class ShoeLacingSim:
         lace.prev_kp = kp  # a fresh array every step, never written in place
         on_table = bool(kz_min > g.table_top - 0.01)
         resting = bool(speed < 0.05 and held[0] < 0 and held[1] < 0)
-        success = threaded and resting and on_table
+        # the paper's task ends with the lace pulled tight: a threaded end let
+        # go before the pull comes to rest too, but is no success
+        success = threaded and bool(self.stages[3]) and resting and on_table
         if success:
             self.stages[4] = True
         off_table = bool(kz_min < g.table_top - 0.08)
