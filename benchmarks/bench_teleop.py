@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from bytemini import STAGE_NAMES, ShoeLacingEnv, TaskConfig  # noqa: E402
-from bytemini.teleop import LABEL_CODES, LABEL_KEY, REASON_KEY, ScriptedTeleoperator, TeleopNoise, collect_episode  # noqa: E402
+from bytemini.teleop import FAILED_ATTEMPT_KEY, LABEL_CODES, LABEL_KEY, REASON_KEY, ScriptedTeleoperator, TeleopNoise, collect_episode  # noqa: E402
 
 
 def _rate(metas, pick):
@@ -67,6 +67,8 @@ def run(noise: TeleopNoise, seeds, config: TaskConfig):
         "failures": {f: sum(m["failure"] == f for m in metas) for f in sorted({m["failure"] for m in metas})},
         "mean_steps": steps / len(metas),
         "suboptimal_step_fraction": float(suboptimal.float().mean()),
+        # the failed attempts alone (from their start to their retry keyframe)
+        "failed_attempt_step_fraction": float(torch.cat([td[FAILED_ATTEMPT_KEY][:, 0] for td in episodes]).float().mean()),
         "label_counts": {LABEL_CODES[int(c)]: int((reasons == c).sum()) for c in torch.unique(reasons)},
         "env_steps_per_s": steps / wall,
     }
@@ -118,7 +120,8 @@ def main():
     noisy_eps, noisy_meta, noisy = run(TeleopNoise(), seeds, config)
     for name, st in (("clean (baseline)", clean), ("human-like noise", noisy)):
         print(f"{name:18s} success {st['success_rate']:.3f}  retries in {st['retry_episode_fraction']:.3f} of episodes  "
-              f"mean length {st['mean_steps']:.0f} steps  suboptimal steps {st['suboptimal_step_fraction']:.3f}")
+              f"mean length {st['mean_steps']:.0f} steps  suboptimal steps {st['suboptimal_step_fraction']:.3f}  "
+              f"failed-attempt steps {st['failed_attempt_step_fraction']:.3f}")
         print(" " * 19 + "stages " + ", ".join(f"{k} {v:.2f}" for k, v in st["stage_rates"].items()))
         print(" " * 19 + "episodes with the flag " + ", ".join(f"{k} {v}" for k, v in st["stage_counts"].items())
               + f"; successes that skipped a stage {st['success_without_all_stages']}")

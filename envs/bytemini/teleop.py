@@ -31,9 +31,11 @@ grasps) and completes the task the way a teleoperator would:
    holds and the lace stops shortening; a pull that only drags the shoe is
    handed to the other arm and pulled again), puts the end down and lets go.
 
-A successful episode passes through every stage flag: the operator never lets
-go of a threaded end before it is pulled tight (a threaded lace at rest that
-nobody holds is a success), and one who gives up keeps holding it.
+The env's success is the last stage: the end threaded *and* pulled tight, at
+rest, nobody holding it. A threaded end let go before the pull is no success
+(the episode goes on), so a successful episode has passed through every stage
+flag; the operator never lets go of a threaded end before it is tight, and one
+who gives up keeps holding it.
 
 Human-like behaviour, each with its own knob in :class:`TeleopNoise`:
 hesitations (pauses), speed changes, jitter, deliberately missed insertions
@@ -43,6 +45,24 @@ drops during transport (re-grasped) and occasional unrecoverable failures
 a ground-truth label (``LABEL_CODES``) and every retry starts a *retry
 keyframe* (the step index where the operator begins to undo a failed
 attempt), which is what the library's hindsight relabelling consumes.
+
+A retry has three parts, each with its own codes:
+
+* the **failed attempt**, from its start (the aimed-off push or one that
+  stops short, the approach of a grasp that misses, the drop, the pull that
+  does not tighten) up to the
+  retry keyframe: ``missed_insertion``, ``missed_grasp``, ``dropped``,
+  ``loose_pull`` (:data:`FAILED_ATTEMPT_CODES`; every step of the span carries
+  the attempt's code, a pause or tremor in it included). ``FAILED_ATTEMPT_KEY``
+  marks exactly these steps; the metadata lists the spans
+  (``failed_attempts``: ``(start, keyframe, code)``);
+* the **back-off** from the retry keyframe on: ``retry_backoff`` (along the
+  eyelet axis after a missed insertion), ``regrasp`` (opening and lifting
+  clear after a missed grasp or a drop);
+* the **retry** itself, the next attempt: ``retry_attempt``.
+
+All three are suboptimal (``LABEL_KEY``), as every retry step was before the
+failed attempt had a code of its own.
 
 :func:`collect_episode` runs one episode through :class:`ShoeLacingEnv` and
 returns the TED TensorDict (layout in :mod:`bytemini.torchrl_env`) plus a
@@ -62,13 +82,18 @@ from .controller import mat_to_rotvec
 from .task import POLICY_DT
 from .torchrl_env import ShoeLacingEnv
 
-__all__ = ["TeleopNoise", "ScriptedTeleoperator", "collect_episode", "Label", "LABEL_CODES", "OPTIMAL_CODES", "LABEL_KEY", "REASON_KEY"]
+__all__ = ["TeleopNoise", "ScriptedTeleoperator", "collect_episode", "Label", "LABEL_CODES", "OPTIMAL_CODES",
+           "FAILED_ATTEMPT_CODES", "LABEL_KEY", "REASON_KEY", "FAILED_ATTEMPT_KEY"]
 
 #: per-step ground truth "this step is suboptimal" (bool ``[T, 1]``), the key
 #: ``torchrl_grrl.data.dataset`` stores as its ground-truth label column
 LABEL_KEY = "suboptimal_label"
 #: per-step reason code (int64 ``[T, 1]``), see :data:`LABEL_CODES`
 REASON_KEY = "suboptimal_reason"
+#: per-step ground truth "this step belongs to a failed attempt" (bool ``[T, 1]``): the steps
+#: from a failed attempt's start to its retry keyframe (:data:`FAILED_ATTEMPT_CODES`), not the
+#: back-off, not the retry
+FAILED_ATTEMPT_KEY = "failed_attempt_label"
 
 class Label(IntEnum):
     """Per-step label reason codes (the integers the datasets store; 0 = optimal)."""
@@ -84,6 +109,8 @@ class Label(IntEnum):
     MISSED_GRASP = 8
     LOOSE_PULL = 9
     MOVE_SHOE = 10
+    #: the attempt after a back-off (appended: the codes above keep their integers)
+    RETRY_ATTEMPT = 11
 
 
 #: The code table as data files and metadata carry it: ``{code: name}``
@@ -94,9 +121,11 @@ LABEL_CODES = {int(c): c.name.lower() for c in Label}
 #: the layout, not a mistake; a code of their own so that they can be found).
 OPTIMAL_CODES = (int(Label.OPTIMAL), int(Label.MOVE_SHOE))
 _OPTIMAL = frozenset(OPTIMAL_CODES)
-#: the codes a failed attempt's steps may carry before :meth:`ScriptedTeleoperator._retry`
-#: relabels them (progress, tremor, moving the shoe)
-_RELABELLED = (Label.OPTIMAL, Label.JITTER, Label.MOVE_SHOE)
+#: Reason codes of a failed attempt (``FAILED_ATTEMPT_KEY`` is True): the steps from the
+#: attempt's start to its retry keyframe, the code naming what failed.
+FAILED_ATTEMPT_CODES = (int(Label.MISSED_INSERTION), int(Label.DROPPED), int(Label.MISSED_GRASP),
+                        int(Label.LOOSE_PULL))
+_FAILED = frozenset(FAILED_ATTEMPT_CODES)
 
 
 @dataclass(frozen=True)
@@ -208,6 +237,7 @@ class ScriptedTeleoperator:
         self._steps: list[TensorDict] = []
         self._labels: list[Label] = []
         self._retry_keyframes: list[int] = []
+        self._failed_attempts: list[tuple[int, int, int]] = []
         self._done = False
         self._shoe_moved = {"pull": False, "turn": False}
         self._jit = np.zeros((2, 3))
@@ -233,10 +263,13 @@ class ScriptedTeleoperator:
         reasons = torch.tensor(self._labels[:T], dtype=torch.int64).unsqueeze(-1)
         td.set(REASON_KEY, reasons)
         td.set(LABEL_KEY, ~torch.isin(reasons, torch.tensor(OPTIMAL_CODES)))
+        td.set(FAILED_ATTEMPT_KEY, torch.isin(reasons, torch.tensor(FAILED_ATTEMPT_CODES)))
         success = bool(td["next", "reward"].sum() > 0)
         meta = {
             "success": success,
             "retry_keyframes": [k for k in self._retry_keyframes if k < T],
+            # (start, retry keyframe, code) of every failed attempt
+            "failed_attempts": [a for a in self._failed_attempts if a[1] < T],
             "instruction": sim.instruction,
             "layout": dict(sim.layout),
             "stage_reached": {n: bool(td["next", "stage_flags"][-1, i]) for i, n in enumerate(sim.stage_names)},
@@ -280,12 +313,17 @@ class ScriptedTeleoperator:
         self._td = step_mdp(td)
 
     def _retry(self, attempt_start: int, code: Label) -> None:
-        """Mark a retry keyframe here; the failed attempt's steps become ``code``."""
+        """Mark a retry keyframe here; every step of the failed attempt (from
+        ``attempt_start``) becomes ``code``, one of :data:`FAILED_ATTEMPT_CODES`."""
+        if int(code) not in _FAILED:
+            raise ValueError(f"ScriptedTeleoperator._retry: {code!r} is not a failed-attempt code {FAILED_ATTEMPT_CODES}.")
         k = len(self._steps)
+        if self._failed_attempts and attempt_start < self._failed_attempts[-1][1]:
+            raise RuntimeError(f"ScriptedTeleoperator._retry: the failed attempt {attempt_start}..{k} overlaps another one.")
         for i in range(attempt_start, k):
-            if self._labels[i] in _RELABELLED:
-                self._labels[i] = code
+            self._labels[i] = code
         self._retry_keyframes.append(k)
+        self._failed_attempts.append((attempt_start, k, int(code)))
 
     def _hesitate(self, label_if_any: Label = Label.HESITATION) -> None:
         n = self.noise
@@ -468,7 +506,7 @@ class ScriptedTeleoperator:
                 return True
             self._retry(t0, Label.MISSED_GRASP)
             self._let_go(arm, Label.REGRASP)
-            label = Label.REGRASP
+            label = Label.RETRY_ATTEMPT
         return False
 
     def _move_shoe(self, pull: bool, turn: bool) -> None:
@@ -556,7 +594,7 @@ class ScriptedTeleoperator:
             # missed the grasp: open, back up, retry
             self._retry(t0, Label.MISSED_GRASP)
             self._move({arm: (self.hands[arm].pos + np.array([0, 0, 0.05]), None, 1.0)}, 0.5, Label.REGRASP, hesitate=False)
-            label = Label.REGRASP
+            label = Label.RETRY_ATTEMPT
         self._give_up()
 
     def _fumble(self, arm: int) -> None:
@@ -571,8 +609,8 @@ class ScriptedTeleoperator:
         """The operator stops (the episode ends unsuccessful, labelled unrecoverable).
 
         The hands open, except when the end is threaded: an arm holding the
-        lace keeps holding it, so that letting go cannot turn the given-up
-        attempt into a success (threaded lace at rest) that skipped stages.
+        lace keeps holding it (a given-up attempt never comes to rest as a
+        threaded end nobody holds, whatever the env's success rule).
         """
         sim = self.sim
         threaded = self._info()["end_counts"][sim.target_end, sim.target_ring] == 1
@@ -650,7 +688,7 @@ class ScriptedTeleoperator:
             self._move({arm: (start - n * 0.03, yaw, 0.0)}, 0.8, Label.RETRY_BACKOFF, hesitate=False)
             self._move({arm: (start, yaw, 0.0)}, 0.5, Label.RETRY_BACKOFF, hesitate=False)
             self._maybe_regrasp(arm, e)
-            label = Label.RETRY_BACKOFF
+            label = Label.RETRY_ATTEMPT
         self._give_up()
 
     def _tip_past(self, e: int, T: int) -> float:
@@ -661,17 +699,18 @@ class ScriptedTeleoperator:
     def _maybe_drop(self, arm: int, e: int) -> None:
         if self.noise.drop_prob > 0 and self.rng.uniform() < self.noise.drop_prob:
             h = self.hands[arm]
+            t0 = len(self._steps)
             self._move({arm: (h.pos, h.yaw, 1.0)}, 0.2, Label.DROPPED, hesitate=False)
             self._wait(15, Label.DROPPED)
-            self._retry(len(self._steps), Label.DROPPED)
+            self._retry(t0, Label.DROPPED)
             self._move({arm: (h.pos + np.array([0, 0, 0.04]), h.yaw, 1.0)}, 0.4, Label.REGRASP, hesitate=False)
-            self._pick(arm, e, label=Label.REGRASP)
+            self._pick(arm, e, label=Label.RETRY_ATTEMPT)
 
     def _maybe_regrasp(self, arm: int, e: int) -> None:
         held = self._info()["held"][arm]
         if held < 0 or held not in self._end_piece_bodies(e, range(0, 4)):
             self._move({arm: (self.hands[arm].pos + np.array([0, 0, 0.04]), None, 1.0)}, 0.4, Label.REGRASP, hesitate=False)
-            self._pick(arm, e, label=Label.REGRASP)
+            self._pick(arm, e, label=Label.RETRY_ATTEMPT)
 
     def _take_point(self, e: int, c: np.ndarray, n: np.ndarray, at: float | None = None) -> np.ndarray:
         """The point of the end ``at`` (default ``take_at``) past the eyelet plane (or its tip)."""
@@ -719,7 +758,7 @@ class ScriptedTeleoperator:
                 break
             self._retry(t0, Label.MISSED_GRASP)
             self._let_go(rec, Label.REGRASP)
-            label = Label.REGRASP
+            label = Label.RETRY_ATTEMPT
         else:
             self._give_up()
         # the inserter lets go and retreats
@@ -769,17 +808,16 @@ class ScriptedTeleoperator:
             if sim.stages[3]:
                 break
             # the lace did not come tight: the other (free) arm takes the end
-            # just past the eyelet, the puller lets go, and the new one pulls.
-            # (Letting go first would leave a threaded lace nobody holds: it
-            # comes to rest, which ends the episode as a success.)
+            # just past the eyelet, the puller lets go, and the new one pulls
+            # (the retry; letting go first would drop the tension gained)
             self._retry(t0, Label.LOOSE_PULL)
-            label, other = Label.REGRASP, 1 - puller
+            label, other = Label.RETRY_ATTEMPT, 1 - puller
             for k in range(self.max_attempts):
                 t1 = len(self._steps)
                 if self._take(other, e, T, label, k):
                     break
                 self._retry(t1, Label.MISSED_GRASP)
-                self._let_go(other, label)
+                self._let_go(other, Label.REGRASP)
             else:
                 self._give_up()
             self._let_go(puller, label)

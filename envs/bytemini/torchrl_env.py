@@ -19,18 +19,21 @@ key                                    content
                                        :data:`bytemini.task.FAILURE_CODES`
 ``"action"``                           float32 ``[T, 17]`` (layout: :mod:`bytemini.task`)
 ``("next", ...)``                      the observation keys after the step, and
-``("next", "reward")``                 float32 ``[T, 1]`` (1 on success, else 0)
+``("next", "reward")``                 float32 ``[T, 1]`` (1 on success -- threaded,
+                                       pulled tight, at rest, let go -- else 0)
 ``("next", "done" / "terminated" /     bool ``[T, 1]``
 "truncated")``
 ====================================== ===========================================
 
 Teleoperated episodes (:mod:`bytemini.teleop`) add ``"suboptimal_label"``
-bool ``[T, 1]`` (the ground-truth column of ``torchrl_grrl.data.dataset``)
-and ``"suboptimal_reason"`` int64 ``[T, 1]`` (code table
-:data:`bytemini.teleop.LABEL_CODES`), always end with ``("next", "done")``
-(an operator who stops early truncates), and come with a metadata dict
-(``success``, ``retry_keyframes``: step indices where a retry starts,
-``layout``, ``instruction``, ``seed``, ``stage_reached``, ``failure``).
+bool ``[T, 1]`` (the ground-truth column of ``torchrl_grrl.data.dataset``),
+``"failed_attempt_label"`` bool ``[T, 1]`` (the steps of failed attempts,
+each from its start to its retry keyframe) and ``"suboptimal_reason"`` int64
+``[T, 1]`` (code table :data:`bytemini.teleop.LABEL_CODES`), always end with
+``("next", "done")`` (an operator who stops early truncates), and come with a
+metadata dict (``success``, ``retry_keyframes``: step indices where a retry
+starts, ``failed_attempts``: ``(start, keyframe, code)`` of each failed
+attempt, ``layout``, ``instruction``, ``seed``, ``stage_reached``, ``failure``).
 On-disk storage is the library's ``torchrl_grrl.data.dataset`` business.
 
 Timing: one env step is one 25 Hz policy step = 4 controller ticks (100 Hz)

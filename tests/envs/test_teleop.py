@@ -1,11 +1,20 @@
-"""The scripted teleoperator: success, TED output, labels, retries, mirror replay."""
+"""The scripted teleoperator: success, TED output, labels, retries, failed attempts, mirror replay."""
 import numpy as np
 import pytest
 import torch
 
-from bytemini import ShoeLacingEnv, ShoeLacingSim, STAGE_NAMES
+from bytemini import ShoeLacingEnv, ShoeLacingSim, STAGE_NAMES, TaskConfig
 from bytemini.symmetry import PhysicsMirror, make_symmetry
-from bytemini.teleop import LABEL_CODES, OPTIMAL_CODES, TeleopNoise, collect_episode
+from bytemini.teleop import (
+    FAILED_ATTEMPT_CODES,
+    FAILED_ATTEMPT_KEY,
+    LABEL_CODES,
+    OPTIMAL_CODES,
+    Label,
+    ScriptedTeleoperator,
+    TeleopNoise,
+    collect_episode,
+)
 
 from teleop_episodes import first_success
 
@@ -30,23 +39,107 @@ def test_clean_episode_succeeds_with_all_stages(clean_episode):
     assert td["observation", "state"].shape == (T, 48) and td["action"].shape == (T, 17)
     assert torch.equal(td["observation", "privileged"][1:], td["next", "observation", "privileged"][:-1])
     assert td["suboptimal_label"].shape == (T, 1) and td["suboptimal_reason"].dtype == torch.int64
-    assert set(meta) >= {"success", "retry_keyframes", "instruction", "layout", "seed", "label_codes"}
+    assert set(meta) >= {"success", "retry_keyframes", "failed_attempts", "instruction", "layout", "seed", "label_codes"}
     assert td["language_instruction"][0] == meta["instruction"]
+    assert td[FAILED_ATTEMPT_KEY].shape == (T, 1) and td[FAILED_ATTEMPT_KEY].dtype == torch.bool
+    _assert_failed_attempts_end_at_keyframes(td, meta)
+
+
+#: the codes of the steps after a retry keyframe: the back-off, then the retry
+BACKOFF_CODES = (int(Label.RETRY_BACKOFF), int(Label.REGRASP))
+
+
+def _assert_failed_attempts_end_at_keyframes(td, meta):
+    """The failed-attempt column is the union of the attempts' spans, each ending at its retry keyframe.
+
+    Every span ``[start, keyframe)`` carries one failed-attempt code and nothing
+    outside the spans does; the spans are the retry keyframes one to one; the
+    step at a keyframe is the back-off (or, after a pull that did not tighten,
+    which has no back-off, the retry); no back-off or retry step is a failed-attempt step.
+    """
+    T = td.shape[0]
+    reason = td["suboptimal_reason"][:, 0]
+    failed = td[FAILED_ATTEMPT_KEY][:, 0]
+    assert torch.equal(failed, torch.isin(reason, torch.tensor(FAILED_ATTEMPT_CODES)))
+    # the all-labels column keeps its meaning: every non-optimal code, failed attempts among them
+    assert torch.equal(td["suboptimal_label"][:, 0], ~torch.isin(reason, torch.tensor(OPTIMAL_CODES)))
+    assert not (failed & ~td["suboptimal_label"][:, 0]).any()
+    spans = meta["failed_attempts"]
+    union = torch.zeros(T, dtype=torch.bool)
+    for start, end, code in spans:
+        assert 0 <= start < end <= T and code in FAILED_ATTEMPT_CODES
+        assert (reason[start:end] == code).all(), (start, end, code, reason[start:end].tolist())
+        union[start:end] = True
+        if end < T and end not in {s for s, _, _ in spans}:
+            after = int(reason[end])
+            assert after in BACKOFF_CODES or (code == Label.LOOSE_PULL and after == Label.RETRY_ATTEMPT), (end, LABEL_CODES[after])
+    assert torch.equal(failed, union)
+    assert [e for _, e, _ in spans] == meta["retry_keyframes"]
+    assert not failed[torch.isin(reason, torch.tensor((*BACKOFF_CODES, int(Label.RETRY_ATTEMPT))))].any()
+    if not meta["retry_keyframes"]:
+        assert not failed.any()
 
 
 def test_labels_match_retries_with_forced_misses():
-    noise = TeleopNoise(miss_prob=1.0, hesitation_prob=0.0, drop_prob=0.0, fail_prob=0.0, jitter=0.0)
-    td, meta = collect_episode(ShoeLacingEnv(), seed=2, noise=noise)
+    """Forced misses: each failed attempt starts with the aim-off move and ends at its retry
+    keyframe; the back-off and the next attempt have codes of their own."""
+    noise = TeleopNoise(miss_prob=1.0, hesitation_prob=0.0, drop_prob=0.0, fail_prob=0.0, jitter=0.0,
+                        speed_range=(1.0, 1.0))
+    env = ShoeLacingEnv()
+    op = ScriptedTeleoperator(noise=noise, seed=2)
+    td, meta = op.run(env, seed=2)
     reason = td["suboptimal_reason"][:, 0]
     assert torch.equal(td["suboptimal_label"][:, 0], ~torch.isin(reason, torch.tensor(OPTIMAL_CODES)))
-    assert (reason == 3).any(), "a forced miss must be labelled missed_insertion"
+    assert (reason == Label.MISSED_INSERTION).any(), "a forced miss must be labelled missed_insertion"
     assert meta["retry_keyframes"], "a missed insertion must leave a retry keyframe"
+    _assert_failed_attempts_end_at_keyframes(td, meta)
+    spans = meta["failed_attempts"]
+    assert len(spans) == op.max_attempts and all(c == Label.MISSED_INSERTION for _, _, c in spans)
     for k in meta["retry_keyframes"]:
-        assert LABEL_CODES[int(reason[k])] in ("retry_backoff", "regrasp")
-        assert LABEL_CODES[int(reason[k - 1])] in ("missed_insertion", "missed_grasp", "dropped", "loose_pull")  # the failed attempt
-    # the miss is backed off from: the step after the keyframe retreats
-    k = meta["retry_keyframes"][0]
-    assert LABEL_CODES[int(reason[k])] == "retry_backoff" and LABEL_CODES[int(reason[k - 1])] == "missed_insertion"
+        # the failed attempt up to the keyframe, the back-off along the axis from it
+        assert reason[k - 1] == Label.MISSED_INSERTION and reason[k] == Label.RETRY_BACKOFF
+    sim = env.sim
+    arm = sim.target_end  # plain ends at difficulty 0.5 (seed 2): the inserter is the end's side
+    assert sim.layout["crossed_ends"] is None
+    pos = td["action"][:, 7 * arm : 7 * arm + 3]
+    aim_steps = round(op.tempo * 0.3 / 0.04)  # the aim-off move (0.3 s at speed 1)
+    for i, (start, end, _) in enumerate(spans):
+        # the span starts exactly with the aim-off: the hand moves miss_offset off the
+        # aligned pose, above or beside-and-above the ring, before the push
+        off = pos[start + aim_steps - 1] - pos[start - 1]
+        assert float(off.norm()) == pytest.approx(noise.miss_offset, rel=0.05)
+        assert off[2] > 0.5 * noise.miss_offset
+        # ... the step before is the alignment (optimal, then the retry of the previous miss)
+        assert int(reason[start - 1]) == (Label.OPTIMAL if i == 0 else Label.RETRY_ATTEMPT)
+        # the back-off (along the axis) follows the keyframe, then the retry
+        backoff = reason[end:]
+        n_back = int(torch.nonzero(backoff != Label.RETRY_BACKOFF)[0])
+        assert n_back > 0
+        if i + 1 < len(spans):
+            # the retry (a re-grasp of the end first, if it slipped in the back-off)
+            between = reason[end + n_back : spans[i + 1][0]]
+            assert torch.isin(between, torch.tensor([int(Label.RETRY_ATTEMPT), int(Label.REGRASP)])).all()
+            assert between[-1] == Label.RETRY_ATTEMPT
+
+
+@pytest.mark.parametrize("seed", [6, pytest.param(7, marks=pytest.mark.slow)])
+def test_failed_attempts_of_noisy_episodes(seed):
+    """Human-like episodes with many misses and drops: grasps, drops and pushes that fail are
+    spans from the attempt's start to its keyframe."""
+    noise = TeleopNoise(hesitation_prob=0.0, miss_prob=0.5, drop_prob=0.5, fail_prob=0.0)
+    td, meta = collect_episode(ShoeLacingEnv(), seed=seed, noise=noise)
+    _assert_failed_attempts_end_at_keyframes(td, meta)
+    assert meta["failed_attempts"], "no failed attempt: the checks above would be vacuous"
+    grip = td["action"][:, [6, 13]]
+    op = ScriptedTeleoperator()
+    for start, end, code in meta["failed_attempts"]:
+        if code == Label.MISSED_GRASP:
+            # the approach starts the attempt: an open hand narrows its jaws for the grasp
+            opened = (grip[start - 1] == 1.0) & torch.isclose(grip[start], torch.tensor([op.approach_open, op.take_open]).unsqueeze(-1)).any(0)
+            assert opened.any(), (start, grip[start - 1 : start + 1])
+        elif code == Label.DROPPED:
+            # the drop starts the attempt: the holding hand opens
+            assert ((grip[start - 1] == 0.0) & (grip[start] > 0.0)).any(), (start, grip[start - 1 : start + 1])
 
 
 def test_noise_is_seeded():
@@ -93,6 +186,8 @@ def _assert_success_passed_every_stage(td, meta):
         first = int(torch.nonzero(flags[:, i])[0])
         assert first < t or name == "put_down", (name, first, t)
     assert not (td["suboptimal_reason"][:, 0] == 7).any(), "a given-up episode must not succeed"
+    # the env's success is the last stage: threaded and pulled tight at the success step
+    assert bool(td["next", "stage_flags"][t, STAGE_NAMES.index("pulled_tight")])
 
 
 @pytest.mark.parametrize(
@@ -100,35 +195,60 @@ def _assert_success_passed_every_stage(td, meta):
     [(0.0, False, (1, 2, 3)), (0.5, True, (7, 8, 9))],
 )
 def test_operator_success_passes_every_stage(difficulty, noisy, seeds):
-    from bytemini import TaskConfig
-
     env = ShoeLacingEnv(config=TaskConfig(difficulty=difficulty))
     # a successful episode, so that the check below is not vacuous
     td, meta = first_success(env, seeds, noise=TeleopNoise() if noisy else TeleopNoise.clean())
     _assert_success_passed_every_stage(td, meta)
+    _assert_failed_attempts_end_at_keyframes(td, meta)
+    if not noisy and difficulty == 0.0:
+        # the clean operator on the repeatable layout never fails an attempt
+        assert not td[FAILED_ATTEMPT_KEY].any() and not meta["retry_keyframes"]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("difficulty", [0.0, 0.5])
 @pytest.mark.parametrize("noisy", [False, True])
 def test_operator_successes_pass_every_stage_many_seeds(difficulty, noisy):
-    from bytemini import TaskConfig
-
     env = ShoeLacingEnv(config=TaskConfig(difficulty=difficulty))
     wins = 0
     for seed in range(100, 110):
         td, meta = collect_episode(env, seed=seed, noise=TeleopNoise() if noisy else TeleopNoise.clean())
         _assert_success_passed_every_stage(td, meta)
+        _assert_failed_attempts_end_at_keyframes(td, meta)
         wins += meta["success"]
     assert wins >= 5  # most of them succeed: the check is not vacuous
 
 
+def test_threaded_end_let_go_without_the_pull_is_no_success():
+    """The let-go loophole: an operator who lets go of the end right after threading it
+    leaves a threaded lace at rest that nobody holds. That is no success (the paper's task
+    ends with the lace pulled tight): the episode goes on, reward 0."""
+
+    class LetGoAfterThreading(ScriptedTeleoperator):
+        def _receive(self, rec, ins, e, T):
+            h = self.hands[ins]
+            self._move({ins: (h.pos, h.yaw, 1.0)}, 0.3, hesitate=False)
+            self._move({ins: (h.pos + np.array([0.0, 0.0, 0.08]), h.yaw, 1.0)}, 0.8, hesitate=False)
+
+        def _pull_and_put_down(self, *args):
+            self._wait(40)
+
+    env = ShoeLacingEnv(config=TaskConfig(difficulty=0.0))
+    td, meta = LetGoAfterThreading(noise=TeleopNoise.clean(), seed=2).run(env, seed=2)
+    sim = env.sim
+    info = sim.privileged_info()
+    # what the old rule accepted: threaded, nobody holds it, the lace at rest on the table
+    assert info["end_counts"][sim.target_end, sim.target_ring] == 1 and (info["held"] < 0).all()
+    kp = td["next", "observation", "privileged"][-3:, : 3 * sim.num_keypoints].reshape(3, -1, 3)
+    assert float((kp[-1] - kp[-2]).norm(dim=-1).max()) / 0.04 < 0.05
+    assert meta["stage_reached"]["threaded"] and not meta["stage_reached"]["pulled_tight"]
+    assert not meta["success"] and td["next", "reward"].sum() == 0 and not td["next", "terminated"].any()
+    assert not meta["stage_reached"]["put_down"]
+
+
 def test_given_up_episode_is_not_a_success():
     # every receive attempt fails (no arm may take the end): the operator gives
-    # up holding the threaded lace instead of letting go (a threaded lace at
-    # rest that nobody holds would end the episode as a success)
-    from bytemini.teleop import ScriptedTeleoperator
-
+    # up holding the threaded lace instead of letting go
     class NoTake(ScriptedTeleoperator):
         def _take(self, *args, **kwargs):
             self._wait(2)
