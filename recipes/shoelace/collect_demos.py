@@ -4,7 +4,7 @@
 
 Outputs ``<run>/collect_demos/demos``: a :class:`torchrl_grrl.data.TrajectoryDataset` (TED layout,
 memory-mapped) of the teleoperated episodes with their metadata (instruction, success, retry
-keyframes, ground-truth suboptimal-step labels) followed by the hindsight failures of every
+keyframes, ground-truth labels: every suboptimal step, and the failed attempts alone) followed by the hindsight failures of every
 successful episode with retries (:func:`torchrl_grrl.data.add_hindsight_failures`).
 
 The scripted operator plans on privileged simulator facts and drives the env step by step, so it
@@ -45,9 +45,15 @@ def _episode(seed: int):
 def to_dataset_record(td, meta):
     """An operator episode -> (TED trajectory, TrajectoryMetadata) for the dataset.
 
+    The trajectory carries both ground-truth columns as bool ``[T]``: ``"suboptimal_label"``
+    (every non-optimal step) and ``"failed_attempt_label"`` (the failed attempts alone,
+    :data:`bytemini.teleop.FAILED_ATTEMPT_KEY`).
+
     The episode's last step becomes terminal with the paper's sparse reward
     (:func:`terminal_success_reward`): success and failures are both absorbing.
     """
+    from bytemini.teleop import FAILED_ATTEMPT_KEY
+
     from torchrl_grrl.data import LABEL_KEY, TrajectoryMetadata, terminal_success_reward
 
     T = td.shape[0]
@@ -55,6 +61,9 @@ def to_dataset_record(td, meta):
     traj = terminal_success_reward(td.exclude("language_instruction"), meta["success"], terminated=True)
     label = td.get(LABEL_KEY) if LABEL_KEY in td.keys() else td.get(("label", "suboptimal"))
     traj.set(LABEL_KEY, label.reshape(T).bool())
+    # the failed attempts alone (not the back-off, not the retry): a per-step column the
+    # dataset and its hindsight prefixes carry as they carry any other
+    traj.set(FAILED_ATTEMPT_KEY, td.get(FAILED_ATTEMPT_KEY).reshape(T).bool())
     add_last_action(traj)
     keyframes = [int(k) for k in meta["retry_keyframes"] if 1 <= int(k) < T]
     info = TrajectoryMetadata(
@@ -118,14 +127,16 @@ def run(cfg) -> dict:
     success = sum(m.success for m in teleop) / len(teleop)
     steps = int(sum(m.extra["num_steps"] for m in teleop))
     labels = ds.data["suboptimal_label"][: steps].float().mean().item()
+    failed = ds.data["failed_attempt_label"][: steps].float().mean().item()
     retries = sum(len(m.retry_keyframes) for m in teleop)
     stage = {k: sum(bool(m.extra["stage_reached"].get(k)) for m in teleop) / len(teleop)
              for k in ("picked", "threaded", "handed_over", "pulled_tight", "put_down")}
     return {
         "line": f"{len(teleop)} demos ({success:.0%} successful, {steps} steps, {retries} retries, "
-                f"{labels:.0%} steps labelled suboptimal) + {hind} hindsight failures",
+                f"{labels:.0%} steps labelled suboptimal, {failed:.0%} failed attempts) + {hind} hindsight failures",
         "demos": len(teleop), "demo_success": success, "demo_steps": steps, "hindsight_failures": hind,
-        "retry_keyframes": retries, "suboptimal_fraction": labels, "demo_stage_rates": stage,
+        "retry_keyframes": retries, "suboptimal_fraction": labels,
+        "failed_attempt_fraction": failed, "demo_stage_rates": stage,
         "dataset": str(root),
     }
 

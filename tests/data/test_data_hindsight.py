@@ -73,6 +73,29 @@ def test_hindsight_failures_are_terminated_prefixes():
         hindsight_failures(src, [10])
 
 
+def test_hindsight_prefixes_carry_every_per_step_column(tmp_path):
+    """A per-step column the library knows nothing of (here a second bool label) is stored,
+    read back and copied into the hindsight prefixes like the data it sits next to."""
+    trajs = []
+    for seed, T in ((0, 8), (1, 9)):
+        t = terminal_success_reward(traj(T, seed), True)
+        t.set("other_label", torch.arange(T) % 3 == 1)
+        trajs.append(t)
+    meta = [TrajectoryMetadata("a", True, retry_keyframes=(3, 6)), TrajectoryMetadata("b", True, retry_keyframes=(4,))]
+    ds = TrajectoryDataset.create(tmp_path / "d", trajs, meta)
+    assert ds.data["other_label"].dtype == torch.bool and ds.data["other_label"].shape == (17,)
+    added = add_hindsight_failures(ds)
+    assert ds.traj_length[list(added)].tolist() == [3, 6, 4]
+    for i in added:
+        parent, k = ds.metadata[i].parent, ds.metadata[i].extra["retry_keyframe"]
+        assert torch.equal(ds.trajectory(i)["other_label"], trajs[parent]["other_label"][:k])
+        assert torch.equal(ds.trajectory(i)["suboptimal_label"], trajs[parent]["suboptimal_label"][:k])
+    # the dataset refuses an append without the column, naming it
+    bare = terminal_success_reward(traj(5, 3), True)
+    with pytest.raises(Exception, match="other_label"):
+        ds.append([bare], [TrajectoryMetadata("c", True)])
+
+
 def test_add_hindsight_failures_to_dataset(tmp_path):
     trajs = [terminal_success_reward(traj(8, 0), True), terminal_success_reward(traj(6, 1), False),
              terminal_success_reward(traj(9, 2), True)]

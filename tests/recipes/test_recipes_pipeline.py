@@ -22,6 +22,10 @@ def test_first_stages_produce_their_outputs_and_resume(tmp_path):
     assert len(teleop) == 2 and all(m.labels_known for m in teleop)
     assert ds.data["next", "done"][ds.traj_start + ds.traj_length - 1].all()  # every trajectory ends done
     assert ds.data["next", "reward"].sum() == sum(m.success for m in ds.metadata)  # sparse terminal reward
+    # both ground-truth columns, the failed attempts a part of all labels
+    failed, label = ds.data["failed_attempt_label"], ds.data["suboptimal_label"]
+    assert failed.dtype == torch.bool and failed.shape == label.shape == (len(ds),)
+    assert not (failed & ~label).any()
     # the critic trains, checkpoints, and a rerun of a finished checkpoint does no more steps
     run_stage(cfg, "train_progress", train_progress.run, skip_done=True)
     out = tmp_path / "tiny" / "train_progress"
@@ -36,6 +40,38 @@ def test_first_stages_produce_their_outputs_and_resume(tmp_path):
     assert {"distributional", "scalar"} <= set(table)
     assert all(0.0 <= table[m]["auroc"] <= 1.0 for m in table)
     assert list((tmp_path / "tiny" / "filter").glob("progress_*.png"))
+
+
+def test_demo_records_and_their_hindsight_prefixes_carry_the_failed_attempts(tmp_path):
+    """A quick-config demo that succeeds after a retry: the dataset stores its failed-attempt
+    steps as the operator labelled them, and the hindsight prefix (up to the retry keyframe)
+    keeps them, ending inside the failed attempt."""
+    from bytemini import make_env
+    from bytemini.teleop import FAILED_ATTEMPT_KEY, collect_episode
+
+    from recipes.shoelace.rollouts import env_kwargs, last_action_transform, teleop_noise
+    from torchrl.envs import TransformedEnv
+    from torchrl_grrl.data import TrajectoryDataset, add_hindsight_failures
+
+    cfg = validate(load_config([f"run.root={tmp_path}"]))  # the quick config's task and operator
+    env = make_env(**env_kwargs(cfg))
+    for seed in (0, 17, 19):  # noisy quick-config demos that retry and succeed (the first that does)
+        td, meta = collect_episode(env, seed=seed, noise=teleop_noise(cfg))
+        if meta["success"] and meta["retry_keyframes"]:
+            break
+    else:
+        pytest.fail("no successful demo with a retry among the seeds tried")
+    traj, info = collect_demos.to_dataset_record(td, meta)
+    spec = TransformedEnv(make_env(**env_kwargs(cfg)), last_action_transform()).observation_spec
+    ds = TrajectoryDataset.create(tmp_path / "demos", [traj], [info], env_spec=spec)
+    add_hindsight_failures(ds)
+    col = ds.trajectory(0)["failed_attempt_label"]
+    assert col.shape == (td.shape[0],) and torch.equal(col, td[FAILED_ATTEMPT_KEY][:, 0])
+    assert col.any() and not (col & ~ds.trajectory(0)["suboptimal_label"]).any()
+    k = meta["retry_keyframes"][0]
+    prefix = ds.trajectory(1)
+    assert ds.metadata[1].source == "hindsight" and prefix.shape == (k,)
+    assert torch.equal(prefix["failed_attempt_label"], col[:k]) and prefix["failed_attempt_label"][-1]
 
 
 def test_the_whole_pipeline_end_to_end(tmp_path):
