@@ -95,8 +95,15 @@ REASON_KEY = "suboptimal_reason"
 #: back-off, not the retry
 FAILED_ATTEMPT_KEY = "failed_attempt_label"
 
+
 class Label(IntEnum):
-    """Per-step label reason codes (the integers the datasets store; 0 = optimal)."""
+    """Per-step label reason codes (the integers the datasets store; 0 = optimal).
+
+    A retry's three parts: the failed attempt (``MISSED_INSERTION``, ``MISSED_GRASP``,
+    ``DROPPED``, ``LOOSE_PULL``: :data:`FAILED_ATTEMPT_CODES`), the back-off
+    (``RETRY_BACKOFF`` after an insertion, ``REGRASP`` after a grasp or a drop), the
+    next attempt (``RETRY_ATTEMPT``).
+    """
 
     OPTIMAL = 0
     HESITATION = 1
