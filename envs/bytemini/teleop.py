@@ -245,6 +245,7 @@ class ScriptedTeleoperator:
         self._labels: list[Label] = []
         self._retry_keyframes: list[int] = []
         self._failed_attempts: list[tuple[int, int, int]] = []
+        self._open_attempt: tuple[int, Label] | None = None  # a failure under way (labelled as it happens)
         self._done = False
         self._shoe_moved = {"pull": False, "turn": False}
         self._jit = np.zeros((2, 3))
@@ -263,6 +264,11 @@ class ScriptedTeleoperator:
             pass
         td = torch.stack(self._steps, 0)
         T = td.shape[0]
+        if self._open_attempt is not None:
+            # the episode ended inside an aimed-off push or a drop: a failed attempt
+            # with no retry keyframe (its span ends with the episode)
+            start, code = self._open_attempt
+            self._failed_attempts.append((start, T, int(code)))
         if not td["next", "done"][-1].item():
             # the operator stops the episode: a truncation, so it ends done
             td["next", "truncated"][-1] = True
@@ -275,8 +281,8 @@ class ScriptedTeleoperator:
         meta = {
             "success": success,
             "retry_keyframes": [k for k in self._retry_keyframes if k < T],
-            # (start, retry keyframe, code) of every failed attempt
-            "failed_attempts": [a for a in self._failed_attempts if a[1] < T],
+            # (start, retry keyframe, code) of every failed attempt; T for one the episode's end cut short
+            "failed_attempts": [a for a in self._failed_attempts if a[1] <= T],
             "instruction": sim.instruction,
             "layout": dict(sim.layout),
             "stage_reached": {n: bool(td["next", "stage_flags"][-1, i]) for i, n in enumerate(sim.stage_names)},
@@ -331,6 +337,7 @@ class ScriptedTeleoperator:
             self._labels[i] = code
         self._retry_keyframes.append(k)
         self._failed_attempts.append((attempt_start, k, int(code)))
+        self._open_attempt = None
 
     def _hesitate(self, label_if_any: Label = Label.HESITATION) -> None:
         n = self.noise
@@ -668,6 +675,7 @@ class ScriptedTeleoperator:
                 side = np.cross(n, [0.0, 0.0, 1.0])
                 ang = self.rng.uniform(0.25 * np.pi, 0.75 * np.pi)
                 aim = self.noise.miss_offset * (np.cos(ang) * side + np.sin(ang) * np.array([0, 0, 1.0]))
+                self._open_attempt = (t0, Label.MISSED_INSERTION)
                 self._move({arm: (start + aim, yaw, 0.0)}, 0.3, Label.MISSED_INSERTION, hesitate=False)
             # the tip ends tip_past beyond the plane: short of the opposite row
             push = start + n * (0.015 + self.tip_past) + aim
@@ -707,6 +715,7 @@ class ScriptedTeleoperator:
         if self.noise.drop_prob > 0 and self.rng.uniform() < self.noise.drop_prob:
             h = self.hands[arm]
             t0 = len(self._steps)
+            self._open_attempt = (t0, Label.DROPPED)
             self._move({arm: (h.pos, h.yaw, 1.0)}, 0.2, Label.DROPPED, hesitate=False)
             self._wait(15, Label.DROPPED)
             self._retry(t0, Label.DROPPED)

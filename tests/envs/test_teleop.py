@@ -53,9 +53,10 @@ def _assert_failed_attempts_end_at_keyframes(td, meta):
     """The failed-attempt column is the union of the attempts' spans, each ending at its retry keyframe.
 
     Every span ``[start, keyframe)`` carries one failed-attempt code and nothing
-    outside the spans does; the spans are the retry keyframes one to one; the
-    step at a keyframe is the back-off (or, after a pull that did not tighten,
-    which has no back-off, the retry); no back-off or retry step is a failed-attempt step.
+    outside the spans does; the spans are the retry keyframes one to one (but for
+    an aimed-off push or a drop the episode's end cut short: its span ends at
+    ``T``); the step at a keyframe is the back-off (or, after a pull that did not
+    tighten, which has no back-off, the retry).
     """
     T = td.shape[0]
     reason = td["suboptimal_reason"][:, 0]
@@ -72,11 +73,14 @@ def _assert_failed_attempts_end_at_keyframes(td, meta):
         union[start:end] = True
         if end < T and end not in {s for s, _, _ in spans}:
             after = int(reason[end])
-            assert after in BACKOFF_CODES or (code == Label.LOOSE_PULL and after == Label.RETRY_ATTEMPT), (end, LABEL_CODES[after])
+            # a pull that did not tighten has no back-off: the other arm's take (maybe after a pause) follows
+            retry = (int(Label.RETRY_ATTEMPT), int(Label.HESITATION))
+            assert after in BACKOFF_CODES or (code == Label.LOOSE_PULL and after in retry), (end, LABEL_CODES[after])
     assert torch.equal(failed, union)
-    assert [e for _, e, _ in spans] == meta["retry_keyframes"]
-    assert not failed[torch.isin(reason, torch.tensor((*BACKOFF_CODES, int(Label.RETRY_ATTEMPT))))].any()
-    if not meta["retry_keyframes"]:
+    assert [e for _, e, _ in spans if e < T] == meta["retry_keyframes"]
+    cut = [(s, e, c) for s, e, c in spans if e == T]
+    assert len(cut) <= 1 and all(c in (Label.MISSED_INSERTION, Label.DROPPED) for _, _, c in cut), cut
+    if not spans:
         assert not failed.any()
 
 
@@ -120,6 +124,14 @@ def test_labels_match_retries_with_forced_misses():
             between = reason[end + n_back : spans[i + 1][0]]
             assert torch.isin(between, torch.tensor([int(Label.RETRY_ATTEMPT), int(Label.REGRASP)])).all()
             assert between[-1] == Label.RETRY_ATTEMPT
+    # the same episode cut short by the step limit in the middle of the first aimed-off push:
+    # still a failed attempt, its span ends with the episode, no retry keyframe
+    start = spans[0][0]
+    short = ShoeLacingEnv(config=TaskConfig(max_steps=start + 10))
+    td2, meta2 = ScriptedTeleoperator(noise=noise, seed=2).run(short, seed=2)
+    assert td2.shape[0] == start + 10 and meta2["retry_keyframes"] == []
+    assert meta2["failed_attempts"] == [(start, start + 10, int(Label.MISSED_INSERTION))]
+    _assert_failed_attempts_end_at_keyframes(td2, meta2)
 
 
 @pytest.mark.parametrize("seed", [6, pytest.param(7, marks=pytest.mark.slow)])
