@@ -22,6 +22,10 @@ def test_first_stages_produce_their_outputs_and_resume(tmp_path):
     assert len(teleop) == 2 and all(m.labels_known for m in teleop)
     assert ds.data["next", "done"][ds.traj_start + ds.traj_length - 1].all()  # every trajectory ends done
     assert ds.data["next", "reward"].sum() == sum(m.success for m in ds.metadata)  # sparse terminal reward
+    # both ground-truth columns, the failed attempts a part of all labels
+    failed, label = ds.data["failed_attempt_label"], ds.data["suboptimal_label"]
+    assert failed.dtype == torch.bool and failed.shape == label.shape == (len(ds),)
+    assert not (failed & ~label).any()
     # the critic trains, checkpoints, and a rerun of a finished checkpoint does no more steps
     run_stage(cfg, "train_progress", train_progress.run, skip_done=True)
     out = tmp_path / "tiny" / "train_progress"
@@ -38,13 +42,40 @@ def test_first_stages_produce_their_outputs_and_resume(tmp_path):
     assert list((tmp_path / "tiny" / "filter").glob("progress_*.png"))
 
 
-#: the ground-truth failed-attempt labels the oracle row needs (issue 19: written by collect_demos once the
-#: teleoperator labels failed attempts; without them the pipeline runs the other rows)
-HAS_FAILED_ATTEMPTS = hasattr(__import__("bytemini.teleop", fromlist=["_"]), "FAILED_ATTEMPT_KEY")
 #: the evaluation protocol on tiny sizes: two training seeds, both noise passes (one worker: no spawn per pass)
 PROTOCOL = ["train_policy.seeds=[0,1]", "evaluate.noise=[zero,sample]", "evaluate.workers=1"]
-if not HAS_FAILED_ATTEMPTS:
-    PROTOCOL.append("train_policy.variants=[all,filtered,filtered_mirror]")
+
+
+def test_demo_records_and_their_hindsight_prefixes_carry_the_failed_attempts(tmp_path):
+    """A quick-config demo that succeeds after a retry: the dataset stores its failed-attempt
+    steps as the operator labelled them, and the hindsight prefix (up to the retry keyframe)
+    keeps them, ending inside the failed attempt."""
+    from bytemini import make_env
+    from bytemini.teleop import FAILED_ATTEMPT_KEY, collect_episode
+
+    from recipes.shoelace.rollouts import env_kwargs, last_action_transform, teleop_noise
+    from torchrl.envs import TransformedEnv
+    from torchrl_grrl.data import TrajectoryDataset, add_hindsight_failures
+
+    cfg = validate(load_config([f"run.root={tmp_path}"]))  # the quick config's task and operator
+    env = make_env(**env_kwargs(cfg))
+    for seed in (0, 17, 19):  # noisy quick-config demos that retry and succeed (the first that does)
+        td, meta = collect_episode(env, seed=seed, noise=teleop_noise(cfg))
+        if meta["success"] and meta["retry_keyframes"]:
+            break
+    else:
+        pytest.fail("no successful demo with a retry among the seeds tried")
+    traj, info = collect_demos.to_dataset_record(td, meta)
+    spec = TransformedEnv(make_env(**env_kwargs(cfg)), last_action_transform()).observation_spec
+    ds = TrajectoryDataset.create(tmp_path / "demos", [traj], [info], env_spec=spec)
+    add_hindsight_failures(ds)
+    col = ds.trajectory(0)["failed_attempt_label"]
+    assert col.shape == (td.shape[0],) and torch.equal(col, td[FAILED_ATTEMPT_KEY][:, 0])
+    assert col.any() and not (col & ~ds.trajectory(0)["suboptimal_label"]).any()
+    k = meta["retry_keyframes"][0]
+    prefix = ds.trajectory(1)
+    assert ds.metadata[1].source == "hindsight" and prefix.shape == (k,)
+    assert torch.equal(prefix["failed_attempt_label"], col[:k]) and prefix["failed_attempt_label"][-1]
 
 
 def test_the_whole_pipeline_end_to_end(tmp_path):
@@ -92,8 +123,7 @@ def test_the_whole_pipeline_end_to_end(tmp_path):
     for name in (*cfg.train_policy.variants, "steered"):
         row = summary["rows"][name]
         assert row["episodes"] == cfg.evaluate.episodes and row["seeds"] == (1 if name == "steered" else 2)
-    if not HAS_FAILED_ATTEMPTS:
-        assert summary["rows"]["oracle_filtered"]["success"] is None
+    assert summary["rows"]["oracle_filtered"]["success"] is not None
     assert summary["paired_p"]["filtered_vs_all"] is not None
     assert summary["paired_p"]["steered_vs_filtered_mirror"] is not None
     # the report parses: its sections, one results-table row per row of the issue, every image it links exists
@@ -162,12 +192,6 @@ def test_the_whole_pipeline_end_to_end(tmp_path):
     run_stage(cfg, "evaluate", evaluate_stage.run)
     assert (run / "evaluate" / "filtered" / "seed_1_sample.json").is_file()
     assert (run / "evaluate" / "filtered" / "seed_0_zero.json").stat().st_mtime_ns == kept  # not evaluated again
-    if not HAS_FAILED_ATTEMPTS:  # the oracle row without its labels: a clear error naming the column
-        from recipes.shoelace import train_policy
-
-        oracle = validate(load_config(tiny(tmp_path, "run.name=tiny", "train_policy.variants=[oracle_filtered]")))
-        with pytest.raises(KeyError, match="failed_attempt_label"):
-            train_policy.run(oracle)
 
 
 def test_evaluate_pauses_at_its_time_limit_and_the_same_command_continues(tmp_path, monkeypatch):
@@ -215,7 +239,6 @@ FULL_TINY = [
     "evaluate.workers=1", "torch_threads=1", "warmup.episodes=1", "warmup.workers=1", "warmup.realign_updates=2",
     "steer.rounds=1", "steer.episodes_per_round=1", "steer.updates_per_round=2", "steer.workers=1",
     "steer.batch_slices=2", "steer.steps_per_batch=20", "steer.eval_every=0",
-    *([] if HAS_FAILED_ATTEMPTS else ["train_policy.variants=[all,filtered,filtered_mirror]"]),
 ]
 
 
