@@ -1,0 +1,232 @@
+"""Component benchmarks on dm-control suite tasks (issue #18).
+
+    python -m benchmarks.dmc --budget small|full [--tasks a,b] [--seeds k] [--rows filter,bc,mirror]
+                             [--results DIR | --docs]
+
+Runs, per task and seed, the rows asked for (see :mod:`benchmarks.dmc.rows`), writes one result
+file per (task, row, seed) atomically (a rerun skips those already there, so an interrupted run
+resumes and a run can go task by task), then the summary (mean and 95% CI over seeds) as
+``results.md`` and ``results.json`` next to them, and ends with one JSON line. Rows not run
+(steering, drop-in) are ``null`` in the JSON and "not run" in the markdown.
+
+Results go to ``~/.cache/torchrl-grrl/benchmarks-dmc/<budget>`` unless ``--results`` names a
+directory; ``--docs`` writes them under ``docs/benchmarks/dmc/<budget>`` of this checkout. The
+generated datasets always stay in the cache directory (they are a function of the task and seed).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.dmc.tasks import TASKS
+
+ROWS = ("filter", "bc", "mirror")
+BUDGET_NAMES = ("small", "full", "tiny")  # tiny: a seconds-long smoke of the schema (tests)
+
+
+class InputError(ValueError):
+    """Bad command-line input, reported as one line before any work."""
+
+
+def parse(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.dmc", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--budget", required=True, help="small (3 seeds, smoke-level, <= 30 min) | full (5 seeds) | tiny (tests)")
+    p.add_argument("--tasks", default=None, help=f"comma-separated subset of: {', '.join(TASKS)} (default: all)")
+    p.add_argument("--seeds", type=int, default=None, help="seeds per task (default: the budget's)")
+    p.add_argument("--rows", default=None, help=f"comma-separated subset of: {', '.join(ROWS)} (default: all; "
+                   "'mirror' only on tasks with a mirror map unless asked for explicitly)")
+    p.add_argument("--results", default=None, help="directory of the per-seed results and the summary")
+    p.add_argument("--docs", action="store_true", help="write the results under docs/benchmarks/dmc/<budget>")
+    p.add_argument("--cache", default=None, help="where the generated datasets go (default: ~/.cache/torchrl-grrl/benchmarks-dmc)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p.parse_args(argv)
+
+
+def validate(args) -> tuple[list[str], list[str], int]:
+    """``(tasks, rows, seeds)``, or :class:`InputError` naming the first problem."""
+    if args.budget not in BUDGET_NAMES:
+        raise InputError(f"unknown budget {args.budget!r}; choose one of: small, full")
+    tasks = list(TASKS) if args.tasks is None else [t.strip() for t in args.tasks.split(",") if t.strip()]
+    if not tasks:
+        raise InputError("--tasks is empty")
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown:
+        raise InputError(f"unknown task {unknown[0]!r}; known tasks: {', '.join(TASKS)}")
+    explicit_rows = args.rows is not None
+    rows = list(ROWS) if not explicit_rows else [r.strip() for r in args.rows.split(",") if r.strip()]
+    bad = [r for r in rows if r not in ROWS]
+    if bad or not rows:
+        raise InputError(f"unknown row {bad[0] if bad else args.rows!r}; rows: {', '.join(ROWS)}")
+    if explicit_rows and "mirror" in rows:
+        no_mirror = [t for t in tasks if not TASKS[t].has_mirror]
+        if no_mirror:
+            raise InputError(f"the mirror row needs a mirror map, which task {no_mirror[0]!r} does not publish")
+    if "bc" in rows or "mirror" in rows:
+        rows = ["filter", *[r for r in rows if r != "filter"]]  # both read row 1's filter
+    from benchmarks.dmc.rows import BUDGETS
+
+    seeds = BUDGETS[args.budget].seeds if args.seeds is None else args.seeds
+    if seeds < 1:
+        raise InputError(f"--seeds must be at least 1, got {seeds}")
+    return tasks, [r for r in ROWS if r in rows], seeds
+
+
+def ci95(values) -> dict | None:
+    """Mean and the half-width of Student's 95% interval over seeds (0 for a single seed)."""
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=np.float64)
+    if v.size == 0:
+        return None
+    if v.size == 1:
+        return {"mean": float(v[0]), "ci95": None, "n": 1}
+    from scipy.stats import t
+
+    half = float(t.ppf(0.975, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size))
+    return {"mean": float(v.mean()), "ci95": half, "n": int(v.size)}
+
+
+def _fmt(stat, pct=False) -> str:
+    if stat is None:
+        return "not run"
+    k = 100.0 if pct else 1.0
+    m = f"{k * stat['mean']:.0f}" if pct else f"{stat['mean']:.3f}"
+    if stat["ci95"] is None:
+        return m + " (1 seed)"
+    return m + (f" ± {k * stat['ci95']:.0f}" if pct else f" ± {stat['ci95']:.3f}")
+
+
+def summarise(results: dict, tasks, seeds: int, budget: str, wall_s: float) -> tuple[dict, dict, str]:
+    """``(headline JSON, full summary, markdown)`` from ``results[task][row][seed]``."""
+    from benchmarks.dmc.rows import MIRROR_FRACTIONS, PROGRESS_MODELS
+
+    def per_seed(task, row, fn):
+        vals = [fn(r) for r in results.get(task, {}).get(row, {}).values()]
+        return ci95(vals) if vals else None
+
+    summary = {}
+    for task in tasks:
+        s = summary[task] = {}
+        for metric in ("auroc", "f1", "spearman"):
+            s[metric] = {m: per_seed(task, "filter", lambda r, m=m, k=metric: r[k][m]) for m in PROGRESS_MODELS}
+        s["overestimation"] = {m: per_seed(task, "filter", lambda r, m=m: r["overestimation"][m])
+                               for m in ("distributional", "scalar")}
+        s["demo_success"] = per_seed(task, "filter", lambda r: r["demo_success"])
+        for k in ("bc_success", "filtered_success", "filtered_minus_bc"):
+            s[k] = per_seed(task, "bc", lambda r, k=k: r[k])
+        for f in MIRROR_FRACTIONS:
+            pct = int(round(100 * f))
+            for k in (f"plain_{pct}pct", f"mirror_{pct}pct", f"gain_{pct}pct"):
+                s[k] = per_seed(task, "mirror", lambda r, k=k: r[k])
+
+    def mean(stat):
+        return None if stat is None else round(stat["mean"], 4)
+
+    headline = {
+        "tasks": list(tasks),
+        "filter_auroc": {t: ({m: mean(summary[t]["auroc"][m]) for m in PROGRESS_MODELS}
+                             if summary[t]["auroc"]["distributional"] is not None else None) for t in tasks},
+        "filtered_minus_bc": {t: mean(summary[t]["filtered_minus_bc"]) for t in tasks},
+        "mirror_gain_25pct": {t: mean(summary[t]["gain_25pct"]) for t in tasks},
+        "steer_success": {t: None for t in tasks},  # row 4 is not implemented yet
+        "bc_success": {t: mean(summary[t]["bc_success"]) for t in tasks},
+        "seeds": seeds,
+        "budget": budget,
+    }
+    lines = [f"# dm-control component benchmarks (`--budget {budget}`, {seeds} seed(s))", "",
+             f"Mean ± 95% CI (Student t over seeds). Wall time of this invocation: {wall_s / 60:.1f} min.", "",
+             "## 1. Progress / filter quality (δ-drop filter vs failed-attempt labels)", "",
+             "| task | demo success | AUROC dist. | AUROC scalar | AUROC regr. | F1 dist. | F1 scalar | F1 regr. "
+             "| ρ Spearman dist. | scalar | regr. | over-est. dist. | over-est. scalar |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for t in tasks:
+        s = summary[t]
+        cells = [_fmt(s["demo_success"], pct=True)]
+        cells += [_fmt(s["auroc"][m]) for m in PROGRESS_MODELS] + [_fmt(s["f1"][m]) for m in PROGRESS_MODELS]
+        cells += [_fmt(s["spearman"][m]) for m in PROGRESS_MODELS]
+        cells += [_fmt(s["overestimation"][m]) for m in ("distributional", "scalar")]
+        lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    lines += ["", "## 2. Filtered BC vs BC (flow-matching chunk policy; success %)", "",
+              "| task | BC | filtered BC | filtered − BC |", "|---|---|---|---|"]
+    for t in tasks:
+        s = summary[t]
+        lines.append(f"| {t} | {_fmt(s['bc_success'], True)} | {_fmt(s['filtered_success'], True)} | "
+                     f"{_fmt(s['filtered_minus_bc'], True)} |")
+    lines += ["", "## 3. Mirror augmentation (filtered BC on a fraction of the demos; success %)", "",
+              "| task | 25% | 25% + mirror | 50% | 50% + mirror | 100% | 100% + mirror | gain at 25% |",
+              "|---|---|---|---|---|---|---|---|"]
+    for t in tasks:
+        s = summary[t]
+        lines.append(f"| {t} | " + " | ".join(_fmt(s[k], True) for k in (
+            "plain_25pct", "mirror_25pct", "plain_50pct", "mirror_50pct", "plain_100pct", "mirror_100pct",
+            "gain_25pct")) + " |")
+    lines += ["", "## 4. Steering: not run (not implemented yet)", "",
+              "## 5. Drop-in use from TorchRL: not run (not implemented yet)", ""]
+    return headline, summary, "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    try:
+        tasks, rows, seeds = validate(args)
+    except InputError as err:
+        print(f"benchmarks.dmc: error: {err}", file=sys.stderr)
+        return 2
+    import torch
+
+    from torchrl_grrl.io import write_json_atomic, write_text_atomic
+    from benchmarks.dmc import rows as R
+
+    torch.set_num_threads(1)  # small MLPs: one thread per process beats oversubscribed cores
+    budget = R.BUDGETS[args.budget]
+    if args.docs:
+        out = Path(__file__).resolve().parents[2] / "docs" / "benchmarks" / "dmc" / args.budget
+    elif args.results:
+        out = Path(args.results)
+    else:
+        out = Path.home() / ".cache" / "torchrl-grrl" / "benchmarks-dmc" / args.budget
+    cache = Path(args.cache) if args.cache else Path.home() / ".cache" / "torchrl-grrl" / "benchmarks-dmc" / "data"
+    cache = cache / args.budget
+    out.mkdir(parents=True, exist_ok=True)
+    fns = {"filter": R.row_filter, "bc": R.row_bc, "mirror": R.row_mirror}
+    jobs = [(t, r, s) for t in tasks for s in range(seeds) for r in rows
+            if not (r == "mirror" and not R.has_mirror(t))]
+    from tqdm.auto import tqdm
+
+    t0 = time.time()
+    results: dict = {}
+    total = sum(R.row_steps(r, budget) for _, r, _ in jobs)
+    with tqdm(total=total, desc="dmc benchmark", unit="step", disable=args.no_progress, dynamic_ncols=True) as bar:
+        for task, row, seed in jobs:
+            path = out / task / row / f"seed{seed}.json"
+            bar.set_postfix_str(f"{task} {row} seed {seed}")
+            if path.is_file():
+                record = json.loads(path.read_text())
+                if record.get("budget_config") != R.budget_json(budget):
+                    print(f"benchmarks.dmc: error: {path} was made with another budget configuration; "
+                          "delete it or use another --results directory", file=sys.stderr)
+                    return 2
+                bar.update(R.row_steps(row, budget))
+            else:
+                start = time.time()
+                res = fns[row](R.TASKS[task], budget, seed, cache, progress=bar)
+                record = {"task": task, "row": row, "seed": seed, "budget": args.budget,
+                          "budget_config": R.budget_json(budget), "wall_s": time.time() - start, "result": res}
+                path.parent.mkdir(parents=True, exist_ok=True)
+                write_json_atomic(path, record)
+            results.setdefault(task, {}).setdefault(row, {})[seed] = record["result"]
+    wall = time.time() - t0
+    headline, summary, md = summarise(results, tasks, seeds, args.budget, wall)
+    write_text_atomic(out / "results.md", md + "\n")
+    write_json_atomic(out / "results.json", {"headline": headline, "summary": summary, "wall_s": wall})
+    print(md)
+    print(json.dumps(headline))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

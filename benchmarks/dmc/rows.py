@@ -1,0 +1,342 @@
+"""The benchmark rows, one function per (task, row, seed), each returning a JSON-able dict.
+
+* :func:`row_filter` (row 1): the distributional Q-chunking critic
+  (:class:`~torchrl_grrl.objectives.CategoricalTD3BCLoss`) vs the scalar TD3+BC chunk critic
+  (TorchRL's ``TD3BCLoss`` on chunk transitions) vs regression on ``t/T``, at equal gradient steps;
+  each scores every step (:class:`~torchrl_grrl.data.ProgressScorer`), the same δ-drop filter
+  (:func:`~torchrl_grrl.data.filter_dataset`) flags steps, and
+  :func:`~torchrl_grrl.data.filter_quality.filter_report` compares the flags with the
+  demonstrator's failed-attempt labels (AUROC of the drop, F1 of the mask). Also: Spearman rank
+  correlation of each model's value with the true discounted success of the demonstration
+  (``γ^(T-1-t) I(τ)``, the Monte-Carlo return of the recorded episode), and each critic's mean
+  over-estimation of it.
+* :func:`row_bc` (row 2): flow-matching chunk BC (:class:`~torchrl_grrl.objectives.FlowMatchingChunkLoss`
+  on :class:`~torchrl_grrl.modules.MLPChunkModel`) on every demonstration step vs on the steps the
+  distributional filter keeps (:class:`~torchrl_grrl.data.FilteredChunkSampler`); success rate of
+  each policy over the same evaluation episodes.
+* :func:`row_mirror` (row 3): filtered BC on the first 25 / 50 / 100% of the demonstrations, with
+  and without :class:`~torchrl_grrl.data.MirrorTransform` (each batch mirrored with p = 0.5).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.envs.transforms import ActionChunkTransform, Compose
+from torchrl.objectives import SoftUpdate
+
+from torchrl_grrl.data import (add_hindsight_failures, discounted_return, FilteredChunkSampler, filter_dataset,
+                               MarkSliceEnds, MirrorTransform, ProgressScorer, TrajectoryDataset)
+from torchrl_grrl.data.filter_quality import filter_report
+from torchrl_grrl.data.progress_baselines import chunk_transitions, fit_regression_progress, make_scalar_td3bc_loss
+from torchrl_grrl.modules import MLPChunkModel
+from torchrl_grrl.modules.family import flow_policy
+from torchrl_grrl.modules.mlp_model import NORM_CHUNK, OBS_KEYS
+from torchrl_grrl.objectives import CategoricalTD3BCLoss, FlowMatchingChunkLoss, load_trained_qvalue, td3_update_step
+from torchrl_grrl.value import CategoricalSupport
+
+from benchmarks.dmc.demos import build_dataset
+from benchmarks.dmc.tasks import flat_obs, make_env, symmetry, TASKS, TaskSpec
+
+__all__ = ["Budget", "BUDGETS", "row_filter", "row_bc", "row_mirror", "dataset_for", "evaluate"]
+
+PROGRESS_MODELS = ("distributional", "scalar", "regression")
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Sizes of one run.
+
+    Attributes:
+        seeds: default number of seeds.
+        num_demos: demonstrations per (task, seed).
+        chunk: action-chunk length H (also the filter window).
+        execute: actions executed per predicted chunk at evaluation (receding horizon).
+        hidden: hidden width of every MLP (two layers).
+        critic_steps: gradient steps of *each* progress model (equal budgets).
+        bc_steps: gradient steps of each flow-BC policy.
+        eval_episodes: evaluation episodes per policy (the same seeds for every policy).
+        delta: δ of the drop filter.
+    """
+
+    seeds: int
+    num_demos: int
+    chunk: int = 8
+    execute: int = 4
+    hidden: int = 128
+    critic_steps: int = 1500
+    bc_steps: int = 1500
+    eval_episodes: int = 20
+    delta: float = 0.05
+    batch_slices: int = 8
+    slice_len: int = 16
+    bc_batch: int = 256
+
+
+BUDGETS = {
+    "tiny": Budget(seeds=1, num_demos=6, hidden=32, critic_steps=20, bc_steps=20, eval_episodes=2),
+    "small": Budget(seeds=3, num_demos=40),
+    "full": Budget(seeds=5, num_demos=100, hidden=256, critic_steps=6000, bc_steps=6000, eval_episodes=50),
+}
+
+
+def dataset_for(spec: TaskSpec, budget: Budget, seed: int, root: Path) -> TrajectoryDataset:
+    """The (task, seed) demonstrations plus their hindsight failures, generated once under ``root``."""
+    path = root / spec.name / f"seed{seed}" / "demos"
+    ds = build_dataset(spec, path, num_demos=budget.num_demos, seed=seed)
+    if not any(m.source == "hindsight" for m in ds.metadata):
+        add_hindsight_failures(ds)
+        ds = TrajectoryDataset(path)
+    return ds
+
+
+def _teleop_rows(ds: TrajectoryDataset) -> torch.Tensor:
+    teleop = torch.tensor([m.source == "teleop" for m in ds.metadata])
+    return teleop[ds.data["episode"]]
+
+
+def _model(spec: TaskSpec, ds: TrajectoryDataset, budget: Budget, keep=None, rows=None) -> MLPChunkModel:
+    state_dim = ds.schema["observation/state"]["shape"][-1]
+    action_dim = ds.schema["action"]["shape"][-1]
+    model = MLPChunkModel(state_dim=state_dim, privileged_dim=1, action_dim=action_dim, chunk_len=budget.chunk,
+                          hidden=(budget.hidden,) * 2, relative_to="none", command_features=False,
+                          critic_init_value=0.0)
+    rows = ds.data.select("observation", "action", "episode").to_tensordict() if rows is None else rows
+    return model.fit_normalizers_to_rows(rows, _teleop_rows(ds) if keep is None else keep)
+
+
+def _leaves(params) -> list:
+    out, seen = [], set()
+    for t in params.values(True, True):
+        if t.is_leaf and t.requires_grad and id(t) not in seen:
+            seen.add(id(t))
+            out.append(t)
+    return out
+
+
+_COLUMNS = ["observation", "action", "episode", ("next", "observation"), ("next", "reward"), ("next", "done"),
+            ("next", "terminated"), ("next", "truncated")]
+
+
+def _train_distributional(spec, ds, budget, progress=None):
+    model = _model(spec, ds, budget)
+    low, high = torch.full((model.action_dim,), -1.0), torch.full((model.action_dim,), 1.0)
+    loss = CategoricalTD3BCLoss(model.actor_network(), model.qvalue_networks(), num_atoms=model.num_atoms,
+                                gamma=spec.gamma, alpha=0.05, policy_noise=0.05, noise_clip=0.1, bounds=(low, high),
+                                check_inputs=False, action_scale=model.action_normalizer.std.clone())
+    updater = SoftUpdate(loss, tau=0.05)
+    rb = TensorDictReplayBuffer(
+        storage=ds.storage(_COLUMNS, in_memory=True),
+        # span=True: slices overhang episode ends, so the rewarded last steps are not under-sampled
+        sampler=SliceSampler(slice_len=budget.slice_len, traj_key="episode", output_layout="batch_time",
+                             strict_length=False, span=True, cache_values=True),
+        batch_size=budget.batch_slices * budget.slice_len)
+    prepare = Compose(MarkSliceEnds(), ActionChunkTransform(budget.chunk))
+    opt_q = torch.optim.Adam(_leaves(loss.qvalue_network_params), lr=1e-3)
+    opt_a = torch.optim.Adam(_leaves(loss.actor_network_params), lr=1e-3)
+    for i in range(budget.critic_steps):
+        td3_update_step(loss, prepare(rb.sample()), opt_q, opt_a if i % 2 == 0 else None)
+        updater.step()
+        if progress is not None:
+            progress.update(1)
+    return load_trained_qvalue(loss, model.qvalue_network(0)), model
+
+
+def _train_scalar(spec, ds, budget, model, progress=None):
+    reg, scalar, actor = model.progress_baselines()
+    low, high = torch.full((model.action_dim,), -1.0), torch.full((model.action_dim,), 1.0)
+    loss = make_scalar_td3bc_loss(actor, scalar, chunk_size=budget.chunk, gamma=spec.gamma, bounds=(low, high),
+                                  alpha=0.05)
+    updater = SoftUpdate(loss, tau=0.05)
+    keys = [*OBS_KEYS, "action", "episode", ("next", "reward"), ("next", "done"), ("next", "terminated")]
+    keys += [("next", *k) for k in OBS_KEYS]
+    trans = chunk_transitions(ds.data.select(*keys).to_tensordict(), chunk_size=budget.chunk, gamma=spec.gamma,
+                              obs_keys=OBS_KEYS)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(trans.shape[0]), batch_size=budget.batch_slices * budget.slice_len)
+    rb.extend(trans)
+    opt_q = torch.optim.Adam(_leaves(loss.qvalue_network_params), lr=1e-3)
+    opt_a = torch.optim.Adam(_leaves(loss.actor_network_params), lr=1e-3)
+    for i in range(budget.critic_steps):
+        td3_update_step(loss, rb.sample(), opt_q, opt_a if i % 2 == 0 else None)
+        updater.step()
+        if progress is not None:
+            progress.update(1)
+    return load_trained_qvalue(loss, scalar), reg
+
+
+def _spearman(a: torch.Tensor, b: torch.Tensor) -> float:
+    from scipy.stats import spearmanr
+
+    r = spearmanr(a.double().numpy(), b.double().numpy()).statistic
+    return float(r) if np.isfinite(r) else float("nan")
+
+
+def row_filter(spec: TaskSpec, budget: Budget, seed: int, root: Path, progress=None) -> dict:
+    """Row 1 on one seed; leaves the annotations ``progress_<model>`` / ``suboptimal_<model>`` in the dataset."""
+    torch.manual_seed(seed)
+    ds = dataset_for(spec, budget, seed, root)
+    t0 = time.time()
+    dist, model = _train_distributional(spec, ds, budget, progress)
+    scalar, reg = _train_scalar(spec, ds, budget, model, progress)
+    fit_regression_progress(reg, ds, steps=budget.critic_steps, batch_size=budget.batch_slices * budget.slice_len,
+                            lr=1e-3, generator=torch.Generator().manual_seed(seed))
+    if progress is not None:
+        progress.update(budget.critic_steps)
+    models = {"distributional": (dist, CategoricalSupport(num_atoms=model.num_atoms), "state_action_value_logits"),
+              "scalar": (scalar, None, "state_action_value"),
+              "regression": (reg, None, "progress_regression")}
+    data = ds.data
+    ret = discounted_return(data["next", "reward"].reshape(1, -1), data["next", "done"].reshape(1, -1),
+                            spec.gamma).reshape(-1)
+    teleop = _teleop_rows(ds)
+    out = {"steps": {}, "auroc": {}, "f1": {}, "precision": {}, "recall": {}, "spearman": {}, "overestimation": {}}
+    for name, (net, support, value_key) in models.items():
+        scorer = ProgressScorer(net, chunk_size=budget.chunk, support=support).set_keys(value=value_key)
+        rho = scorer(ds, key=f"progress_{name}")
+        filter_dataset(ds, horizon=budget.chunk, delta=budget.delta, progress_key=f"progress_{name}",
+                       mask_key=f"suboptimal_{name}", drop_key=f"drop_{name}")
+        rep = filter_report(ds, drop_key=f"drop_{name}", mask_key=f"suboptimal_{name}", label_horizon=budget.chunk)
+        for k in ("auroc", "f1", "precision", "recall"):
+            out[k][name] = rep[k]
+        out["spearman"][name] = _spearman(rho[teleop], ret[teleop])
+        if name != "regression":  # a regression on t/T is no value estimate
+            out["overestimation"][name] = float((rho[teleop].double() - ret[teleop].double()).mean())
+    out["labelled_steps"], out["positives"] = rep["steps"], rep["positives"]
+    out["demo_success"] = float(np.mean([m.success for m in ds.metadata if m.source == "teleop"]))
+    out["train_s"] = time.time() - t0
+    return out
+
+
+# --------------------------------------------------------------------------------------- BC + evaluation
+def _train_bc(spec, ds, budget, keep, *, mirror: bool, seed: int, progress=None) -> MLPChunkModel:
+    torch.manual_seed(seed)
+    rows = ds.data.select("observation", "action", "episode").to_tensordict()
+    sym = symmetry(spec) if mirror else None
+    fit_rows, fit_keep = rows, keep
+    if mirror:  # normalise for the data the policy sees: both mirror images
+        mirrored = MirrorTransform(sym, p=1.0)(rows.clone())
+        mirrored["episode"] = rows["episode"] + int(rows["episode"].max()) + 1
+        fit_rows, fit_keep = torch.cat([rows, mirrored]), torch.cat([keep, keep])
+    model = _model(spec, ds, budget, keep=fit_keep, rows=fit_rows)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(rows.shape[0]),
+                                sampler=FilteredChunkSampler(chunk_size=budget.chunk, mask_key=None, mask=~keep),
+                                batch_size=budget.bc_batch)
+    rb.extend(rows)
+    # the sampler attaches the chunk after buffer transforms: mirror the sampled batch itself
+    post = MirrorTransform(sym, p=0.5, generator=torch.Generator().manual_seed(seed)) if mirror else None
+    norm = model.chunk_normalizer_module()
+    loss = FlowMatchingChunkLoss(model.velocity_network())
+    loss.set_keys(action=NORM_CHUNK)
+    opt = torch.optim.Adam(loss.parameters(), lr=1e-3)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, budget.bc_steps))
+    for _ in range(budget.bc_steps):
+        batch = rb.sample()
+        batch = post(batch) if post is not None else batch
+        value = loss(norm(batch))["loss_flow"]
+        opt.zero_grad()
+        value.backward()
+        opt.step()
+        sched.step()
+        if progress is not None:
+            progress.update(1)
+    return model
+
+
+EVAL_SEED = 10_000_019  # evaluation episodes never share a seed with a demonstration
+
+
+@torch.no_grad()
+def evaluate(spec: TaskSpec, model: MLPChunkModel, *, episodes: int, execute: int, seed: int = 0) -> float:
+    """Success rate of the flow policy (ε = 0) over ``episodes`` suite episodes run in lockstep, re-planning
+    every ``execute`` steps (receding horizon); the episode seeds depend only on ``seed``."""
+    policy = flow_policy(model, noise="zero")
+    envs = [make_env(spec, EVAL_SEED + 1000 * seed + i) for i in range(episodes)]
+    obs = []
+    for env in envs:
+        ts = env.reset()
+        while spec.success(env.physics):
+            ts = env.reset()
+        obs.append(flat_obs(ts.observation))
+    A = model.action_dim
+    last = np.zeros((episodes, A), np.float32)
+    alive = np.ones(episodes, bool)
+    success = np.zeros(episodes, bool)
+    plan = np.zeros((episodes, model.chunk_len, A), np.float32)
+    for t in range(spec.max_steps):
+        if t % execute == 0:
+            idx = np.flatnonzero(alive)
+            td = TensorDict({("observation", "state"): torch.from_numpy(np.stack([obs[i] for i in idx])),
+                             ("observation", "privileged"): torch.zeros(len(idx), 1),
+                             ("observation", "last_action"): torch.from_numpy(last[idx])}, [len(idx)])
+            plan[idx] = policy(td)["vla_action", "chunk"].clamp(-1, 1).numpy()
+        for i in np.flatnonzero(alive):
+            a = plan[i, t % execute]
+            ts = envs[i].step(a)
+            obs[i], last[i] = flat_obs(ts.observation), a
+            if spec.success(envs[i].physics):
+                success[i], alive[i] = True, False
+        if not alive.any():
+            break
+    return float(success.mean())
+
+
+def _filtered_keep(ds: TrajectoryDataset) -> torch.Tensor:
+    if "suboptimal_distributional" not in {k if isinstance(k, str) else "/".join(k) for k in ds.annotation_keys}:
+        raise RuntimeError(f"{ds.root}: no distributional filter annotations (row 1 has to run first)")
+    return _teleop_rows(ds) & ~ds.annotation("suboptimal_distributional").clone().bool()
+
+
+def row_bc(spec: TaskSpec, budget: Budget, seed: int, root: Path, progress=None) -> dict:
+    """Row 2 on one seed: BC on every demo step vs on the filtered steps."""
+    ds = dataset_for(spec, budget, seed, root)
+    out = {}
+    for name, keep in (("bc", _teleop_rows(ds)), ("filtered", _filtered_keep(ds))):
+        model = _train_bc(spec, ds, budget, keep, mirror=False, seed=seed, progress=progress)
+        out[f"{name}_success"] = evaluate(spec, model, episodes=budget.eval_episodes, execute=budget.execute, seed=seed)
+        out[f"{name}_rows"] = int(keep.sum())
+    out["filtered_minus_bc"] = out["filtered_success"] - out["bc_success"]
+    return out
+
+
+MIRROR_FRACTIONS = (0.25, 0.5, 1.0)
+
+
+def row_mirror(spec: TaskSpec, budget: Budget, seed: int, root: Path, progress=None) -> dict:
+    """Row 3 on one seed: filtered BC on the first 25 / 50 / 100% of the demos, with and without the mirror."""
+    ds = dataset_for(spec, budget, seed, root)
+    keep_all = _filtered_keep(ds)
+    episode = ds.data["episode"]
+    teleop = [i for i, m in enumerate(ds.metadata) if m.source == "teleop"]
+    out = {}
+    for frac in MIRROR_FRACTIONS:
+        n = max(1, math.ceil(frac * len(teleop)))
+        chosen = torch.zeros(ds.num_trajectories, dtype=torch.bool)
+        chosen[teleop[:n]] = True
+        keep = keep_all & chosen[episode]
+        pct = int(round(100 * frac))
+        for mirror in (False, True):
+            model = _train_bc(spec, ds, budget, keep, mirror=mirror, seed=seed, progress=progress)
+            out[f"{'mirror' if mirror else 'plain'}_{pct}pct"] = evaluate(
+                spec, model, episodes=budget.eval_episodes, execute=budget.execute, seed=seed)
+        out[f"gain_{pct}pct"] = out[f"mirror_{pct}pct"] - out[f"plain_{pct}pct"]
+    return out
+
+
+def has_mirror(task: str) -> bool:
+    return TASKS[task].has_mirror
+
+
+def row_steps(row: str, budget: Budget) -> int:
+    """Gradient steps a row takes (for the progress bar)."""
+    return {"filter": 3 * budget.critic_steps, "bc": 2 * budget.bc_steps,
+            "mirror": 2 * len(MIRROR_FRACTIONS) * budget.bc_steps}[row]
+
+
+def budget_json(budget: Budget) -> dict:
+    return asdict(budget)
