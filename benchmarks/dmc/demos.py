@@ -73,6 +73,7 @@ def demonstrate(spec: TaskSpec, seed: int, noise: NoiseConfig = NoiseConfig()) -
     obs, nxt, acts, last_acts, labels = [], [], [], [], []
     keyframes: list[int] = []
     mode, left, aim = "expert", 0, None
+    next_fumble = 0  # a retry gets some steps of its own before the next aimed-off attempt
     wander = np.zeros(act_dim)
     last = np.zeros(act_dim)
     success = False
@@ -81,7 +82,7 @@ def demonstrate(spec: TaskSpec, seed: int, noise: NoiseConfig = NoiseConfig()) -
         if mode == "expert":
             if t == give_up_at:
                 mode = "wander"
-            elif fumble_starts and t >= fumble_starts[0]:
+            elif fumble_starts and t >= max(fumble_starts[0], next_fumble):
                 fumble_starts.pop(0)
                 mode, left, aim = "fumble", int(rng.integers(*spec.fumble_steps)), spec.aim_off(physics, rng)
             elif rng.random() < noise.p_pause:
@@ -111,6 +112,7 @@ def demonstrate(spec: TaskSpec, seed: int, noise: NoiseConfig = NoiseConfig()) -
             if left <= 0:
                 if mode == "fumble":
                     keyframes.append(t + 1)  # the retry starts at the next step
+                    next_fumble = t + 1 + spec.fumble_steps[0]
                 mode, aim = "expert", None
     T = len(acts)
     A = torch.from_numpy(np.stack(acts))

@@ -1,0 +1,146 @@
+"""benchmarks.dmc: experts, demonstrator labels, mirror maps on the real simulator, CLI errors, the JSON schema."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("dm_control")
+
+from benchmarks.dmc.__main__ import main as cli_main  # noqa: E402
+from benchmarks.dmc.demos import demonstrate, NoiseConfig  # noqa: E402
+from benchmarks.dmc.tasks import flat_obs, make_env, mirror_physics, symmetry, TASKS  # noqa: E402
+
+from torchrl_grrl.data import LABEL_KEY, MirrorTransform  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+MIRRORED = [name for name, spec in TASKS.items() if spec.has_mirror]
+
+
+@pytest.mark.parametrize("name", list(TASKS))
+def test_clean_expert_succeeds(name):
+    spec = TASKS[name]
+    wins = [demonstrate(spec, 7 + i, NoiseConfig.clean())[1].success for i in range(4)]
+    assert all(wins), f"{name}: the clean expert failed on seeds {[7 + i for i, w in enumerate(wins) if not w]}"
+
+
+@pytest.mark.parametrize("name", ["point_mass-easy", "reacher-easy", "cartpole-swingup_sparse"])
+def test_demonstrator_labels_and_keyframes(name):
+    spec = TASKS[name]
+    noise = NoiseConfig(mean_fumbles=2.0, p_give_up=0.0)
+    seen_retry = False
+    for seed in range(6):
+        traj, meta = demonstrate(spec, seed, noise)
+        T = traj.shape[0]
+        label = traj[LABEL_KEY]
+        reward = traj["next", "reward"].flatten()
+        # sparse terminal success: one reward, on the last step, iff the demo succeeded
+        assert reward[:-1].eq(0).all() and reward[-1].item() == float(meta.success)
+        assert traj["next", "terminated"][-1].item() and not traj["next", "done"][:-1].any()
+        assert meta.labels_known and meta.source == "teleop"
+        for k in meta.retry_keyframes:
+            seen_retry = True
+            assert 0 < k < T
+            # a retry keyframe is the first step after a labelled failed attempt
+            assert label[k - 1] and not label[k]
+        # every labelled stretch that ends before the episode does ends at a keyframe
+        ends = [t + 1 for t in range(T - 1) if label[t] and not label[t + 1]]
+        assert ends == list(meta.retry_keyframes)
+        # consecutive observations chain up (TED layout)
+        assert torch.equal(traj["observation", "state"][1:], traj["next", "observation", "state"][:-1])
+        assert torch.equal(traj["observation", "last_action"][1:], traj["action"][:-1])
+    assert seen_retry
+
+
+def test_demonstrations_are_deterministic():
+    a, ma = demonstrate(TASKS["reacher-easy"], 3)
+    b, mb = demonstrate(TASKS["reacher-easy"], 3)
+    assert torch.equal(a["action"], b["action"]) and ma == mb
+
+
+@pytest.mark.parametrize("name", MIRRORED)
+def test_mirror_is_a_symmetry_of_the_simulator(name):
+    """mirror(step(s, a)) == step(mirror(s), mirror(a)) on the suite's physics, for 30 steps."""
+    spec = TASKS[name]
+    sym = symmetry(spec)
+    obs_map, act_map = sym.vectors[("observation", "state")], sym.vectors["action"]
+    rng = np.random.default_rng(0)
+    env, twin = make_env(spec, 11), make_env(spec, 11)
+    env.reset(), twin.reset()
+    mirror_physics(spec, twin.physics)
+    o = flat_obs(env.task.get_observation(env.physics))
+    o_twin = flat_obs(twin.task.get_observation(twin.physics))
+    np.testing.assert_allclose(obs_map(torch.from_numpy(o)).numpy(), o_twin, atol=1e-6)
+    for _ in range(30):
+        a = rng.uniform(-1, 1, env.action_spec().shape)
+        o = flat_obs(env.step(a).observation)
+        o_twin = flat_obs(twin.step(act_map(torch.from_numpy(a)).numpy()).observation)
+        np.testing.assert_allclose(obs_map(torch.from_numpy(o)).numpy(), o_twin, atol=1e-5)
+
+
+def test_a_wrong_mirror_map_is_caught():
+    """The symmetry check can fail: flipping the cart but not the pole is no symmetry."""
+    spec = TASKS["cartpole-swingup_sparse"]
+    env, twin = make_env(spec, 2), make_env(spec, 2)
+    env.reset(), twin.reset()
+    twin.physics.named.data.qpos["slider"] *= -1
+    twin.physics.named.data.qvel["slider"] *= -1
+    twin.physics.forward()
+    signs = np.array(spec.obs_signs)
+    for _ in range(20):
+        o = flat_obs(env.step([0.5]).observation)
+        o_twin = flat_obs(twin.step([-0.5]).observation)
+    assert not np.allclose(signs * o, o_twin, atol=1e-3)
+
+
+@pytest.mark.parametrize("name", MIRRORED)
+def test_mirror_transform_on_demos_is_an_involution(name):
+    traj, _ = demonstrate(TASKS[name], 1)
+    t = MirrorTransform(symmetry(TASKS[name]))
+    twice = t(t(traj.clone()))
+    assert torch.equal(twice["action"], traj["action"])
+    assert not torch.equal(t(traj.clone())["action"], traj["action"])
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--budget", "huge"], "unknown budget 'huge'"),
+    (["--budget", "small", "--tasks", "walker-walk"], "unknown task 'walker-walk'"),
+    (["--budget", "small", "--seeds", "0"], "--seeds must be at least 1, got 0"),
+    (["--budget", "small", "--tasks", "point_mass-hard", "--rows", "mirror"], "does not publish"),
+    (["--budget", "small", "--rows", "steer"], "unknown row 'steer'"),
+])
+def test_cli_rejects_bad_input_in_one_line(argv, message, capsys, tmp_path):
+    assert cli_main([*argv, "--results", str(tmp_path / "r"), "--cache", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err
+    assert not (tmp_path / "r").exists() and not (tmp_path / "c").exists()  # stopped before any work
+
+
+def test_tiny_end_to_end_writes_the_schema_and_resumes(tmp_path):
+    cmd = [sys.executable, "-m", "benchmarks.dmc", "--budget", "tiny", "--tasks", "reacher-easy",
+           "--results", str(tmp_path / "r"), "--cache", str(tmp_path / "c"), "--no-progress"]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    line = json.loads(out.stdout.strip().splitlines()[-1])
+    assert set(line) == {"tasks", "filter_auroc", "filtered_minus_bc", "mirror_gain_25pct", "steer_success",
+                         "bc_success", "seeds", "budget"}
+    assert line["tasks"] == ["reacher-easy"] and line["seeds"] == 1 and line["budget"] == "tiny"
+    assert set(line["filter_auroc"]["reacher-easy"]) == {"distributional", "scalar", "regression"}
+    assert all(0.0 <= v <= 1.0 for v in line["filter_auroc"]["reacher-easy"].values())
+    assert 0.0 <= line["bc_success"]["reacher-easy"] <= 1.0
+    assert line["steer_success"] == {"reacher-easy": None}
+    md = (tmp_path / "r" / "results.md").read_text()
+    assert "Steering: not run" in md
+    files = sorted(p.relative_to(tmp_path / "r").as_posix() for p in (tmp_path / "r").rglob("seed*.json"))
+    assert files == ["reacher-easy/bc/seed0.json", "reacher-easy/filter/seed0.json", "reacher-easy/mirror/seed0.json"]
+    # a rerun reuses every per-seed result (resumable) and reports the same numbers
+    stamp = {f: (tmp_path / "r" / f).stat().st_mtime_ns for f in files}
+    again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0
+    assert json.loads(again.stdout.strip().splitlines()[-1]) == line
+    assert stamp == {f: (tmp_path / "r" / f).stat().st_mtime_ns for f in files}
