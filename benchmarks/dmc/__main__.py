@@ -7,7 +7,7 @@ Runs, per task and seed, the rows asked for (see :mod:`benchmarks.dmc.rows`), wr
 file per (task, row, seed) atomically (a rerun skips those already there, so an interrupted run
 resumes and a run can go task by task), then the summary (mean and 95% CI over seeds) as
 ``results.md`` and ``results.json`` next to them, and ends with one JSON line. Rows not run
-(steering, drop-in) are ``null`` in the JSON and "not run" in the markdown.
+(steering) are ``null`` in the JSON and "not run" in the markdown.
 
 Results go to ``~/.cache/torchrl-grrl/benchmarks-dmc/<budget>`` unless ``--results`` names a
 directory; ``--docs`` writes them under ``docs/benchmarks/dmc/<budget>`` of this checkout. The
@@ -25,7 +25,7 @@ import numpy as np
 
 from benchmarks.dmc.tasks import TASKS
 
-ROWS = ("filter", "bc", "mirror")
+ROWS = ("filter", "bc", "mirror", "dropin")
 BUDGET_NAMES = ("small", "full", "tiny")  # tiny: a seconds-long smoke of the schema (tests)
 
 
@@ -122,6 +122,9 @@ def summarise(results: dict, tasks, seeds: int, budget: str, wall_s: float) -> t
             pct = int(round(100 * f))
             for k in (f"plain_{pct}pct", f"mirror_{pct}pct", f"gain_{pct}pct"):
                 s[k] = per_seed(task, "mirror", lambda r, k=k: r[k])
+        for k in ("torchrl_td3bc_success", "categorical_h1_success", "categorical_minus_torchrl",
+                  "torchrl_td3bc_ms_per_update", "categorical_h1_ms_per_update"):
+            s[k] = per_seed(task, "dropin", lambda r, k=k: r[k])
 
     def mean(stat):
         return None if stat is None else round(stat["mean"], 4)
@@ -165,7 +168,15 @@ def summarise(results: dict, tasks, seeds: int, budget: str, wall_s: float) -> t
             "plain_25pct", "mirror_25pct", "plain_50pct", "mirror_50pct", "plain_100pct", "mirror_100pct",
             "gain_25pct")) + " |")
     lines += ["", "## 4. Steering: not run (not implemented yet)", "",
-              "## 5. Drop-in use from TorchRL: not run (not implemented yet)", ""]
+              "## 5. Drop-in use from TorchRL (H = 1, stock TorchRL offline TD3+BC loop; success %, ms/update)", "",
+              "| task | TorchRL TD3BCLoss | CategoricalTD3BCLoss H=1 | difference | ms/update TD3BCLoss | ms/update categorical |",
+              "|---|---|---|---|---|---|"]
+    for t in tasks:
+        s = summary[t]
+        lines.append(f"| {t} | {_fmt(s['torchrl_td3bc_success'], True)} | {_fmt(s['categorical_h1_success'], True)} | "
+                     f"{_fmt(s['categorical_minus_torchrl'], True)} | {_fmt(s['torchrl_td3bc_ms_per_update'])} | "
+                     f"{_fmt(s['categorical_h1_ms_per_update'])} |")
+    lines += ["", "Q-chunking H > 1 vs H = 1 on the sparse long-horizon tasks: not run (not implemented yet).", ""]
     return headline, summary, "\n".join(lines)
 
 
@@ -192,7 +203,7 @@ def main(argv=None) -> int:
     cache = Path(args.cache) if args.cache else Path.home() / ".cache" / "torchrl-grrl" / "benchmarks-dmc" / "data"
     cache = cache / args.budget
     out.mkdir(parents=True, exist_ok=True)
-    fns = {"filter": R.row_filter, "bc": R.row_bc, "mirror": R.row_mirror}
+    fns = {"filter": R.row_filter, "bc": R.row_bc, "mirror": R.row_mirror, "dropin": R.row_dropin}
     jobs = [(t, r, s) for t in tasks for s in range(seeds) for r in rows
             if not (r == "mirror" and not R.has_mirror(t))]
     from tqdm.auto import tqdm

@@ -14,6 +14,7 @@
   on :class:`~torchrl_grrl.modules.MLPChunkModel`) on every demonstration step vs on the steps the
   distributional filter keeps (:class:`~torchrl_grrl.data.FilteredChunkSampler`); success rate of
   each policy over the same evaluation episodes.
+* :func:`row_dropin` (row 5, H = 1): see its docstring.
 * :func:`row_mirror` (row 3): filtered BC on the first 25 / 50 / 100% of the demonstrations, with
   and without :class:`~torchrl_grrl.data.MirrorTransform` (each batch mirrored with p = 0.5).
 """
@@ -27,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 from torchrl.envs.transforms import ActionChunkTransform, Compose
 from torchrl.objectives import SoftUpdate
@@ -44,7 +46,7 @@ from torchrl_grrl.value import CategoricalSupport
 from benchmarks.dmc.demos import build_dataset
 from benchmarks.dmc.tasks import flat_obs, make_env, symmetry, TASKS, TaskSpec
 
-__all__ = ["Budget", "BUDGETS", "row_filter", "row_bc", "row_mirror", "dataset_for", "evaluate"]
+__all__ = ["Budget", "BUDGETS", "row_filter", "row_bc", "row_mirror", "row_dropin", "dataset_for", "evaluate"]
 
 PROGRESS_MODELS = ("distributional", "scalar", "regression")
 
@@ -81,7 +83,7 @@ class Budget:
 
 BUDGETS = {
     "tiny": Budget(seeds=1, num_demos=6, hidden=32, critic_steps=20, bc_steps=20, eval_episodes=2),
-    "small": Budget(seeds=3, num_demos=40),
+    "small": Budget(seeds=3, num_demos=30, critic_steps=800, bc_steps=800),
     "full": Budget(seeds=5, num_demos=100, hidden=256, critic_steps=6000, bc_steps=6000, eval_episodes=50),
 }
 
@@ -335,8 +337,129 @@ def has_mirror(task: str) -> bool:
 def row_steps(row: str, budget: Budget) -> int:
     """Gradient steps a row takes (for the progress bar)."""
     return {"filter": 3 * budget.critic_steps, "bc": 2 * budget.bc_steps,
-            "mirror": 2 * len(MIRROR_FRACTIONS) * budget.bc_steps}[row]
+            "mirror": 2 * len(MIRROR_FRACTIONS) * budget.bc_steps, "dropin": 2 * budget.critic_steps}[row]
 
 
 def budget_json(budget: Budget) -> dict:
     return asdict(budget)
+
+
+# ------------------------------------------------------------------------------------ row 5: drop-in
+class _Q(torch.nn.Module):
+    """``(observation, action) -> value``: one MLP on the concatenation; ``atoms`` > 1 gives per-head
+    logits ``[*B, 1, atoms]`` of a one-step chunk (what CategoricalTD3BCLoss reads)."""
+
+    def __init__(self, obs_dim, act_dim, hidden, atoms: int = 1):
+        super().__init__()
+        from torchrl.modules import MLP
+
+        self.atoms = atoms
+        self.net = MLP(in_features=obs_dim + act_dim, out_features=atoms, num_cells=[hidden, hidden],
+                       activation_class=torch.nn.ReLU)
+
+    def forward(self, obs, act):
+        if self.atoms == 1:
+            return self.net(torch.cat([obs, act], -1))
+        return self.net(torch.cat([obs, act.flatten(-2)], -1)).unsqueeze(-2)
+
+
+def _transitions(ds: TrajectoryDataset) -> TensorDict:
+    data = ds.data
+    return TensorDict({
+        "observation": data["observation", "state"].clone(),
+        "action": data["action"].clone(),
+        "next": {"observation": data["next", "observation", "state"].clone(),
+                 "reward": data["next", "reward"].clone(),
+                 "done": data["next", "done"].clone(),
+                 "terminated": data["next", "terminated"].clone()},
+    }, [len(ds)])
+
+
+@torch.no_grad()
+def _evaluate_actor(spec: TaskSpec, actor, key, *, episodes: int, seed: int) -> float:
+    """Success of a deterministic per-step actor (reads ``"observation"``, writes ``key``)."""
+    envs = [make_env(spec, EVAL_SEED + 1000 * seed + i) for i in range(episodes)]
+    obs = []
+    for env in envs:
+        ts = env.reset()
+        while spec.success(env.physics):
+            ts = env.reset()
+        obs.append(flat_obs(ts.observation))
+    alive, success = np.ones(episodes, bool), np.zeros(episodes, bool)
+    for _ in range(spec.max_steps):
+        idx = np.flatnonzero(alive)
+        td = TensorDict({"observation": torch.from_numpy(np.stack([obs[i] for i in idx]))}, [len(idx)])
+        act = actor(td)[key].reshape(len(idx), -1).clamp(-1, 1).numpy()
+        for j, i in enumerate(idx):
+            obs[i] = flat_obs(envs[i].step(act[j]).observation)
+            if spec.success(envs[i].physics):
+                success[i], alive[i] = True, False
+        if not alive.any():
+            break
+    return float(success.mean())
+
+
+def row_dropin(spec: TaskSpec, budget: Budget, seed: int, root: Path, progress=None) -> dict:
+    """Row 5 (H = 1) on one seed: a stock TorchRL offline TD3+BC loop (TorchRL ``Actor`` / ``ValueOperator``
+    MLPs, ``TensorDictReplayBuffer``, ``SoftUpdate``, delayed actor) run once with TorchRL's ``TD3BCLoss``
+    and once with ``CategoricalTD3BCLoss`` in its place (the same actor; the critic's last layer widened to
+    51 atoms; one-step chunks from TorchRL's ``UnsqueezeTransform``). Success of each deterministic actor,
+    and ms per update."""
+    from torchrl.data import Bounded
+    from torchrl.envs.transforms import UnsqueezeTransform
+    from torchrl.modules import Actor, MLP, ValueOperator
+    from torchrl.objectives import TD3BCLoss
+
+    ds = dataset_for(spec, budget, seed, root)
+    trans = _transitions(ds)
+    obs_dim, act_dim = trans["observation"].shape[-1], trans["action"].shape[-1]
+    action_spec = Bounded(-torch.ones(act_dim), torch.ones(act_dim), (act_dim,))
+    out = {}
+    for name in ("torchrl_td3bc", "categorical_h1"):
+        torch.manual_seed(seed)
+        categorical = name == "categorical_h1"
+        layers = [MLP(in_features=obs_dim, out_features=act_dim, num_cells=[budget.hidden] * 2,
+                      activation_class=torch.nn.ReLU), torch.nn.Tanh()]
+        if categorical:
+            layers.append(torch.nn.Unflatten(-1, (1, act_dim)))
+            actor = Actor(torch.nn.Sequential(*layers), in_keys=["observation"], out_keys=[("vla_action", "chunk")])
+            critic = TensorDictModule(_Q(obs_dim, act_dim, budget.hidden, atoms=51),
+                                      in_keys=["observation", ("vla_action", "chunk")],
+                                      out_keys=["state_action_value_logits"])
+            loss = CategoricalTD3BCLoss(actor, critic, gamma=spec.gamma, alpha=2.5, bounds=(-1.0, 1.0))
+            transform = UnsqueezeTransform(dim=-2, in_keys=["action"], out_keys=[("vla_action", "chunk")])
+        else:
+            actor = Actor(torch.nn.Sequential(*layers), in_keys=["observation"], spec=action_spec)
+            critic = ValueOperator(_Q(obs_dim, act_dim, budget.hidden), in_keys=["observation", "action"])
+            loss = TD3BCLoss(actor, critic, action_spec=action_spec, alpha=2.5)
+            loss.make_value_estimator(gamma=spec.gamma)
+            transform = None
+        data = trans
+        if categorical:  # the loss reads a pad mask even for one-step chunks (none is padded)
+            data = trans.clone()
+            data["action_is_pad"] = torch.zeros(trans.shape[0], 1, dtype=torch.bool)
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(trans.shape[0]), batch_size=256, transform=transform)
+        rb.extend(data)
+        updater = SoftUpdate(loss, tau=0.005)
+        opt_q = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=3e-4)
+        opt_a = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=3e-4)
+        t0 = time.perf_counter()
+        for i in range(budget.critic_steps):
+            batch = rb.sample()
+            values = loss(batch)
+            opt_q.zero_grad()
+            values["loss_qvalue"].backward()
+            opt_q.step()
+            if i % 2 == 0:  # TD3's delayed actor update
+                values = loss(batch)
+                opt_a.zero_grad()
+                values["loss_actor"].backward()
+                opt_a.step()
+            updater.step()
+            if progress is not None:
+                progress.update(1)
+        out[f"{name}_ms_per_update"] = 1e3 * (time.perf_counter() - t0) / max(1, budget.critic_steps)
+        key = ("vla_action", "chunk") if categorical else "action"
+        out[f"{name}_success"] = _evaluate_actor(spec, actor, key, episodes=budget.eval_episodes, seed=seed)
+    out["categorical_minus_torchrl"] = out["categorical_h1_success"] - out["torchrl_td3bc_success"]
+    return out
