@@ -180,6 +180,38 @@ def summarise(results: dict, tasks, seeds: int, budget: str, wall_s: float) -> t
     return headline, summary, "\n".join(lines)
 
 
+def plot(summary: dict, tasks, path: Path) -> Path | None:
+    """Bar chart of row 1 (AUROC per task and progress model, 95% CI) and row 2 (success of BC / filtered BC)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from torchrl_grrl.io import savefig_atomic
+    from benchmarks.dmc.rows import PROGRESS_MODELS
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 3.8))
+    x = np.arange(len(tasks))
+    for j, (ax, series) in enumerate(((ax1, [(m, lambda s, m=m: s["auroc"][m]) for m in PROGRESS_MODELS]),
+                                      (ax2, [("BC", lambda s: s["bc_success"]),
+                                             ("filtered BC", lambda s: s["filtered_success"])]))):
+        width = 0.8 / len(series)
+        for i, (label, get) in enumerate(series):
+            stats = [get(summary[t]) for t in tasks]
+            mean = [np.nan if st is None else st["mean"] for st in stats]
+            err = [0.0 if st is None or st["ci95"] is None else st["ci95"] for st in stats]
+            ax.bar(x + (i - (len(series) - 1) / 2) * width, mean, width, yerr=err, capsize=3, label=label)
+        ax.set_xticks(x, tasks, rotation=20, ha="right", fontsize=8)
+        ax.set_ylim(0, 1)
+        ax.legend(fontsize=8)
+    ax1.set_title("row 1: filter AUROC vs failed-attempt labels")
+    ax2.set_title("row 2: success")
+    fig.tight_layout()
+    savefig_atomic(fig, path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def main(argv=None) -> int:
     args = parse(argv)
     try:
@@ -232,6 +264,8 @@ def main(argv=None) -> int:
             results.setdefault(task, {}).setdefault(row, {})[seed] = record["result"]
     wall = time.time() - t0
     headline, summary, md = summarise(results, tasks, seeds, args.budget, wall)
+    plot(summary, tasks, out / "rows_1_2.png")
+    md += "\n![rows 1 and 2](rows_1_2.png)\n"
     write_text_atomic(out / "results.md", md + "\n")
     write_json_atomic(out / "results.json", {"headline": headline, "summary": summary, "wall_s": wall})
     print(md)
