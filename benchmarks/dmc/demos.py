@@ -141,6 +141,11 @@ def build_dataset(spec: TaskSpec, root: str | Path, *, num_demos: int, seed: int
     an existing complete dataset at ``root`` is reopened instead (the data are a function of the seed)."""
     root = Path(root)
     if (root / "manifest.json").is_file():
-        return TrajectoryDataset(root)
+        ds = TrajectoryDataset(root)
+        have = sum(m.source == "teleop" for m in ds.metadata)
+        if have != num_demos or ds.env_id != f"dm_control/{spec.name}":
+            raise ValueError(f"{root} holds {have} demonstrations of {ds.env_id!r}, not {num_demos} of "
+                             f"'dm_control/{spec.name}'; delete it or use another directory")
+        return ds
     trajs, metas = zip(*(demonstrate(spec, seed * 100003 + i, noise) for i in range(num_demos)))
     return TrajectoryDataset.create(root, list(trajs), list(metas), env_id=f"dm_control/{spec.name}")

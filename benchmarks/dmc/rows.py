@@ -90,7 +90,8 @@ BUDGETS = {
 
 def dataset_for(spec: TaskSpec, budget: Budget, seed: int, root: Path) -> TrajectoryDataset:
     """The (task, seed) demonstrations plus their hindsight failures, generated once under ``root``."""
-    path = root / spec.name / f"seed{seed}" / "demos"
+    # the path names everything the data depend on, so a cache never serves another budget's data
+    path = root / spec.name / f"seed{seed}" / f"demos{budget.num_demos}"
     ds = build_dataset(spec, path, num_demos=budget.num_demos, seed=seed)
     if not any(m.source == "hindsight" for m in ds.metadata):
         add_hindsight_failures(ds)
@@ -197,7 +198,7 @@ def row_filter(spec: TaskSpec, budget: Budget, seed: int, root: Path, progress=N
     ret = discounted_return(data["next", "reward"].reshape(1, -1), data["next", "done"].reshape(1, -1),
                             spec.gamma).reshape(-1)
     teleop = _teleop_rows(ds)
-    out = {"steps": {}, "auroc": {}, "f1": {}, "precision": {}, "recall": {}, "spearman": {}, "overestimation": {}}
+    out = {"auroc": {}, "f1": {}, "precision": {}, "recall": {}, "spearman": {}, "overestimation": {}}
     for name, (net, support, value_key) in models.items():
         scorer = ProgressScorer(net, chunk_size=budget.chunk, support=support).set_keys(value=value_key)
         rho = scorer(ds, key=f"progress_{name}")

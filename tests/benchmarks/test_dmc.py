@@ -145,3 +145,14 @@ def test_tiny_end_to_end_writes_the_schema_and_resumes(tmp_path):
     assert again.returncode == 0
     assert json.loads(again.stdout.strip().splitlines()[-1]) == line
     assert stamp == {f: (tmp_path / "r" / f).stat().st_mtime_ns for f in files}
+
+
+def test_a_cached_dataset_of_another_size_is_refused(tmp_path):
+    from benchmarks.dmc.demos import build_dataset
+
+    spec = TASKS["reacher-easy"]
+    ds = build_dataset(spec, tmp_path / "d", num_demos=2, seed=0)
+    assert ds.num_trajectories == 2 and all(m.labels_known for m in ds.metadata)
+    assert build_dataset(spec, tmp_path / "d", num_demos=2, seed=0).num_trajectories == 2  # reopened
+    with pytest.raises(ValueError, match="holds 2 demonstrations"):
+        build_dataset(spec, tmp_path / "d", num_demos=3, seed=0)
