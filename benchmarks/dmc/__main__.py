@@ -25,7 +25,7 @@ import numpy as np
 
 from benchmarks.dmc.tasks import TASKS
 
-ROWS = ("filter", "bc", "mirror", "dropin")
+ROWS = ("filter", "bc", "mirror", "dropin", "qchunk")
 BUDGET_NAMES = ("small", "full", "tiny")  # tiny: a seconds-long smoke of the schema (tests)
 
 
@@ -125,6 +125,8 @@ def summarise(results: dict, tasks, seeds: int, budget: str, wall_s: float) -> t
         for k in ("torchrl_td3bc_success", "categorical_h1_success", "categorical_minus_torchrl",
                   "torchrl_td3bc_ms_per_update", "categorical_h1_ms_per_update"):
             s[k] = per_seed(task, "dropin", lambda r, k=k: r[k])
+        for k in ("h1_success", "chunked_success", "chunked_minus_h1"):
+            s[k] = per_seed(task, "qchunk", lambda r, k=k: r[k])
 
     def mean(stat):
         return None if stat is None else round(stat["mean"], 4)
@@ -176,7 +178,13 @@ def summarise(results: dict, tasks, seeds: int, budget: str, wall_s: float) -> t
         lines.append(f"| {t} | {_fmt(s['torchrl_td3bc_success'], True)} | {_fmt(s['categorical_h1_success'], True)} | "
                      f"{_fmt(s['categorical_minus_torchrl'], True)} | {_fmt(s['torchrl_td3bc_ms_per_update'])} | "
                      f"{_fmt(s['categorical_h1_ms_per_update'])} |")
-    lines += ["", "Q-chunking H > 1 vs H = 1 on the sparse long-horizon tasks: not run (not implemented yet).", ""]
+    lines += ["", "Offline Q-chunking (CategoricalTD3BCLoss, TD3+BC actor) with H > 1 vs H = 1 (success %):", "",
+              "| task | H = 1 | H > 1 | difference |", "|---|---|---|---|"]
+    for t in tasks:
+        s = summary[t]
+        lines.append(f"| {t} | {_fmt(s['h1_success'], True)} | {_fmt(s['chunked_success'], True)} | "
+                     f"{_fmt(s['chunked_minus_h1'], True)} |")
+    lines.append("")
     return headline, summary, "\n".join(lines)
 
 
@@ -235,7 +243,7 @@ def main(argv=None) -> int:
     cache = Path(args.cache) if args.cache else Path.home() / ".cache" / "torchrl-grrl" / "benchmarks-dmc" / "data"
     cache = cache / args.budget
     out.mkdir(parents=True, exist_ok=True)
-    fns = {"filter": R.row_filter, "bc": R.row_bc, "mirror": R.row_mirror, "dropin": R.row_dropin}
+    fns = {"filter": R.row_filter, "bc": R.row_bc, "mirror": R.row_mirror, "dropin": R.row_dropin, "qchunk": R.row_qchunk}
     jobs = [(t, r, s) for t in tasks for s in range(seeds) for r in rows
             if not (r == "mirror" and not R.has_mirror(t))]
     from tqdm.auto import tqdm

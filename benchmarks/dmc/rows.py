@@ -46,7 +46,7 @@ from torchrl_grrl.value import CategoricalSupport
 from benchmarks.dmc.demos import build_dataset
 from benchmarks.dmc.tasks import flat_obs, make_env, symmetry, TASKS, TaskSpec
 
-__all__ = ["Budget", "BUDGETS", "row_filter", "row_bc", "row_mirror", "row_dropin", "dataset_for", "evaluate"]
+__all__ = ["Budget", "BUDGETS", "row_filter", "row_bc", "row_mirror", "row_dropin", "row_qchunk", "dataset_for", "evaluate"]
 
 PROGRESS_MODELS = ("distributional", "scalar", "regression")
 
@@ -127,7 +127,7 @@ _COLUMNS = ["observation", "action", "episode", ("next", "observation"), ("next"
             ("next", "terminated"), ("next", "truncated")]
 
 
-def _train_distributional(spec, ds, budget, progress=None):
+def _train_distributional(spec, ds, budget, progress=None, return_loss=False):
     model = _model(spec, ds, budget)
     low, high = torch.full((model.action_dim,), -1.0), torch.full((model.action_dim,), 1.0)
     loss = CategoricalTD3BCLoss(model.actor_network(), model.qvalue_networks(), num_atoms=model.num_atoms,
@@ -148,6 +148,8 @@ def _train_distributional(spec, ds, budget, progress=None):
         updater.step()
         if progress is not None:
             progress.update(1)
+    if return_loss:
+        return loss, model
     return load_trained_qvalue(loss, model.qvalue_network(0)), model
 
 
@@ -255,10 +257,12 @@ EVAL_SEED = 10_000_019  # evaluation episodes never share a seed with a demonstr
 
 
 @torch.no_grad()
-def evaluate(spec: TaskSpec, model: MLPChunkModel, *, episodes: int, execute: int, seed: int = 0) -> float:
-    """Success rate of the flow policy (ε = 0) over ``episodes`` suite episodes run in lockstep, re-planning
-    every ``execute`` steps (receding horizon); the episode seeds depend only on ``seed``."""
-    policy = flow_policy(model, noise="zero")
+def evaluate(spec: TaskSpec, model: MLPChunkModel, *, episodes: int, execute: int, seed: int = 0,
+             policy=None) -> float:
+    """Success rate of the flow policy (ε = 0; or ``policy``, any module of the model's keys writing the
+    chunk) over ``episodes`` suite episodes run in lockstep, re-planning every ``execute`` steps (receding
+    horizon); the episode seeds depend only on ``seed``."""
+    policy = flow_policy(model, noise="zero") if policy is None else policy
     envs = [make_env(spec, EVAL_SEED + 1000 * seed + i) for i in range(episodes)]
     obs = []
     for env in envs:
@@ -338,7 +342,8 @@ def has_mirror(task: str) -> bool:
 def row_steps(row: str, budget: Budget) -> int:
     """Gradient steps a row takes (for the progress bar)."""
     return {"filter": 3 * budget.critic_steps, "bc": 2 * budget.bc_steps,
-            "mirror": 2 * len(MIRROR_FRACTIONS) * budget.bc_steps, "dropin": 2 * budget.critic_steps}[row]
+            "mirror": 2 * len(MIRROR_FRACTIONS) * budget.bc_steps, "dropin": 2 * budget.critic_steps,
+            "qchunk": 2 * budget.critic_steps}[row]
 
 
 def budget_json(budget: Budget) -> dict:
@@ -463,4 +468,24 @@ def row_dropin(spec: TaskSpec, budget: Budget, seed: int, root: Path, progress=N
         key = ("vla_action", "chunk") if categorical else "action"
         out[f"{name}_success"] = _evaluate_actor(spec, actor, key, episodes=budget.eval_episodes, seed=seed)
     out["categorical_minus_torchrl"] = out["categorical_h1_success"] - out["torchrl_td3bc_success"]
+    return out
+
+
+def row_qchunk(spec: TaskSpec, budget: Budget, seed: int, root: Path, progress=None) -> dict:
+    """Row 5, second part, on one seed: offline Q-chunking (``CategoricalTD3BCLoss`` with H = ``budget.chunk``)
+    vs H = 1, the same networks, data and gradient steps; success of each trained TD3+BC actor (receding
+    horizon over its chunk, ``min(H, execute)`` actions per decision)."""
+    import dataclasses
+
+    ds = dataset_for(spec, budget, seed, root)
+    out = {}
+    for H in (1, budget.chunk):
+        torch.manual_seed(seed)
+        b = dataclasses.replace(budget, chunk=H)
+        loss, model = _train_distributional(spec, ds, b, progress, return_loss=True)
+        with loss.actor_network_params.to_module(loss.actor_network):
+            out[f"h{H}_success"] = evaluate(spec, model, episodes=budget.eval_episodes,
+                                            execute=min(H, budget.execute), seed=seed, policy=loss.actor_network)
+    out["chunk"], out["chunked_success"] = budget.chunk, out[f"h{budget.chunk}_success"]
+    out["chunked_minus_h1"] = out["chunked_success"] - out["h1_success"]
     return out

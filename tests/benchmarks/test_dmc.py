@@ -138,7 +138,7 @@ def test_tiny_end_to_end_writes_the_schema_and_resumes(tmp_path):
     assert "Steering: not run" in md
     files = sorted(p.relative_to(tmp_path / "r").as_posix() for p in (tmp_path / "r").rglob("seed*.json"))
     assert files == ["reacher-easy/bc/seed0.json", "reacher-easy/dropin/seed0.json", "reacher-easy/filter/seed0.json",
-                     "reacher-easy/mirror/seed0.json"]
+                     "reacher-easy/mirror/seed0.json", "reacher-easy/qchunk/seed0.json"]
     # a rerun reuses every per-seed result (resumable) and reports the same numbers
     stamp = {f: (tmp_path / "r" / f).stat().st_mtime_ns for f in files}
     again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
