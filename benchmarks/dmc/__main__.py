@@ -44,6 +44,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--results", default=None, help="directory of the per-seed results and the summary")
     p.add_argument("--docs", action="store_true", help="write the results under docs/benchmarks/dmc/<budget>")
     p.add_argument("--cache", default=None, help="where the generated datasets go (default: ~/.cache/torchrl-grrl/benchmarks-dmc)")
+    p.add_argument("--jobs", type=int, default=1, help="(task, seed) units run in parallel processes (one thread each)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p.parse_args(argv)
 
@@ -74,6 +75,8 @@ def validate(args) -> tuple[list[str], list[str], int]:
     seeds = BUDGETS[args.budget].seeds if args.seeds is None else args.seeds
     if seeds < 1:
         raise InputError(f"--seeds must be at least 1, got {seeds}")
+    if args.jobs < 1:
+        raise InputError(f"--jobs must be at least 1, got {args.jobs}")
     return tasks, [r for r in ROWS if r in rows], seeds
 
 
@@ -227,12 +230,9 @@ def main(argv=None) -> int:
     except InputError as err:
         print(f"benchmarks.dmc: error: {err}", file=sys.stderr)
         return 2
-    import torch
-
     from torchrl_grrl.io import write_json_atomic, write_text_atomic
     from benchmarks.dmc import rows as R
 
-    torch.set_num_threads(1)  # small MLPs: one thread per process beats oversubscribed cores
     budget = R.BUDGETS[args.budget]
     if args.docs:
         out = Path(__file__).resolve().parents[2] / "docs" / "benchmarks" / "dmc" / args.budget
@@ -243,33 +243,46 @@ def main(argv=None) -> int:
     cache = Path(args.cache) if args.cache else Path.home() / ".cache" / "torchrl-grrl" / "benchmarks-dmc" / "data"
     cache = cache / args.budget
     out.mkdir(parents=True, exist_ok=True)
-    fns = {"filter": R.row_filter, "bc": R.row_bc, "mirror": R.row_mirror, "dropin": R.row_dropin, "qchunk": R.row_qchunk}
     jobs = [(t, r, s) for t in tasks for s in range(seeds) for r in rows
             if not (r == "mirror" and not R.has_mirror(t))]
+    for task, row, seed in jobs:  # a result of another budget configuration stops the run before any work
+        path = out / task / row / f"seed{seed}.json"
+        if path.is_file() and json.loads(path.read_text()).get("budget_config") != R.budget_json(budget):
+            print(f"benchmarks.dmc: error: {path} was made with another budget configuration; "
+                  "delete it or use another --results directory", file=sys.stderr)
+            return 2
+    units = {}
+    for task, row, seed in jobs:  # one unit = the rows of one (task, seed), in order (row 1 feeds 2 and 3)
+        units.setdefault((task, seed), []).append(row)
     from tqdm.auto import tqdm
 
     t0 = time.time()
     results: dict = {}
     total = sum(R.row_steps(r, budget) for _, r, _ in jobs)
     with tqdm(total=total, desc="dmc benchmark", unit="step", disable=args.no_progress, dynamic_ncols=True) as bar:
-        for task, row, seed in jobs:
-            path = out / task / row / f"seed{seed}.json"
-            bar.set_postfix_str(f"{task} {row} seed {seed}")
-            if path.is_file():
-                record = json.loads(path.read_text())
-                if record.get("budget_config") != R.budget_json(budget):
-                    print(f"benchmarks.dmc: error: {path} was made with another budget configuration; "
-                          "delete it or use another --results directory", file=sys.stderr)
-                    return 2
-                bar.update(R.row_steps(row, budget))
-            else:
-                start = time.time()
-                res = fns[row](R.TASKS[task], budget, seed, cache, progress=bar)
-                record = {"task": task, "row": row, "seed": seed, "budget": args.budget,
-                          "budget_config": R.budget_json(budget), "wall_s": time.time() - start, "result": res}
-                path.parent.mkdir(parents=True, exist_ok=True)
-                write_json_atomic(path, record)
-            results.setdefault(task, {}).setdefault(row, {})[seed] = record["result"]
+        if args.jobs == 1:
+            done = (((task, seed), R.run_unit(task, seed, unit_rows, args.budget, out, cache, bar))
+                    for (task, seed), unit_rows in units.items())
+        else:
+            import multiprocessing
+            from concurrent.futures import as_completed, ProcessPoolExecutor
+
+            pool = ProcessPoolExecutor(max_workers=args.jobs, mp_context=multiprocessing.get_context("spawn"))
+            futures = {pool.submit(R.run_unit, task, seed, unit_rows, args.budget, out, cache, None): (task, seed)
+                       for (task, seed), unit_rows in units.items()}
+
+            def finished():
+                for fut in as_completed(futures):
+                    task, seed = futures[fut]
+                    bar.update(sum(R.row_steps(r, budget) for r in units[(task, seed)]))
+                    bar.set_postfix_str(f"{task} seed {seed} done")
+                    yield (task, seed), fut.result()
+                pool.shutdown()
+
+            done = finished()
+        for (task, seed), unit_results in done:
+            for row, res in unit_results.items():
+                results.setdefault(task, {}).setdefault(row, {})[seed] = res
     wall = time.time() - t0
     headline, summary, md = summarise(results, tasks, seeds, args.budget, wall)
     plot(summary, tasks, out / "rows_1_2.png")

@@ -20,6 +20,7 @@
 """
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -36,6 +37,7 @@ from torchrl.objectives import SoftUpdate
 from torchrl_grrl.data import (add_hindsight_failures, discounted_return, FilteredChunkSampler, filter_dataset,
                                MarkSliceEnds, MirrorTransform, ProgressScorer, TrajectoryDataset)
 from torchrl_grrl.data.filter_quality import filter_report
+from torchrl_grrl.io import write_json_atomic
 from torchrl_grrl.data.progress_baselines import chunk_transitions, fit_regression_progress, make_scalar_td3bc_loss
 from torchrl_grrl.modules import MLPChunkModel
 from torchrl_grrl.modules.family import flow_policy
@@ -46,7 +48,7 @@ from torchrl_grrl.value import CategoricalSupport
 from benchmarks.dmc.demos import build_dataset
 from benchmarks.dmc.tasks import flat_obs, make_env, symmetry, TASKS, TaskSpec
 
-__all__ = ["Budget", "BUDGETS", "row_filter", "row_bc", "row_mirror", "row_dropin", "row_qchunk", "dataset_for", "evaluate"]
+__all__ = ["Budget", "BUDGETS", "row_filter", "row_bc", "row_mirror", "row_dropin", "row_qchunk", "run_unit", "dataset_for", "evaluate"]
 
 PROGRESS_MODELS = ("distributional", "scalar", "regression")
 
@@ -489,3 +491,28 @@ def row_qchunk(spec: TaskSpec, budget: Budget, seed: int, root: Path, progress=N
     out["chunk"], out["chunked_success"] = budget.chunk, out[f"h{budget.chunk}_success"]
     out["chunked_minus_h1"] = out["chunked_success"] - out["h1_success"]
     return out
+
+
+def run_unit(task: str, seed: int, rows: list[str], budget_name: str, out: Path, cache: Path, bar=None) -> dict:
+    """Run (or reuse) the rows of one (task, seed); every result file is written atomically as it is done."""
+    torch.set_num_threads(1)  # small MLPs: one thread per process beats oversubscribed cores
+    budget = BUDGETS[budget_name]
+    fns = {"filter": row_filter, "bc": row_bc, "mirror": row_mirror, "dropin": row_dropin, "qchunk": row_qchunk}
+    results = {}
+    for row in rows:
+        path = out / task / row / f"seed{seed}.json"
+        if bar is not None:
+            bar.set_postfix_str(f"{task} {row} seed {seed}")
+        if path.is_file():
+            record = json.loads(path.read_text())
+            if bar is not None:
+                bar.update(row_steps(row, budget))
+        else:
+            start = time.time()
+            res = fns[row](TASKS[task], budget, seed, cache, progress=bar)
+            record = {"task": task, "row": row, "seed": seed, "budget": budget_name,
+                      "budget_config": budget_json(budget), "wall_s": time.time() - start, "result": res}
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(path, record)
+        results[row] = record["result"]
+    return results

@@ -113,6 +113,7 @@ def test_mirror_transform_on_demos_is_an_involution(name):
     (["--budget", "small", "--seeds", "0"], "--seeds must be at least 1, got 0"),
     (["--budget", "small", "--tasks", "point_mass-hard", "--rows", "mirror"], "does not publish"),
     (["--budget", "small", "--rows", "steer"], "unknown row 'steer'"),
+    (["--budget", "small", "--jobs", "0"], "--jobs must be at least 1, got 0"),
 ])
 def test_cli_rejects_bad_input_in_one_line(argv, message, capsys, tmp_path):
     assert cli_main([*argv, "--results", str(tmp_path / "r"), "--cache", str(tmp_path / "c")]) == 2
@@ -156,3 +157,17 @@ def test_a_cached_dataset_of_another_size_is_refused(tmp_path):
     assert build_dataset(spec, tmp_path / "d", num_demos=2, seed=0).num_trajectories == 2  # reopened
     with pytest.raises(ValueError, match="holds 2 demonstrations"):
         build_dataset(spec, tmp_path / "d", num_demos=3, seed=0)
+
+
+def test_parallel_jobs_reproduce_the_sequential_run(tmp_path):
+    def run(name, jobs):
+        cmd = [sys.executable, "-m", "benchmarks.dmc", "--budget", "tiny", "--tasks", "reacher-easy,point_mass-hard",
+               "--rows", "filter", "--jobs", str(jobs), "--results", str(tmp_path / name),
+               "--cache", str(tmp_path / f"cache-{name}"), "--no-progress"]
+        out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, out.stderr[-2000:]
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    sequential, parallel = run("seq", 1), run("par", 2)
+    assert parallel == sequential
+    assert sequential["bc_success"] == {"reacher-easy": None, "point_mass-hard": None}  # row 2 not asked: null
