@@ -159,6 +159,7 @@ def test_a_cached_dataset_of_another_size_is_refused(tmp_path):
         build_dataset(spec, tmp_path / "d", num_demos=3, seed=0)
 
 
+@pytest.mark.slow
 def test_parallel_jobs_reproduce_the_sequential_run(tmp_path):
     def run(name, jobs):
         cmd = [sys.executable, "-m", "benchmarks.dmc", "--budget", "tiny", "--tasks", "reacher-easy,point_mass-hard",
