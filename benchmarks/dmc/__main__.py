@@ -103,7 +103,8 @@ def _fmt(stat, pct=False) -> str:
     return m + (f" ± {k * stat['ci95']:.0f}" if pct else f" ± {stat['ci95']:.3f}")
 
 
-def summarise(results: dict, tasks, seeds: int, budget: str, wall_s: float) -> tuple[dict, dict, str]:
+def summarise(results: dict, tasks, seeds: int, budget: str, wall_s: float,
+              compute_s: float | None = None) -> tuple[dict, dict, str]:
     """``(headline JSON, full summary, markdown)`` from ``results[task][row][seed]``."""
     from benchmarks.dmc.rows import MIRROR_FRACTIONS, PROGRESS_MODELS
 
@@ -146,7 +147,9 @@ def summarise(results: dict, tasks, seeds: int, budget: str, wall_s: float) -> t
         "budget": budget,
     }
     lines = [f"# dm-control component benchmarks (`--budget {budget}`, {seeds} seed(s))", "",
-             f"Mean ± 95% CI (Student t over seeds). Wall time of this invocation: {wall_s / 60:.1f} min.", "",
+             f"Mean ± 95% CI (Student t over seeds). Wall time of this invocation: {wall_s / 60:.1f} min"
+             + ("" if compute_s is None else f"; sum of the per-(task, row, seed) wall times of the results "
+                f"(resumed ones included): {compute_s / 60:.1f} min") + ".", "",
              "## 1. Progress / filter quality (δ-drop filter vs failed-attempt labels)", "",
              "| task | demo success | AUROC dist. | AUROC scalar | AUROC regr. | F1 dist. | F1 scalar | F1 regr. "
              "| ρ Spearman dist. | scalar | regr. | over-est. dist. | over-est. scalar |",
@@ -280,15 +283,18 @@ def main(argv=None) -> int:
                 pool.shutdown()
 
             done = finished()
-        for (task, seed), unit_results in done:
-            for row, res in unit_results.items():
-                results.setdefault(task, {}).setdefault(row, {})[seed] = res
+        compute_s = 0.0
+        for (task, seed), records in done:
+            for row, record in records.items():
+                results.setdefault(task, {}).setdefault(row, {})[seed] = record["result"]
+                compute_s += record["wall_s"]
     wall = time.time() - t0
-    headline, summary, md = summarise(results, tasks, seeds, args.budget, wall)
+    headline, summary, md = summarise(results, tasks, seeds, args.budget, wall, compute_s)
     plot(summary, tasks, out / "rows_1_2.png")
     md += "\n![rows 1 and 2](rows_1_2.png)\n"
     write_text_atomic(out / "results.md", md + "\n")
-    write_json_atomic(out / "results.json", {"headline": headline, "summary": summary, "wall_s": wall})
+    write_json_atomic(out / "results.json", {"headline": headline, "summary": summary, "wall_s": wall,
+                                             "compute_s": compute_s})
     print(md)
     print(json.dumps(headline))
     return 0

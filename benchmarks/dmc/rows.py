@@ -494,7 +494,8 @@ def row_qchunk(spec: TaskSpec, budget: Budget, seed: int, root: Path, progress=N
 
 
 def run_unit(task: str, seed: int, rows: list[str], budget_name: str, out: Path, cache: Path, bar=None) -> dict:
-    """Run (or reuse) the rows of one (task, seed); every result file is written atomically as it is done."""
+    """Run (or reuse) the rows of one (task, seed); every result file is written atomically as it is done.
+    Returns ``{row: record}`` (the file's content: ``result``, ``wall_s``, the budget)."""
     torch.set_num_threads(1)  # small MLPs: one thread per process beats oversubscribed cores
     budget = BUDGETS[budget_name]
     fns = {"filter": row_filter, "bc": row_bc, "mirror": row_mirror, "dropin": row_dropin, "qchunk": row_qchunk}
@@ -514,5 +515,5 @@ def run_unit(task: str, seed: int, rows: list[str], budget_name: str, out: Path,
                       "budget_config": budget_json(budget), "wall_s": time.time() - start, "result": res}
             path.parent.mkdir(parents=True, exist_ok=True)
             write_json_atomic(path, record)
-        results[row] = record["result"]
+        results[row] = record
     return results
