@@ -40,7 +40,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--tasks", default=None, help=f"comma-separated subset of: {', '.join(TASKS)} (default: all)")
     p.add_argument("--seeds", type=int, default=None, help="seeds per task (default: the budget's)")
     p.add_argument("--rows", default=None, help=f"comma-separated subset of: {', '.join(ROWS)} (default: all; "
-                   "'mirror' only on tasks with a mirror map unless asked for explicitly)")
+                   "'mirror' skips the tasks without a mirror map unless they are named in --tasks)")
     p.add_argument("--results", default=None, help="directory of the per-seed results and the summary")
     p.add_argument("--docs", action="store_true", help="write the results under docs/benchmarks/dmc/<budget>")
     p.add_argument("--cache", default=None, help="where the generated datasets go (default: ~/.cache/torchrl-grrl/benchmarks-dmc)")
@@ -64,7 +64,8 @@ def validate(args) -> tuple[list[str], list[str], int]:
     bad = [r for r in rows if r not in ROWS]
     if bad or not rows:
         raise InputError(f"unknown row {bad[0] if bad else args.rows!r}; rows: {', '.join(ROWS)}")
-    if explicit_rows and "mirror" in rows:
+    # asked of a named task without a mirror map: an error; over the default task list the row skips them
+    if explicit_rows and args.tasks is not None and "mirror" in rows:
         no_mirror = [t for t in tasks if not TASKS[t].has_mirror]
         if no_mirror:
             raise InputError(f"the mirror row needs a mirror map, which task {no_mirror[0]!r} does not publish")

@@ -172,3 +172,10 @@ def test_parallel_jobs_reproduce_the_sequential_run(tmp_path):
     sequential, parallel = run("seq", 1), run("par", 2)
     assert parallel == sequential
     assert sequential["bc_success"] == {"reacher-easy": None, "point_mass-hard": None}  # row 2 not asked: null
+
+
+def test_mirror_row_over_the_default_tasks_skips_those_without_a_map():
+    from benchmarks.dmc.__main__ import parse, validate
+
+    tasks, rows, seeds = validate(parse(["--budget", "small", "--rows", "mirror"]))
+    assert rows == ["filter", "mirror"] and seeds == 3 and "point_mass-hard" in tasks
