@@ -179,3 +179,18 @@ def test_mirror_row_over_the_default_tasks_skips_those_without_a_map():
 
     tasks, rows, seeds = validate(parse(["--budget", "small", "--rows", "mirror"]))
     assert rows == ["filter", "mirror"] and seeds == 3 and "point_mass-hard" in tasks
+
+
+def test_the_benchmark_imports_only_the_library_and_public_packages():
+    import ast
+
+    allowed = {"torchrl_grrl", "torchrl", "tensordict", "dm_control", "mujoco", "gymnasium", "numpy", "torch",
+               "scipy", "matplotlib", "tqdm", "benchmarks", "__future__"}
+    stdlib = set(sys.stdlib_module_names)
+    for path in (ROOT / "benchmarks" / "dmc").glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module] if isinstance(node, ast.ImportFrom) and node.level == 0 else [])
+            for name in names:
+                top = name.split(".")[0]
+                assert top in allowed or top in stdlib, f"{path.name} imports {name}"
