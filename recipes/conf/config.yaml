@@ -38,12 +38,18 @@ train_progress:
   alpha: 0.05           # TD3+BC alpha: weight of the Q term against the BC term
   policy_noise: 0.01    # std of the target-policy smoothing noise (raw action units: m, rad)
   noise_clip: 0.02      # clip of that noise
-  baseline_steps: 400   # gradient steps of each ablation baseline (scalar TD3+BC, regression); 0 skips them
+  bootstrap: data       # critic target's next chunk: data (SARSA: the dataset's own next chunk) | actor (the paper's TD3+BC: target actor)
+  target_ensemble: mean # how the bootstrap reduces the critic ensemble: mean (mixture of the members) | min (lowest-mean member, the paper's)
+  hindsight_weight: 1.0 # loss weight of a hindsight failure's step against a demo's step (every step weighs the same at 1)
+  baseline_steps: null  # gradient steps of each ablation baseline (scalar TD3+BC, regression); null: = steps (equal budget); 0 skips them
+  heldout_demos: 10     # successful demos left out of training for the progress check (at most half the successful ones)
+  mae_threshold: 0.05   # the check passes when mean |ρ_t - γ^(T-1-t)| over those demos' steps is at most this
   checkpoint_every: 500 # steps between checkpoints
 
 filter:
   delta: 0.05           # δ: a sample is suboptimal when progress drops by more than this within its chunk window
   label_horizon: 10     # ground-truth labels are dilated over this many steps for the quality table
+  require_progress_check: true  # refuse to filter when the critic failed train_progress's held-out check (false: filter anyway)
 
 train_policy:
   variants: [all, filtered, filtered_mirror]  # the paper's three offline rows (any subset, in this order)

@@ -26,6 +26,9 @@ CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 STAGES = ("collect_demos", "train_progress", "filter", "train_policy", "evaluate", "warmup", "steer", "report")
 VARIANTS = ("all", "filtered", "filtered_mirror")
 LOGGERS = ("csv", "tensorboard", "wandb")
+#: ``CategoricalTD3BCLoss``'s choices (kept here so that validating a config imports no torch)
+BOOTSTRAPS = ("actor", "data")
+TARGET_ENSEMBLES = ("min", "mean")
 
 
 class ConfigError(ValueError):
@@ -197,7 +200,12 @@ class TrainProgressSchema:
     alpha: float = num(0.05, 0.0, lo_open=True)
     policy_noise: float = num(0.01, 0.0)
     noise_clip: float = num(0.02, 0.0)
-    baseline_steps: int = num(400, 0)
+    bootstrap: str = choice("data", BOOTSTRAPS)
+    target_ensemble: str = choice("mean", TARGET_ENSEMBLES)
+    hindsight_weight: float = num(1.0, 0.0)
+    baseline_steps: Optional[int] = num(None, 0)
+    heldout_demos: int = num(10, 0)
+    mae_threshold: float = num(0.05, 0.0, 1.0, lo_open=True)
     checkpoint_every: int = num(500, 1)
 
 
@@ -205,6 +213,7 @@ class TrainProgressSchema:
 class FilterSchema:
     delta: float = num(0.05, 0.0)
     label_horizon: int = num(10, 1)
+    require_progress_check: bool = True
 
 
 @dataclass

@@ -7,6 +7,7 @@ TINY = [
     "train_progress.steps=30",
     "train_progress.baseline_steps=20",
     "train_progress.checkpoint_every=10",
+    "filter.require_progress_check=false",  # a 30-step critic cannot pass the held-out check
     "train_progress.batch_slices=4",
     "train_policy.steps=20",
     "train_policy.batch_size=32",

@@ -83,6 +83,7 @@ def filter_report(
     *,
     drop_key: NestedKey = "progress_drop",
     mask_key: NestedKey = "suboptimal",
+    label_key: NestedKey = LABEL_KEY,
     label_horizon: int = 1,
     exclude_sources: tuple[str, ...] = ("hindsight",),
 ) -> dict[str, float]:
@@ -93,6 +94,11 @@ def filter_report(
             annotations of :func:`~torchrl_grrl.data.progress.filter_dataset`.
 
     Keyword Args:
+        label_key (NestedKey): the per-step bool ground-truth column the filter
+            is compared with (a data column or an annotation), e.g. every
+            suboptimal step (the default, ``"suboptimal_label"``) or only some
+            kind of mistake. Which trajectories count is still decided by
+            their metadata's ``labels_known``.
         label_horizon (int): dilate the labels by ``H`` (see
             :func:`dilate_labels`); ``1`` compares step to step.
         exclude_sources (tuple of str): trajectory sources left out; by
@@ -109,7 +115,17 @@ def filter_report(
         raise ValueError("filter_report: no trajectory of the dataset has ground-truth labels.")
     data = dataset.data
     episode = data.get(EPISODE_KEY).clone()
-    label = data.get(LABEL_KEY).clone()
+    label = data.get(label_key, None)
+    if label is None:
+        raise KeyError(
+            f"filter_report: the dataset at {str(dataset.root)!r} has no label column {label_key!r} "
+            "(neither a data column nor an annotation)."
+        )
+    label = label.clone().reshape(episode.shape[0], -1)
+    if label.shape[1] != 1:
+        raise ValueError(f"filter_report: {label_key!r} must hold one label per step, got shape "
+                         f"{tuple(data.get(label_key).shape)}.")
+    label = label[:, 0].bool()
     if label_horizon > 1:
         label = dilate_labels(label, episode, label_horizon)
     rows = known[episode]

@@ -41,6 +41,7 @@ from torchrl_grrl.value import CategoricalSupport
 __all__ = [
     "progress_from_logits",
     "ProgressScorer",
+    "progress_mc_error",
     "window_max_drop",
     "suboptimal_mask",
     "filter_dataset",
@@ -263,6 +264,67 @@ class ProgressScorer:
     def __call__(self, dataset: TrajectoryDataset, *, key: NestedKey = PROGRESS_KEY) -> torch.Tensor:
         """Score the whole dataset and store ``ρ`` as the annotation ``key`` (atomically)."""
         return dataset.write_annotation(key, self.iter_scores(dataset), dtype=torch.float32)
+
+
+def progress_mc_error(
+    scorer: ProgressScorer,
+    dataset: TrajectoryDataset,
+    trajectories,
+    *,
+    gamma: float,
+    reward_key: NestedKey = ("next", "reward"),
+    done_key: NestedKey = ("next", "done"),
+) -> dict[str, Any]:
+    r"""How far ``ρ`` is from the discounted Monte-Carlo return on the given trajectories.
+
+    Per step ``t`` of each trajectory the target is the Monte-Carlo return
+    ``G_t = r_t + γ (1 - d_t) G_{t+1}``
+    (:func:`~torchrl_grrl.data.hindsight.discounted_return`). With the
+    paper's sparse reward (``r_{T-1} = I(τ)``, 0 elsewhere) that is the
+    discounted success
+
+    .. math::
+
+        G_t = \gamma^{T-1-t}\, \mathbb{I}(\tau), \qquad t = 0..T-1,
+
+    the success discounted from step ``t`` to the terminal step: what a
+    chunk critic's full-chunk head should give for the data's own chunk
+    ``a[t:t+H]`` (the chunk-level reward sums to the same value, so the
+    target is the same whether the critic is step- or chunk-level).
+
+    Args:
+        scorer (ProgressScorer): the progress model (``ρ`` as in the filter).
+        dataset (TrajectoryDataset): the data.
+        trajectories (iterable of int): which trajectories (e.g. held-out
+            successful demonstrations).
+
+    Keyword Args:
+        gamma (float): the critic's discount.
+
+    Returns:
+        ``{"mae": pooled mean |ρ_t - G_t| over every step, "per_trajectory":
+        [mae of each], "max_abs": the largest |ρ_t - G_t|, "steps": n,
+        "trajectories": [the indices]}``; ``mae`` is ``nan`` without steps.
+    """
+    if not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"progress_mc_error: gamma must be in [0, 1], got {gamma}.")
+    from torchrl_grrl.data.hindsight import discounted_return
+
+    indices = [int(i) for i in trajectories]
+    total, steps, worst, per = 0.0, 0, 0.0, []
+    for i in indices:
+        traj = dataset.trajectory(i)
+        T = traj.shape[0]
+        reward = traj.get(reward_key).reshape(T).float()
+        done = traj.get(done_key).reshape(T).bool()
+        target = discounted_return(reward, done, gamma)
+        err = (scorer.score(traj) - target).abs()
+        per.append(float(err.mean()))
+        total += float(err.sum())
+        steps += T
+        worst = max(worst, float(err.max()))
+    return {"mae": total / steps if steps else float("nan"), "per_trajectory": per, "max_abs": worst,
+            "steps": steps, "trajectories": indices}
 
 
 def window_max_drop(rho: torch.Tensor, episode: torch.Tensor, horizon: int) -> torch.Tensor:

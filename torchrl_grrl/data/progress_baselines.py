@@ -58,6 +58,7 @@ def fit_regression_progress(
     batch_size: int = 256,
     lr: float = 1e-3,
     value_key: NestedKey | None = None,
+    rows: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
 ) -> list[float]:
     """Fit a regression progress model by MSE to ``(t+1)/T`` on successful trajectories.
@@ -69,6 +70,9 @@ def fit_regression_progress(
 
     Keyword Args:
         steps, batch_size, lr: the optimisation.
+        rows (Tensor, optional): ``[N]`` bool, the rows that may be trained on
+            (e.g. all but held-out trajectories); intersected with the rows of
+            successful trajectories. All by default.
         generator (torch.Generator, optional): for the row draws.
 
     Returns:
@@ -76,9 +80,16 @@ def fit_regression_progress(
     """
     value_key = unravel_key(value_key) if value_key is not None else model.out_keys[0]
     target, use = regression_targets(dataset)
+    if rows is not None:
+        if rows.shape != use.shape or rows.dtype != torch.bool:
+            raise ValueError(
+                f"fit_regression_progress: rows must be a bool mask of shape {tuple(use.shape)}, "
+                f"got {rows.dtype} {tuple(rows.shape)}."
+            )
+        use = use & rows
     rows = use.nonzero().flatten()
     if rows.numel() == 0:
-        raise ValueError("fit_regression_progress: the dataset has no successful trajectory.")
+        raise ValueError("fit_regression_progress: the dataset has no successful trajectory to train on.")
     data = dataset.data
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     device = next(model.parameters()).device
@@ -149,16 +160,24 @@ def make_scalar_td3bc_loss(
     gamma: float,
     bounds: tuple[float, float] = (-1.0, 1.0),
     alpha: float = 2.5,
+    policy_noise: float = 0.2,
+    noise_clip: float = 0.5,
     chunk_key: NestedKey = ("vla_action", "chunk"),
 ) -> TD3BCLoss:
     """TorchRL's :class:`~torchrl.objectives.TD3BCLoss` on chunk transitions (discount ``γ^H``).
+
+    The paper's scalar comparison: TD3+BC's own target, i.e. it bootstraps on
+    the *target actor's* smoothed chunk at ``s_{t+H}`` and takes the minimum
+    of the two target critics (clipped double-Q). ``policy_noise`` /
+    ``noise_clip`` are that smoothing noise, in the chunk's units (TorchRL's
+    defaults 0.2 / 0.5 assume actions in ``[-1, 1]``).
 
     Args:
         actor (TensorDictModule): writes the chunk at ``chunk_key``.
         critic (TensorDictModule): reads observations and the chunk, writes
             ``"state_action_value"`` ``[*B, 1]``.
     """
-    loss = TD3BCLoss(actor, critic, bounds=bounds, alpha=alpha)
+    loss = TD3BCLoss(actor, critic, bounds=bounds, alpha=alpha, policy_noise=policy_noise, noise_clip=noise_clip)
     loss.set_keys(action=chunk_key)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma ** chunk_size)
     return loss

@@ -17,7 +17,6 @@ collect_demos:
 train_progress:
   steps: 50000          # critic gradient steps
   batch_slices: 32      # slices per batch
-  baseline_steps: 20000 # steps of each ablation baseline
   checkpoint_every: 2000
 train_policy:
   steps: 100000         # flow-BC steps per variant
