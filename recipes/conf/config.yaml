@@ -22,7 +22,7 @@ logger: csv             # TorchRL logger: csv | tensorboard | wandb
 torch_threads: 1        # torch intra-op threads per process (1: leave the cores to the env workers)
 chunk_len: 10           # action-chunk length H (the paper's k); also the filter window
 num_atoms: 51           # atoms of every categorical critic on [0, 1]
-gamma: 0.99             # discount of the progress critic and the online critic
+gamma: 0.998            # discount of the progress critic and the online critic (0.99^300 = 0.05: progress would not reach mid-episode)
 
 collect_demos:
   num_demos: 150        # teleoperated episodes to record
@@ -30,7 +30,7 @@ collect_demos:
   checkpoint_every: 4   # episodes appended to the dataset per atomic write (resume granularity)
 
 train_progress:
-  steps: 3000           # gradient steps of the categorical TD3+BC critic
+  steps: 1500           # gradient steps of the categorical critic (the first mc_warmstart of them Monte-Carlo)
   batch_slices: 8       # slices per batch
   slice_len: 16         # steps per slice (every step is a chunk start)
   lr: 0.001             # Adam learning rate
@@ -40,7 +40,8 @@ train_progress:
   noise_clip: 0.02      # clip of that noise
   bootstrap: data       # critic target's next chunk: data (SARSA: the dataset's own next chunk) | actor (the paper's TD3+BC: target actor)
   target_ensemble: mean # how the bootstrap reduces the critic ensemble: mean (mixture of the members) | min (lowest-mean member, the paper's)
-  hindsight_weight: 1.0 # loss weight of a hindsight failure's step against a demo's step (every step weighs the same at 1)
+  hindsight_weight: 0.1 # loss weight of a hindsight failure's step against a demo's step (every step weighs the same at 1)
+  mc_warmstart: 1500    # of the `steps` updates, the first this many regress the critic on the data's discounted return (Monte-Carlo warm start)
   baseline_steps: null  # gradient steps of each ablation baseline (scalar TD3+BC, regression); null: = steps (equal budget); 0 skips them
   heldout_demos: 10     # successful demos left out of training for the progress check (at most half the successful ones)
   mae_threshold: 0.05   # the check passes when mean |ρ_t - γ^(T-1-t)| over those demos' steps is at most this

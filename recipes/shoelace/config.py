@@ -192,7 +192,7 @@ class CollectDemosSchema:
 
 @dataclass
 class TrainProgressSchema:
-    steps: int = num(3000, 1)
+    steps: int = num(1500, 1)
     batch_slices: int = num(8, 1)
     slice_len: int = num(16, 1)
     lr: float = num(1e-3, 0.0, lo_open=True)
@@ -202,7 +202,8 @@ class TrainProgressSchema:
     noise_clip: float = num(0.02, 0.0)
     bootstrap: str = choice("data", BOOTSTRAPS)
     target_ensemble: str = choice("mean", TARGET_ENSEMBLES)
-    hindsight_weight: float = num(1.0, 0.0)
+    hindsight_weight: float = num(0.1, 0.0)
+    mc_warmstart: int = num(1500, 0)
     baseline_steps: Optional[int] = num(None, 0)
     heldout_demos: int = num(10, 0)
     mae_threshold: float = num(0.05, 0.0, 1.0, lo_open=True)
@@ -286,7 +287,7 @@ class ConfigSchema:
     torch_threads: int = num(1, 1)
     chunk_len: int = num(10, 1)
     num_atoms: int = num(51, 2)
-    gamma: float = num(0.99, 0.0, 1.0, lo_open=True)
+    gamma: float = num(0.998, 0.0, 1.0, lo_open=True)
     env: EnvSchema = field(default_factory=EnvSchema)
     model: Any = None
     task: TaskSchema = field(default_factory=TaskSchema)

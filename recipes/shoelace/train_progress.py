@@ -3,10 +3,14 @@
     python -m recipes.shoelace.train_progress [key=value ...]
 
 Trains :class:`torchrl_grrl.objectives.CategoricalTD3BCLoss` on slices of the demonstration
-dataset (TorchRL ``SliceSampler`` over the storage + ``ActionChunkTransform``) with the target
-``train_progress.bootstrap`` / ``target_ensemble`` choose (``data`` + ``mean`` by default: SARSA
-on the dataset's own next chunk, the members' mixture; ``actor`` + ``min`` is the paper's TD3+BC),
-and, for the filter-quality ablation, the scalar TD3+BC critic and the regression progress model
+dataset (TorchRL ``SliceSampler`` over the storage + ``ActionChunkTransform``): the first
+``train_progress.mc_warmstart`` updates regress every head on the data's own discounted return
+(:meth:`~torchrl_grrl.objectives.CategoricalTD3BCLoss.return_loss`, a Monte-Carlo warm start),
+the others are temporal-difference updates with the target ``bootstrap`` / ``target_ensemble``
+choose (``data`` + ``mean`` by default: SARSA on the dataset's own next chunk, the members'
+mixture; ``actor`` + ``min`` is the paper's TD3+BC). Every step weighs the same in the loss
+(hindsight failures ``hindsight_weight`` times as much, :func:`step_weights`). And, for the
+filter-quality ablation, the scalar TD3+BC critic and the regression progress model
 of :mod:`torchrl_grrl.data.progress_baselines` with the same budget (``steps`` updates of
 ``batch_slices * slice_len`` samples each, unless ``baseline_steps`` says otherwise).
 
@@ -72,13 +76,20 @@ def _leaves(params, exclude=()) -> list:
     return out
 
 
-def _td3_step(loss, opt_q, opt_a, updater, sample, device):
+def _td3_step(loss, opt_q, opt_a, updater, sample, device, warm_start: int = 0):
     from torchrl_grrl.objectives import td3_update_step
 
     # a critic that bootstraps on the data's own next chunk reads no actor: none is trained
     train_actor = getattr(loss, "bootstrap", "actor") == "actor"
 
     def step(i):
+        if i < warm_start:  # Monte-Carlo warm start: the critic regresses on the data's own return
+            loss_mc, _ = loss.return_loss(sample().to(device))
+            opt_q.zero_grad(set_to_none=True)
+            loss_mc.backward()
+            opt_q.step()
+            updater.step()  # the targets follow, so the TD updates start from the warm critic
+            return {"loss_return": loss_mc.detach()}
         # TD3's delayed actor update: the actor steps every other critic step
         metrics = td3_update_step(loss, sample().to(device), opt_q, opt_a if train_actor and i % 2 == 0 else None)
         updater.step()
@@ -109,7 +120,7 @@ def make_critic(cfg, ds, facts, device, train):
     from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
     from torchrl.envs.transforms import ActionChunkTransform
 
-    from torchrl_grrl.data import MarkSliceEnds
+    from torchrl_grrl.data import discounted_return, MarkSliceEnds
     from torchrl_grrl.objectives import CategoricalTD3BCLoss
 
     p = cfg.train_progress
@@ -133,6 +144,10 @@ def make_critic(cfg, ds, facts, device, train):
         data = data.to_tensordict()
     data = data.clone(False)  # a new column can be added (the memory-mapped columns stay where they are)
     data.set(loss.tensor_keys.priority_weight, step_weights(ds, train, float(p.hindsight_weight)))
+    if int(p.mc_warmstart) > 0:  # the data's discounted return from every step, for the warm start
+        ret = discounted_return(ds.data["next", "reward"].clone().reshape(-1).float(),
+                                ds.data["next", "done"].clone().reshape(-1).bool(), float(cfg.gamma))
+        data.set(loss.tensor_keys.return_to_go, ret[train])
     # span=True: slices may overhang an episode's ends, so its last (rewarded) steps are sampled as
     # often as any other (the default start-only sampling under-samples them ~slice_len times)
     rb = TensorDictReplayBuffer(
@@ -179,7 +194,7 @@ def run(cfg) -> dict:
     opt_a = torch.optim.Adam(_leaves(loss.actor_network_params, exclude=q_params), lr=float(p.lr))
     logger = make_logger(cfg, "train_progress")
     last = train_loop(desc="train_progress", steps=int(p.steps),
-                      step_fn=_td3_step(loss, opt_q, opt_a, updater, sample, device),
+                      step_fn=_td3_step(loss, opt_q, opt_a, updater, sample, device, int(p.mc_warmstart)),
                       state={"loss": loss, "opt_q": opt_q, "opt_a": opt_a}, ckpt_path=out / "checkpoint.pt",
                       checkpoint_every=int(p.checkpoint_every), logger=logger, prefix="distributional/")
     load_trained_qvalue(loss, model.qvalue_networks())

@@ -350,3 +350,43 @@ def test_data_bootstrap_needs_episode_ends_and_contiguous_slices():
         loss.target_distribution(shuffled)
     unchecked, _ = table_loss(check_inputs=False)
     unchecked.target_distribution(shuffled)
+
+
+# -- return_loss (Monte-Carlo warm start) --------------------------------------------
+
+
+def test_return_loss_fits_every_valid_head_to_the_datas_return_and_reads_no_target():
+    torch.manual_seed(0)
+    data = make_slices(horizon=H)
+    data["return_to_go"] = torch.rand(*data.batch_size, 1)
+    data["action_is_pad"][0, 1] = torch.tensor([False, True, True])  # padded heads get no loss
+    loss = CategoricalTD3BCLoss(make_actor(H), make_critic(H, num_atoms=ATOMS), num_atoms=ATOMS,
+                                bootstrap="data", reduction="none")
+    value, meta = loss.return_loss(data)
+    assert value.shape == (*data.batch_size, H)
+    assert (value[0, 1, 1:] == 0).all() and (value[0, 1, 0] > 0).all()
+    # the target of every head of step t is the two-hot return G_t
+    support = CategoricalSupport(num_atoms=ATOMS)
+    torch.testing.assert_close(meta["target_value"][..., 0], data["return_to_go"][..., 0])
+    torch.testing.assert_close(meta["target_value"][..., 2], data["return_to_go"][..., 0])
+    logits = loss._logits(loss._critic_input(data, data[CHUNK]), loss.qvalue_network_params, H)
+    expected = support.cross_entropy(logits, support.two_hot(data["return_to_go"].expand(*data.batch_size, H))).sum(0)
+    torch.testing.assert_close(value[~data["action_is_pad"]], expected[~data["action_is_pad"]])
+    # gradients reach the online critic only (no target, no actor)
+    loss.reduction = "mean"
+    loss.return_loss(data)[0].backward()
+    trainable = [p for p in loss.qvalue_network_params.values(True, True) if p.requires_grad]
+    assert trainable and all(p.grad is not None and p.grad.abs().sum() > 0 for p in trainable)
+    assert all(p.grad is None for p in loss.actor_network_params.values(True, True))
+    # fitted long enough, the critic's every head reads the return
+    opt = torch.optim.Adam(trainable, lr=1e-2)
+    for _ in range(300):
+        opt.zero_grad()
+        loss.return_loss(data)[0].backward()
+        opt.step()
+    _, meta = loss.return_loss(data)
+    valid = ~data["action_is_pad"]
+    assert (meta["pred_value"] - meta["target_value"]).abs()[:, valid].max() < 0.05
+    del data["return_to_go"]
+    with pytest.raises(KeyError, match="return_to_go"):
+        loss.return_loss(data)

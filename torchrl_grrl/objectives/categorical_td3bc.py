@@ -265,6 +265,9 @@ class CategoricalTD3BCLoss(LossModule):
                 Defaults to ``"td_error"``.
             priority_weight (NestedKey): importance weights. Defaults to
                 ``"priority_weight"``.
+            return_to_go (NestedKey): the data's discounted return from each
+                step, ``[*B, T(, 1)]``, read by :meth:`return_loss` only.
+                Defaults to ``"return_to_go"``.
         """
 
         action: NestedKey = ("vla_action", "chunk")
@@ -276,6 +279,7 @@ class CategoricalTD3BCLoss(LossModule):
         mask: NestedKey = ("collector", "mask")
         priority: NestedKey = "td_error"
         priority_weight: NestedKey = "priority_weight"
+        return_to_go: NestedKey = "return_to_go"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -685,6 +689,51 @@ class CategoricalTD3BCLoss(LossModule):
                 "pred_value": pred_value,
                 "target_value": target_value,
                 "next_state_value": self.support.probs_mean(next_probs),
+                "value_mean": (pred_value * valid).sum() / (count * pred_value.shape[0]),
+                "target_mean": (target_value * valid).sum() / count,
+            }
+        return loss, metadata
+
+    def return_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        r"""Monte-Carlo regression of every critic head on the data's own return (a warm start).
+
+        Each valid head ``j`` of step ``t`` is fitted, by cross-entropy, to the
+        support's two-hot encoding of the discounted return the data itself
+        collected from ``t``,
+
+        .. math:: G_t = \sum_{i \ge 0} \gamma^i r_{t+i} \quad (\text{to the episode end}),
+
+        read from the ``return_to_go`` entry (e.g.
+        :func:`~torchrl_grrl.data.discounted_return` over the dataset). That is
+        the fixed point of the ``bootstrap="data"`` target on the data
+        (executing ``a[t..t+j]`` and then following the data gives ``G_t`` for
+        every ``j``), reached without waiting for the terminal reward to travel
+        back one backup at a time: a warm start for the temporal-difference
+        updates of :meth:`qvalue_loss`. No target network is read.
+
+        Returns:
+            ``(loss, metadata)`` like :meth:`qvalue_loss` (``pred_value``,
+            ``target_value``, ``value_mean``, ``target_mean``).
+        """
+        owner = type(self).__name__
+        keys = self.tensor_keys
+        chunk, valid, _ = self._layout(tensordict)
+        batch, horizon = tensordict.batch_size, chunk.shape[-2]
+        ret = as_step(get_entry(tensordict, keys.return_to_go, owner, "the data's discounted return from each step"),
+                      batch, owner, repr(keys.return_to_go))
+        if self.check_inputs:
+            check_finite(owner, **{repr(keys.return_to_go): ret})
+        target_value = ret.unsqueeze(-1).expand(*batch, horizon).to(torch.get_default_dtype())
+        target = self.support.two_hot(target_value.clamp(self.support.v_min, self.support.v_max))
+        logits = self._logits(self._critic_input(tensordict, chunk), self.qvalue_network_params, horizon)
+        cross_entropy = self.support.cross_entropy(logits, target.to(logits))  # [E, *B, T, H]
+        loss = weighted_reduce(cross_entropy.sum(0), valid, self._maybe_get_priority_weight(tensordict), self.reduction)
+        with torch.no_grad():
+            pred_value = self.support.mean(logits.detach())
+            count = valid.sum().clamp_min(1)
+            metadata = {
+                "pred_value": pred_value,
+                "target_value": target_value,
                 "value_mean": (pred_value * valid).sum() / (count * pred_value.shape[0]),
                 "target_mean": (target_value * valid).sum() / count,
             }
