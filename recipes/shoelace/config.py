@@ -202,7 +202,7 @@ class TrainProgressSchema:
     noise_clip: float = num(0.02, 0.0)
     bootstrap: str = choice("data", BOOTSTRAPS)
     target_ensemble: str = choice("mean", TARGET_ENSEMBLES)
-    hindsight_weight: float = num(0.1, 0.0)
+    hindsight_weight: float = num(0.0, 0.0)
     mc_warmstart: int = num(1500, 0)
     baseline_steps: Optional[int] = num(None, 0)
     heldout_demos: int = num(10, 0)

@@ -239,7 +239,8 @@ def run(cfg) -> dict:
     write_json_atomic(out / PROGRESS_CHECK, check)
     print(f"train_progress: {check['line']}", flush=True)
     return {
-        "line": f"critic trained {int(p.steps)} steps (loss_qvalue {last.get('loss_qvalue', float('nan')):.3f})"
+        "line": f"critic trained {int(p.steps)} steps ({min(int(p.mc_warmstart), int(p.steps))} Monte-Carlo; "
+                + ", ".join(f"{k} {v:.3f}" for k, v in last.items() if k.startswith("loss_")) + ")"
                 + (f"; baselines ({steps_b} steps): {', '.join(baselines)}" if baselines else "; no baselines")
                 + f"; {check['line']}",
         "final_metrics": last, "baselines": sorted(baselines), "progress_check": check,
