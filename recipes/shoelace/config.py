@@ -30,6 +30,9 @@ VARIANTS = ("all", "filtered", "oracle_filtered", "filtered_mirror")
 #: flow noise of an evaluation pass: ε = 0 (the prior's mode) or ε ~ N(0, I)
 NOISE_MODES = ("zero", "sample")
 LOGGERS = ("csv", "tensorboard", "wandb")
+#: ``CategoricalTD3BCLoss``'s choices (kept here so that validating a config imports no torch)
+BOOTSTRAPS = ("actor", "data")
+TARGET_ENSEMBLES = ("min", "mean")
 
 
 class ConfigError(ValueError):
@@ -193,7 +196,7 @@ class CollectDemosSchema:
 
 @dataclass
 class TrainProgressSchema:
-    steps: int = num(3000, 1)
+    steps: int = num(1500, 1)
     batch_slices: int = num(8, 1)
     slice_len: int = num(16, 1)
     lr: float = num(1e-3, 0.0, lo_open=True)
@@ -201,7 +204,13 @@ class TrainProgressSchema:
     alpha: float = num(0.05, 0.0, lo_open=True)
     policy_noise: float = num(0.01, 0.0)
     noise_clip: float = num(0.02, 0.0)
-    baseline_steps: int = num(400, 0)
+    bootstrap: str = choice("data", BOOTSTRAPS)
+    target_ensemble: str = choice("mean", TARGET_ENSEMBLES)
+    hindsight_weight: float = num(0.0, 0.0)
+    mc_warmstart: int = num(1500, 0)
+    baseline_steps: Optional[int] = num(None, 0)
+    heldout_demos: int = num(10, 0)
+    mae_threshold: float = num(0.05, 0.0, 1.0, lo_open=True)
     checkpoint_every: int = num(500, 1)
 
 
@@ -209,6 +218,7 @@ class TrainProgressSchema:
 class FilterSchema:
     delta: float = num(0.05, 0.0)
     label_horizon: int = num(10, 1)
+    require_progress_check: bool = True
 
 
 @dataclass
@@ -283,7 +293,7 @@ class ConfigSchema:
     torch_threads: int = num(1, 1)
     chunk_len: int = num(10, 1)
     num_atoms: int = num(51, 2)
-    gamma: float = num(0.99, 0.0, 1.0, lo_open=True)
+    gamma: float = num(0.998, 0.0, 1.0, lo_open=True)
     env: EnvSchema = field(default_factory=EnvSchema)
     model: Any = None
     task: TaskSchema = field(default_factory=TaskSchema)
