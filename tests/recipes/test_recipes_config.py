@@ -86,6 +86,8 @@ def test_the_study_preset_has_the_protocols_power_and_quick_stays_small():
     quick = validate(load_config([]))
     assert list(quick.train_policy.seeds) == [0] and quick.evaluate.episodes <= 20
     assert list(quick.evaluate.noise) == ["zero"]
+    # the study filters only on a critic that passed the held-out progress check; quick goes on and reports it
+    assert study.filter.require_progress_check is True and quick.filter.require_progress_check is False
     # a study part's time limit is not part of what evaluate produces: changing it never invalidates a run
     from recipes.shoelace.rundir import fingerprint
 

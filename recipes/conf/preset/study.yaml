@@ -21,7 +21,13 @@ preset_name: study      # names the run directory (runs/study)
 collect_demos:          # slot (envs / progress helpers): demos for the study; quick's 150 until set
   num_demos: 150
 
-train_progress: {}      # slot (progress helper): gamma / steps / targets / baseline budget chosen by measurement
+train_progress:         # twice quick's Monte-Carlo critic (the error curve was flat past 1500 updates at hindsight
+  steps: 3000           # weight 0.3; not yet measured at 3000) and more held-out demos for the check
+  mc_warmstart: 3000
+  heldout_demos: 15
+
+filter:
+  require_progress_check: true  # the study's filter runs only on a critic that passed its held-out check
 
 train_policy:
   seeds: [0, 1, 2]      # training seeds per offline row (>= 3): per-seed rates and the bootstrap over seeds
