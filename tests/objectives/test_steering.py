@@ -223,3 +223,89 @@ def test_bad_inputs(bimodal_flow):
     with pytest.raises(KeyError, match="noise"):
         steer.set_keys(noise="eps")
         steer(TensorDict({"observation": torch.randn(4, D)}, [4]))
+
+
+class Growing(nn.Module):
+    """A noise critic whose value keeps growing with eps_0: only the trust region stops the predictor."""
+
+    def __init__(self):
+        super().__init__()
+        self.support = CategoricalSupport(num_atoms=N)
+
+    def forward(self, obs, noise):
+        y = torch.sigmoid(noise[..., 0, 0])
+        return -200.0 * (self.support.atoms - y.unsqueeze(-1)).pow(2)
+
+
+def train_against_growing(steps=600, **kwargs):
+    torch.manual_seed(0)
+    predictor = Mod(Predictor(), in_keys=["observation"], out_keys=["noise"])
+    steer = SteeringActorLoss(predictor, Mod(Growing(), ["observation", "noise"], ["noise_value_logits"]),
+                              num_atoms=N, **kwargs)
+    optim = torch.optim.Adam(steer.parameters(), lr=1e-2)
+    for _ in range(steps):
+        optim.zero_grad()
+        out = steer(TensorDict({"observation": torch.randn(128, D)}, [128]))
+        out["loss_steering"].backward()
+        optim.step()
+    with torch.no_grad():
+        eps = predictor(TensorDict({"observation": torch.randn(512, D)}, [512]))["noise"]
+    return steer, out, eps
+
+
+def test_noise_scale_sizes_the_norm_region():
+    # beta = d s^2 / 2: the predictor goes as far as s-scaled Gaussian exploration typically reaches
+    steer, out, eps = train_against_growing(penalty_coef=5.0, noise_scale=0.5)
+    assert steer.noise_beta(eps) == pytest.approx(0.5 * H * A * 0.25)
+    assert abs(out["half_sq_norm"].item() - 0.5 * H * A * 0.25) < 0.1
+    wide, _, wide_eps = train_against_growing(penalty_coef=5.0)  # s = 1: beta = d/2
+    assert wide_eps.pow(2).sum((-2, -1)).mean() > 3 * eps.pow(2).sum((-2, -1)).mean()
+
+
+def test_box_region_bounds_every_dimension():
+    steer, out, eps = train_against_growing(penalty_coef=5.0, trust_region="box", noise_scale=0.7)
+    assert float(out["beta"]) == pytest.approx(0.7)
+    # the pushed dimension sits at the bound (exact penalty: a little beyond at most), the others stay inside
+    assert (eps[..., 0, 0] - 0.7).abs().max() < 0.1
+    assert eps.abs().max() < 0.8
+    assert out["noise_value"] > 0.6
+    assert out["abs_max_noise"].item() == pytest.approx(eps.abs().flatten(-2).max(-1).values.mean().item(), abs=0.05)
+
+
+@pytest.mark.parametrize("trust_region", ["norm", "box"])
+def test_trust_region_penalty_by_hand(trust_region):
+    torch.manual_seed(0)
+    linear = nn.Linear(D, H * A)  # eps = obs: samples on both sides of the bound
+    with torch.no_grad():
+        linear.weight.copy_(torch.eye(D))
+        linear.bias.zero_()
+    predictor = Mod(nn.Sequential(linear, nn.Unflatten(-1, (H, A))), ["observation"], ["noise"])
+    noise_critic = Mod(NoiseMLP(N), in_keys=["observation", "noise"], out_keys=["noise_value_logits"])
+    steer = SteeringActorLoss(predictor, noise_critic, num_atoms=N, penalty_coef=3.0, trust_region=trust_region,
+                              noise_scale=0.4, reduction="none")
+    batch = TensorDict({"observation": 0.5 * torch.randn(32, D)}, [32])
+    before = batch.clone()
+    out = steer(batch)
+    with torch.no_grad():
+        eps = batch["observation"].unflatten(-1, (H, A))
+        value = CategoricalSupport(num_atoms=N).mean(noise_critic(batch.clone().set("noise", eps))["noise_value_logits"])
+        if trust_region == "box":
+            penalty = (eps.abs() - 0.4).clamp_min(0).sum((-2, -1))
+        else:
+            penalty = (0.5 * eps.pow(2).sum((-2, -1)) - 0.5 * H * A * 0.16).clamp_min(0)
+    assert penalty.gt(0).any() and penalty.eq(0).any()  # both sides of the bound are exercised
+    torch.testing.assert_close(out["loss_steering"], -value + 3.0 * penalty)
+    torch.testing.assert_close(out["noise_penalty"], penalty.mean())
+    assert (batch == before).all()
+    out["loss_steering"].sum().backward()
+    assert linear.weight.grad is not None and all(p.grad is None for p in noise_critic.parameters())
+
+
+def test_bad_trust_region_options(bimodal_flow):
+    _, _, predictor, noise_critic = modules(bimodal_flow)
+    with pytest.raises(ValueError, match="trust_region must be one of 'norm', 'box'"):
+        SteeringActorLoss(predictor, noise_critic, trust_region="ball")
+    with pytest.raises(ValueError, match="noise_scale must be > 0"):
+        SteeringActorLoss(predictor, noise_critic, noise_scale=0.0)
+    with pytest.raises(ValueError, match="beta is the threshold of trust_region='norm'"):
+        SteeringActorLoss(predictor, noise_critic, trust_region="box", beta=1.0)

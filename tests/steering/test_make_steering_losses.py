@@ -82,3 +82,10 @@ def test_bootstrap_and_target_ensemble_reach_both_losses(bootstrap, how):
     (qvalue_loss, distill, _), _, _ = build(trained_critic(1), bootstrap=bootstrap, target_ensemble=how)
     assert qvalue_loss.bootstrap == bootstrap and qvalue_loss.ensemble_init == "copy"
     assert qvalue_loss.target_ensemble == how and distill.target_ensemble == how
+
+
+def test_the_trust_region_reaches_the_steering_loss():
+    (_, _, steering), _, _ = build(trained_critic(1), trust_region="box", noise_scale=0.5, penalty_coef=2.0)
+    assert (steering.trust_region, steering.noise_scale, steering.penalty_coef) == ("box", 0.5, 2.0)
+    (_, _, steering), _, _ = build(trained_critic(1), noise_scale=0.5)
+    assert steering.noise_beta(torch.zeros(H, A)) == pytest.approx(0.5 * H * A * 0.25)

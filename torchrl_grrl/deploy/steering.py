@@ -152,6 +152,8 @@ def make_steering_losses(
     noise_clip: float = 0.5,
     gaussian_prob: float = 0.5,
     penalty_coef: float = 1.0,
+    trust_region: str = "norm",
+    noise_scale: float = 1.0,
     beta: float | None = None,
     encoder: TensorDictModuleBase | None = None,
 ) -> tuple[CategoricalTD3BCLoss, NoiseDistillationLoss, SteeringActorLoss]:
@@ -178,6 +180,10 @@ def make_steering_losses(
     mixture, used by both the TD3 target and the distillation target) are
     passed to :class:`~torchrl_grrl.objectives.CategoricalTD3BCLoss` (and
     ``target_ensemble`` to :class:`~torchrl_grrl.objectives.NoiseDistillationLoss`).
+    ``penalty_coef``, ``trust_region``, ``noise_scale`` and ``beta`` size the
+    steering loss's noise-space trust region
+    (:class:`~torchrl_grrl.objectives.SteeringActorLoss`; pass the exploration
+    scale whose rollouts succeed as ``noise_scale``).
 
     Returns:
         ``(qvalue_loss, distillation_loss, steering_loss)``.
@@ -211,7 +217,8 @@ def make_steering_losses(
         gaussian_prob=gaussian_prob,
         **kwargs,
     )
-    steering = SteeringActorLoss(noise_predictor, noise_critic, penalty_coef=penalty_coef, beta=beta, **kwargs)
+    steering = SteeringActorLoss(noise_predictor, noise_critic, penalty_coef=penalty_coef, trust_region=trust_region,
+                                 noise_scale=noise_scale, beta=beta, **kwargs)
     return qvalue_loss, distillation, steering
 
 
@@ -302,10 +309,20 @@ class SteeringUpdater:
                 loss_steering=steer["loss_steering"].detach(),
                 noise_value=steer["noise_value"],
                 half_sq_norm=steer["half_sq_norm"],
+                abs_max_noise=steer["abs_max_noise"],
             )
         self.target_updater.step()
         self.num_updates += 1
         return TensorDict(metrics)
+
+    @torch.no_grad()
+    def critic_loss(self, batches) -> float:
+        """The action critic's loss (``loss_qvalue``, against its current targets) averaged over ``batches``,
+        without updating anything: the re-alignment check on held-out rollouts."""
+        batches = list(batches)
+        if not batches:
+            raise ValueError("SteeringUpdater.critic_loss: no batches to evaluate.")
+        return float(sum(float(self.qvalue_loss.qvalue_loss(b)[0]) for b in batches) / len(batches))
 
     def state_dict(self) -> dict:
         """What resuming needs: the three losses (weights and targets), the three optimisers, the update count."""

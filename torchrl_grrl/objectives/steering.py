@@ -16,24 +16,36 @@ __all__ = ["SteeringActorLoss"]
 
 
 class SteeringActorLoss(LossModule):
-    r"""Latent-noise policy improvement with a norm penalty.
+    r"""Latent-noise policy improvement inside a noise-space trust region.
 
     .. math::
 
         L(\pi_{\theta'}) = \mathbb{E}_s\big[-\mathbb{E}[Q_{\phi'}(s, \epsilon)]
-            + c\,\max(\tfrac12\lVert\epsilon\rVert^2 - \beta, 0)\big],
+            + c\,P(\epsilon)\big],
         \qquad \epsilon = \pi_{\theta'}(s)
+
+    with the trust-region penalty ``P`` (``trust_region``):
+
+    * ``"norm"`` (the paper's): :math:`P = \max(\tfrac12\lVert\epsilon\rVert^2 - \beta, 0)`;
+    * ``"box"`` (a per-dimension bound, as DSRL bounds its latent actions):
+      :math:`P = \sum_i \max(|\epsilon_i| - b, 0)`, zero inside
+      :math:`|\epsilon_i| \le b`; a linear hinge, so for ``c`` above the
+      noise value's slope the bound holds exactly (an exact penalty).
 
     The noise critic ``Q_φ'`` is frozen here (gradients flow through ``ε``
     only), so only the noise predictor is trained; the flow policy is never
     differentiated through (that is what distilling ``Q_φ'`` buys).
 
-    **Choosing β.** For ``ε ~ N(0, I_d)`` with ``d = H · A`` (the whole chunk
-    of noise), ``½‖ε‖²`` is ``½ χ²_d``: mean ``d/2``, standard deviation
-    ``√(d/2)``. The default ``beta=None`` uses ``β = d/2``, so the predictor is
-    free inside the shell where typical Gaussian samples live and is pushed
-    back only when it leaves it, i.e. when the flow would be fed noise it never
-    saw in training. Smaller ``β`` keeps it closer to the origin (the mode).
+    **Sizing the region.** The critics only know the noise the data were
+    collected with. For exploration ``ε ~ N(0, s^2 I_d)`` (``d = H · A``, the
+    whole chunk of noise), ``½‖ε‖²`` has mean ``d s² / 2``, so
+    ``noise_scale=s`` sets ``β = d s² / 2`` (``"norm"``: the predictor may go as
+    far as that exploration typically reached) or ``b = s`` (``"box"``). The
+    default ``s = 1`` gives ``β = d/2``, the whole shell where ``N(0, I)``
+    samples live: the flow saw that noise in training, but the critics may
+    not have seen the actions it leads to. Pass the scale whose rollouts
+    succeed (the warm-up's exploration scale). ``beta`` sets ``β`` directly
+    (``"norm"`` only).
 
     Args:
         noise_predictor (TensorDictModuleBase): ``π_θ'``; reads observations,
@@ -45,9 +57,17 @@ class SteeringActorLoss(LossModule):
 
     Keyword Args:
         penalty_coef (float): ``c``. Defaults to 1.0.
-        beta (float or None): ``β``; ``None`` = ``d/2``. Defaults to ``None``.
+        trust_region (str): ``"norm"`` or ``"box"``. Defaults to ``"norm"``.
+        noise_scale (float): ``s`` above (``> 0``). Defaults to 1.0.
+        beta (float or None): ``β`` of ``"norm"``; ``None``: ``d s² / 2``.
+            Defaults to ``None``.
         v_min, v_max, num_atoms, support: the categorical support.
         reduction (str): ``"none"`` (``[*B]``), ``"mean"`` or ``"sum"``.
+
+    The output holds ``loss_steering`` and the detached diagnostics
+    ``noise_value``, ``noise_penalty``, ``half_sq_norm`` (mean ``½‖ε‖²``),
+    ``abs_max_noise`` (mean over the batch of ``max_i |ε_i|``) and ``beta``,
+    the active threshold (``β`` for ``"norm"``, ``b`` for ``"box"``).
 
     Examples:
         >>> import torch
@@ -69,6 +89,11 @@ class SteeringActorLoss(LossModule):
         >>> out["loss_steering"].backward()
         >>> float(out["beta"])
         4.0
+        >>> float(SteeringActorLoss(predictor, noise_critic, num_atoms=N, noise_scale=0.5).noise_beta(torch.zeros(H, A)))
+        1.0
+        >>> box = SteeringActorLoss(predictor, noise_critic, num_atoms=N, trust_region="box", noise_scale=0.5)
+        >>> float(box(TensorDict({"observation": torch.randn(8, D)}, [8]))["beta"])
+        0.5
     """
 
     @dataclass
@@ -91,7 +116,8 @@ class SteeringActorLoss(LossModule):
     noise_predictor_params: TensorDictParams
     target_noise_predictor_params: TensorDictParams
     default_keys = _AcceptedKeys
-    out_keys = ["loss_steering", "noise_value", "noise_penalty", "half_sq_norm", "beta"]
+    out_keys = ["loss_steering", "noise_value", "noise_penalty", "half_sq_norm", "abs_max_noise", "beta"]
+    TRUST_REGIONS = ("norm", "box")
 
     def __init__(
         self,
@@ -99,6 +125,8 @@ class SteeringActorLoss(LossModule):
         noise_critic: TensorDictModuleBase,
         *,
         penalty_coef: float = 1.0,
+        trust_region: str = "norm",
+        noise_scale: float = 1.0,
         beta: float | None = None,
         v_min: float = 0.0,
         v_max: float = 1.0,
@@ -110,9 +138,23 @@ class SteeringActorLoss(LossModule):
         super().__init__()
         if penalty_coef < 0:
             raise ValueError(f"SteeringActorLoss: penalty_coef must be >= 0, got {penalty_coef}.")
+        if trust_region not in self.TRUST_REGIONS:
+            raise ValueError(
+                f"SteeringActorLoss: trust_region must be one of {', '.join(map(repr, self.TRUST_REGIONS))}, "
+                f"got {trust_region!r}."
+            )
+        if not noise_scale > 0:
+            raise ValueError(f"SteeringActorLoss: noise_scale must be > 0, got {noise_scale}.")
         if beta is not None and beta < 0:
             raise ValueError(f"SteeringActorLoss: beta must be >= 0 or None, got {beta}.")
+        if beta is not None and trust_region != "norm":
+            raise ValueError(
+                f"SteeringActorLoss: beta is the threshold of trust_region='norm'; with {trust_region!r} "
+                "the bound is noise_scale."
+            )
         self.penalty_coef = float(penalty_coef)
+        self.trust_region = trust_region
+        self.noise_scale = float(noise_scale)
         self.beta = beta
         self.reduction = check_reduction(reduction)
         self.use_prioritized_weights = use_prioritized_weights
@@ -130,8 +172,20 @@ class SteeringActorLoss(LossModule):
         return list(dict.fromkeys(unravel_key(k) for k in keys if unravel_key(k) != noise))
 
     def noise_beta(self, noise: torch.Tensor) -> float:
-        """``β`` for noise of this shape (``d/2`` with ``d = H · A`` by default)."""
-        return 0.5 * noise.shape[-2] * noise.shape[-1] if self.beta is None else float(self.beta)
+        """The trust region's threshold for noise of this shape: ``β`` (``"norm"``; ``d s² / 2`` with
+        ``d = H · A`` unless ``beta`` was given) or ``b = s`` (``"box"``)."""
+        if self.trust_region == "box":
+            return self.noise_scale
+        if self.beta is not None:
+            return float(self.beta)
+        return 0.5 * noise.shape[-2] * noise.shape[-1] * self.noise_scale**2
+
+    def noise_penalty(self, noise: torch.Tensor) -> torch.Tensor:
+        """``P(ε)`` per sample ``[*B]`` of noise ``[*B, H, A]`` (zero inside the trust region)."""
+        bound = self.noise_beta(noise)
+        if self.trust_region == "box":
+            return (noise.abs() - bound).clamp_min(0).sum((-2, -1))
+        return (0.5 * noise.pow(2).sum((-2, -1)) - bound).clamp_min(0)
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -153,7 +207,7 @@ class SteeringActorLoss(LossModule):
         value = self.support.mean(logits)
         half_sq_norm = 0.5 * noise.pow(2).sum((-2, -1))
         beta = self.noise_beta(noise)
-        penalty = (half_sq_norm - beta).clamp_min(0)
+        penalty = self.noise_penalty(noise)
         loss = weighted_reduce(-value + self.penalty_coef * penalty, None, self._maybe_get_priority_weight(tensordict), self.reduction)
         out = TensorDict(
             {
@@ -161,6 +215,7 @@ class SteeringActorLoss(LossModule):
                 "noise_value": value.detach().mean(),
                 "noise_penalty": penalty.detach().mean(),
                 "half_sq_norm": half_sq_norm.detach().mean(),
+                "abs_max_noise": noise.detach().abs().flatten(-2).max(-1).values.mean(),
                 "beta": torch.tensor(beta),
             }
         )
