@@ -241,10 +241,20 @@ class WarmupSchema:
     realign_updates: int = num(200, 0)
     workers: int = num(2, 1)
     sigma: float = num(1.0, 0.0, lo_open=True)
+    heldout_every: int = num(5, 0)
+    heldout_batches: int = num(8, 1)
+
+
+#: what ``steer.start_from`` may name besides a variant: the best-evaluated offline policy
+START_BEST = "best"
 
 
 @dataclass
 class SteerSchema:
+    start_from: str = choice("filtered_mirror", (*VARIANTS, START_BEST))
+    start_seed: int = num(0, 0)
+    trust_region: str = choice("norm", ("norm", "box"))
+    trust_scale: float = num(0.5, 0.0, lo_open=True)
     rounds: int = num(6, 1)
     episodes_per_round: int = num(4, 1)
     updates_per_round: int = num(50, 1)
@@ -387,6 +397,10 @@ def _executor(cfg) -> None:
 def _steer(cfg) -> None:
     bs = cfg.steer.batch_slices
     _rule(bs % 2 == 0, "steer.batch_slices", "must be even (half off-policy, half on-policy)", bs)
+    start, variants = cfg.steer.start_from, list(cfg.train_policy.variants)
+    _rule(start == START_BEST or start in variants, "steer.start_from",
+          f"names a variant that train_policy.variants={variants} does not train; name one of them or "
+          f"'{START_BEST}'", start)
 
 
 #: checks that tie fields together, run after the schema's (types, ranges, choices)

@@ -27,7 +27,9 @@ _OWN_SECTIONS = {
     "filter": ["filter"],
     "train_policy": ["train_policy"],
     "evaluate": ["executor", "evaluate"],
-    "warmup": ["warmup"],
+    # the warm-up rolls out and re-aligns with the policy, replay and updater steer will use
+    "warmup": ["warmup", "steer.start_from", "steer.start_seed", "steer.batch_slices", "steer.slice_len",
+               "steer.steps_per_batch", "steer.lr", "steer.tau"],
     "steer": ["steer"],
     "report": [],
 }
@@ -79,7 +81,12 @@ def fingerprint(cfg, stage: str) -> dict:
     for s in STAGES[: STAGES.index(stage) + 1]:
         sections += _OWN_SECTIONS[s]
     container = OmegaConf.to_container(cfg, resolve=True)
-    return {k: _strip(container[k]) for k in sections if k in container}
+    out = {}
+    for k in sections:  # a section, or one field of a section ("steer.start_from")
+        head, _, field = k.partition(".")
+        if head in container and (not field or field in container[head]):
+            out[k] = _strip(container[head] if not field else container[head][field])
+    return out
 
 
 def _flat(d, prefix=""):

@@ -12,9 +12,18 @@ data of older policy versions) and half on-policy (the two newest versions), the
 Optional periodic evaluation every ``eval_every`` rounds; a final evaluation of the steered policy
 (deterministic: predicted noise, no exploration) on the same fixed-seed episodes as ``evaluate``.
 
-Outputs ``<run>/steer/online.json`` (per-episode outcomes, for the online success curve),
-``final.json`` (the final evaluation), ``rollouts/batch_*.pt`` and ``checkpoint.pt`` (after every
-collector batch: a crash loses at most one batch of collection).
+It steers the policy the warm-up started from (``steer.start_from``, seed ``steer.start_seed``),
+inside the steering loss's noise-space trust region (``steer.trust_region``, ``steer.trust_scale``:
+:class:`torchrl_grrl.objectives.SteeringActorLoss`).
+
+Outputs ``<run>/steer/online.json`` (per-episode outcomes), ``online_curve.json`` =
+``{"round": [...], "env_steps": [...], "episodes": [...], "success": [...], "eval_success": [...]}``
+(per round ``r``: the episodes the policy of version ``r`` -- after ``r`` update rounds -- collected,
+their success rate, the online env steps and episodes so far, the periodic evaluation of that version
+or ``null``) and its plot ``online_curve.png`` (the paper's Fig. 6 right: success against rounds and
+env steps, the starting policy's evaluated success dashed), ``final.json`` (the final evaluation),
+``rollouts/batch_*.pt`` and ``checkpoint.pt`` (after every collector batch: a crash loses at most
+one batch of collection).
 """
 from __future__ import annotations
 
@@ -24,9 +33,61 @@ import torch
 
 from recipes.shoelace.rollouts import evaluate_policy, restore_threads
 from recipes.shoelace.rundir import load_batches, load_if_exists, require_done, run_dir, stage_dir, stage_main
-from recipes.shoelace.steering_setup import build_agent, collect_episodes, for_replay, make_collector, make_replay
+from recipes.shoelace.steering_setup import (build_agent, collect_episodes, for_replay, make_collector, make_replay,
+                                             start_success)
 from recipes.shoelace.training import log_scalars, make_logger
-from torchrl_grrl.io import save_atomic, write_json_atomic
+from torchrl_grrl.io import save_atomic, savefig_atomic, write_json_atomic
+
+
+def online_curve(episodes: list[dict], evals: list[dict], steps_by_version: dict, rounds: int) -> dict:
+    """Per policy version ``r`` (0 .. rounds-1; ``r`` update rounds done): the success rate of the episodes
+    it collected, the online env steps and episodes up to the end of its collection, and its periodic
+    evaluation's success where one ran (``None`` elsewhere)."""
+    evals_by_round = {int(e["round"]): e["summary"]["success"]["rate"] for e in evals}
+    curve = {"round": [], "env_steps": [], "episodes": [], "success": [], "eval_success": []}
+    steps = seen = 0
+    for r in range(rounds):
+        mine = [e for e in episodes if int(e["round"]) == r]
+        steps += int(steps_by_version.get(str(r), 0))
+        seen += len(mine)
+        if not mine:
+            continue
+        curve["round"].append(r)
+        curve["env_steps"].append(steps)
+        curve["episodes"].append(seen)
+        curve["success"].append(sum(bool(e["success"]) for e in mine) / len(mine))
+        curve["eval_success"].append(evals_by_round.get(r))
+    return curve
+
+
+def plot_online_curve(curve: dict, path, *, start_rate: float | None, start_name: str, final_rate: float | None) -> None:
+    """Fig. 6 (right) style: online success per round and against env steps, the start dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2), sharey=True)
+    for ax, xkey, xlabel in ((axes[0], "round", "steering round (policy version)"),
+                             (axes[1], "env_steps", "online env steps")):
+        x = curve[xkey]
+        ax.plot(x, [100 * v for v in curve["success"]], "o-", color="tab:blue", ms=3, label="online episodes")
+        ev = [(xi, v) for xi, v in zip(x, curve["eval_success"]) if v is not None]
+        if ev:
+            ax.plot(*zip(*[(xi, 100 * v) for xi, v in ev]), "s", color="tab:orange", ms=5, label="periodic evaluation")
+        if start_rate is not None:
+            ax.axhline(100 * start_rate, color="gray", ls="--", lw=1.2, label=f"start: {start_name} (evaluation)")
+        if final_rate is not None:
+            ax.axhline(100 * final_rate, color="tab:green", ls=":", lw=1.2, label="steered (final evaluation)")
+        ax.set_xlabel(xlabel)
+        ax.set_ylim(-3, 103)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("success rate (%)")
+    axes[0].legend(fontsize=7, loc="best")
+    fig.suptitle("online steering: success per round", fontsize=9)
+    fig.tight_layout()
+    savefig_atomic(fig, path, dpi=110)
+    plt.close(fig)
 
 
 def run(cfg) -> dict:
@@ -49,10 +110,11 @@ def run(cfg) -> dict:
     for b in load_batches(run_dir(cfg) / "warmup" / "rollouts"):
         replay.warm_start(b["data"], policy_version=0)
     ck = load_if_exists(out / "checkpoint.pt")
-    state = {"rounds_done": 0, "episodes": [], "batches": 0, "evals": []}
+    state = {"rounds_done": 0, "episodes": [], "batches": 0, "evals": [], "steps_by_version": {}}
     if ck is not None:
         agent.load_state_dict(ck["agent"])
         state = ck["state"]
+        state.setdefault("steps_by_version", {})
     else:
         agent.load_state_dict(torch.load(run_dir(cfg) / "warmup" / "agent.pt", weights_only=False))
     for i in range(state["batches"]):  # resume: replay the online batches into the buffers
@@ -70,6 +132,8 @@ def run(cfg) -> dict:
         save_atomic({"data": data, "version": version, "episodes": recs}, rollouts / f"batch_{state['batches']:05d}.pt")
         replay.extend(data, policy_version=version)
         state["batches"] += 1
+        key = str(state["rounds_done"])  # the version that collected this batch
+        state["steps_by_version"][key] = state["steps_by_version"].get(key, 0) + int(batch.numel())
         for r in recs:
             r["round"] = state["rounds_done"]
         state["episodes"] += recs
@@ -86,6 +150,7 @@ def run(cfg) -> dict:
                                       episodes=int(s.eval_episodes), seed=int(cfg.evaluate.seed))
                 state["evals"].append({"round": state["rounds_done"], "episodes_seen": len(state["episodes"]),
                                        "summary": res["summary"]})
+                logger.log_scalar("steer/eval_success", res["summary"]["success"]["rate"], step=state["rounds_done"])
         save_atomic({"agent": agent.state_dict(), "state": state}, out / "checkpoint.pt")
 
     remaining = total_episodes - len(state["episodes"])
@@ -115,15 +180,25 @@ def run(cfg) -> dict:
                                 frames_path=out / "frames_steered.png" if cfg.env.pixels else None)
         write_json_atomic(final_path, final)
     online = state["episodes"]
-    first = online[: int(s.episodes_per_round)]
-    last = online[-int(s.episodes_per_round):]
-    rate = lambda rs: sum(r["success"] for r in rs) / max(len(rs), 1)  # noqa: E731
     fs = final["summary"]
+    variant, seed, _ = agent.start
+    start_rate = start_success(cfg, variant, seed)
+    curve = online_curve(online, state["evals"], state["steps_by_version"], int(s.rounds))
+    write_json_atomic(out / "online_curve.json", {**curve, "start_from": variant, "start_seed": seed,
+                                                  "start_success": start_rate, "final_success": fs["success"]["rate"],
+                                                  "episodes_per_round": int(s.episodes_per_round)})
+    plot_online_curve(curve, out / "online_curve.png", start_rate=start_rate, start_name=variant,
+                      final_rate=fs["success"]["rate"])
+    first, last = (curve["success"][0], curve["success"][-1]) if curve["success"] else (0.0, 0.0)
+    start_txt = f"{start_rate:.0%}" if start_rate is not None else "not evaluated"
     return {
-        "line": f"{len(online)} online episodes in {state['rounds_done']} rounds (success first round "
-                f"{rate(first):.0%}, last round {rate(last):.0%}); steered policy {fs['success']['rate']:.0%} "
+        "line": f"steered {variant} (seed {seed}; evaluated {start_txt}): {len(online)} online episodes in "
+                f"{state['rounds_done']} rounds ({sum(state['steps_by_version'].values())} env steps; success "
+                f"first round {first:.0%}, last round {last:.0%}; curve "
+                f"{' '.join(f'{v:.0%}' for v in curve['success'])}); steered policy {fs['success']['rate']:.0%} "
                 f"over {fs['episodes']} evaluation episodes (picked {fs['picked']['rate']:.0%})",
         "online_episodes": len(online), "rounds": state["rounds_done"], "final_success": fs["success"]["rate"],
+        "start_from": variant, "start_seed": seed, "start_success": start_rate, "online_curve": curve,
     }
 
 

@@ -2,7 +2,7 @@
 
 Pieces, all from the library's public API:
 
-* the best offline flow policy, frozen, behind a fresh noise predictor (zero-initialised: it starts
+* the starting offline flow policy (``steer.start_from``, :func:`start_policy`), frozen, behind a fresh noise predictor (zero-initialised: it starts
   as the offline policy) in :class:`torchrl_grrl.deploy.steering.SteeredFlowPolicy`, executed by
   :class:`torchrl_grrl.deploy.RecedingHorizonExecutor` (which records raw chunk, executed actions
   and noise);
@@ -16,11 +16,13 @@ Pieces, all from the library's public API:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
 from recipes.shoelace.models import load_model
 from recipes.shoelace.rollouts import env_facts, make_batched_env, make_executor
+from recipes.shoelace.config import START_BEST
 from recipes.shoelace.rundir import read_done, run_dir
 from recipes.shoelace.training import progress_bar
 
@@ -33,6 +35,7 @@ _KEEP = ["observation", "action", "noise", "stage_flags", "failure_code", "is_in
 @dataclass
 class SteeringAgent:
     facts: dict
+    start: tuple  # (variant, seed, checkpoint path) of the steered offline policy
     policy_model: object
     critic_model: object
     steered: object
@@ -63,14 +66,71 @@ def best_offline_variant(cfg) -> str:
     return info["summary"]["best"]
 
 
+def _evaluation_results(cfg) -> dict:
+    import json
+
+    path = run_dir(cfg) / "evaluate" / "results.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def start_policy(cfg) -> tuple[str, int, Path]:
+    """``(variant, seed, checkpoint path)`` of the offline policy that warm-up and steering start from.
+
+    ``steer.start_from`` names a ``train_policy`` variant (``best``: the one ``evaluate`` ranked
+    first), ``steer.start_seed`` its training seed. The checkpoint is the one ``evaluate/results.json``
+    names for that (variant, seed) (``policies[variant]["seeds"][seed]["policy"]``, relative to the
+    run), else ``train_policy/<variant>/seed_<seed>/policy_model.pt``, else (a run trained with one
+    seed) ``train_policy/<variant>/policy_model.pt`` for seed 0. Raises ``FileNotFoundError`` naming
+    what was looked for when that variant or seed was not trained.
+    """
+    run = run_dir(cfg)
+    results = _evaluation_results(cfg)
+    variant = str(cfg.steer.start_from)
+    if variant == START_BEST:
+        variant = results.get("best") or best_offline_variant(cfg)
+    seed = int(cfg.steer.start_seed)
+    seeds = (results.get("policies", {}).get(variant) or {}).get("seeds")
+    if isinstance(seeds, dict) and seeds:
+        entry = seeds.get(str(seed))
+        if entry is None:
+            raise FileNotFoundError(
+                f"steer.start_seed={seed}: evaluate/results.json in {run} has no seed {seed} of variant "
+                f"'{variant}' (trained seeds: {sorted(seeds, key=int)}); choose one of them.")
+        candidates = [run / entry["policy"]]
+    else:
+        candidates = [run / "train_policy" / variant / f"seed_{seed}" / "policy_model.pt"]
+        if seed == 0:
+            candidates.append(run / "train_policy" / variant / "policy_model.pt")
+    for path in candidates:
+        if path.is_file():
+            return variant, seed, path
+    trained = sorted(p.name for p in (run / "train_policy").iterdir() if p.is_dir()) if (run / "train_policy").is_dir() else []
+    raise FileNotFoundError(
+        f"steer.start_from='{cfg.steer.start_from}' (variant '{variant}', seed {seed}): no policy checkpoint in "
+        f"{run} (looked for {', '.join(str(c.relative_to(run)) for c in candidates)}; trained variants: {trained}); "
+        f"train it (train_policy.variants) or start from one of those.")
+
+
+def start_success(cfg, variant: str, seed: int) -> float | None:
+    """The evaluated success rate (ε = 0 where evaluated so) of the starting policy: that seed's when
+    ``evaluate`` reports seeds, else the variant's; ``None`` when it was not evaluated."""
+    policy = _evaluation_results(cfg).get("policies", {}).get(variant) or {}
+    per_noise = ((policy.get("seeds") or {}).get(str(seed)) or {}).get("noise") or {}
+    if per_noise:
+        entry = per_noise.get("zero") or next(iter(per_noise.values()))
+        return float(entry["success"])
+    summary = policy.get("summary")
+    return float(summary["success"]["rate"]) if summary else None
+
+
 def build_agent(cfg, *, sigma_init: float, sigma_end: float, annealing_frames: int) -> SteeringAgent:
     from torchrl_grrl.deploy.steering import SteeredFlowPolicy, SteeringUpdater, make_steering_losses
     from torchrl_grrl.value import CategoricalSupport
 
     facts = env_facts(cfg)
     device = torch.device(cfg.device)
-    variant = best_offline_variant(cfg)
-    policy_model = load_model(run_dir(cfg) / "train_policy" / variant / "policy_model.pt").to(device)
+    start = start_policy(cfg)
+    policy_model = load_model(start[2]).to(device)
     critic_model = load_model(run_dir(cfg) / "train_progress" / "critic_model.pt").to(device)
     critic_model.freeze_backbone(True)  # re-alignment and online updates train the critic heads only
     H, A = int(cfg.chunk_len), facts["action_dim"]
@@ -82,21 +142,23 @@ def build_agent(cfg, *, sigma_init: float, sigma_end: float, annealing_frames: i
     losses = make_steering_losses(flow_policy=flow, noise_predictor=predictor, noise_critic=noise_critic,
                                   qvalue_network=critic_model.qvalue_network(0), gamma=float(cfg.gamma),
                                   support=CategoricalSupport(num_atoms=int(cfg.num_atoms)),
-                                  penalty_coef=float(cfg.steer.penalty_coef))
+                                  penalty_coef=float(cfg.steer.penalty_coef), trust_region=str(cfg.steer.trust_region),
+                                  noise_scale=float(cfg.steer.trust_scale))
     losses = tuple(l.to(device) for l in losses)
     updater = SteeringUpdater(*losses, lr=float(cfg.steer.lr), tau=float(cfg.steer.tau))
     # the noise critic scores the chunk that ε produces, so the executed actions must be that chunk's:
     # receding execution whatever executor.kind says (an ensemble would execute a blend of chunks)
     executor = make_executor(cfg, steered, facts, kind="receding")
-    return SteeringAgent(facts, policy_model, critic_model, steered, executor, losses, updater)
+    return SteeringAgent(facts, start, policy_model, critic_model, steered, executor, losses, updater)
 
 
-def make_replay(cfg):
+def make_replay(cfg, *, off_policy_capacity: int | None = None):
     from torchrl.envs.transforms import ActionChunkTransform
 
     from torchrl_grrl.data import DualReplayBuffer
 
-    return DualReplayBuffer(slice_len=int(cfg.steer.slice_len), off_policy_capacity=int(cfg.steer.off_policy_capacity),
+    off = int(cfg.steer.off_policy_capacity) if off_policy_capacity is None else int(off_policy_capacity)
+    return DualReplayBuffer(slice_len=int(cfg.steer.slice_len), off_policy_capacity=off,
                             on_policy_capacity=int(cfg.steer.on_policy_capacity),
                             transform=ActionChunkTransform(int(cfg.chunk_len)))
 

@@ -1,17 +1,27 @@
-"""Stage 6: rollouts of the best offline policy into the off-policy buffer; critic re-alignment.
+"""Stage 6: rollouts of the starting policy into the off-policy buffer; critic re-alignment, checked.
 
     python -m recipes.shoelace.warmup [key=value ...]
 
-The best offline policy (by evaluation success) runs with ``N(0, warmup.sigma^2 I)`` noise (the
-steered policy with a zero noise predictor and exploration scale ``warmup.sigma``; 1 is exactly the
-offline policy, less stays nearer its ε = 0 mode, where evaluation runs it) in a TorchRL
-``Collector`` over ``warmup.workers`` parallel simulators. Its rollouts warm-start the off-policy
-buffer of :class:`torchrl_grrl.data.DualReplayBuffer`; then the action and noise critics are
-re-aligned on them (``SteeringUpdater.round(..., update_actor=False)``; backbone frozen, noise
+The starting offline policy (``steer.start_from``, by default filtered + mirror as in the paper;
+:func:`recipes.shoelace.steering_setup.start_policy`) runs with ``N(0, warmup.sigma^2 I)`` noise
+(the steered policy with a zero noise predictor and exploration scale ``warmup.sigma``; 1 is
+exactly the offline policy, less stays nearer its ε = 0 mode, where evaluation runs it) in a
+TorchRL ``Collector`` over ``warmup.workers`` parallel simulators. Its rollouts warm-start the
+off-policy buffer of :class:`torchrl_grrl.data.DualReplayBuffer`; then the action and noise critics
+are re-aligned on them (``SteeringUpdater.step(..., update_actor=False)``; backbone frozen, noise
 predictor untouched) so that online steering starts from critics of the policy it steers.
-Outputs ``<run>/warmup/rollouts/batch_*.pt`` (resumable per batch), ``agent.pt``.
+
+The re-alignment is checked: every ``warmup.heldout_every``-th warm-up episode (in the order of
+:func:`warmup_episodes`, a deterministic split) is kept out of it, and the action critic's loss on
+``warmup.heldout_batches`` fixed batches of held-out slices is measured before and after.
+Outputs ``<run>/warmup/rollouts/batch_*.pt`` (resumable per batch), ``agent.pt`` and
+``realign_check.json`` = ``{"heldout_loss_before", "heldout_loss_after", "train_loss_before",
+"train_loss_after", "heldout_episodes", "heldout_successes", "heldout_steps", "train_episodes",
+"updates", "improved"}``.
 """
 from __future__ import annotations
+
+import json
 
 import torch
 
@@ -19,7 +29,46 @@ from recipes.shoelace.rollouts import restore_threads
 from recipes.shoelace.rundir import load_batches, require_done, stage_dir, stage_main
 from recipes.shoelace.steering_setup import build_agent, collect_episodes, for_replay, make_collector, make_replay
 from recipes.shoelace.training import make_logger, train_loop
-from torchrl_grrl.io import save_atomic
+from torchrl_grrl.io import save_atomic, write_json_atomic
+
+
+def warmup_episodes(batches: list[dict]) -> list:
+    """The episodes ``[T_e]`` of saved collector batches (``{"data": [num_envs, T]}``), env by env in time
+    order: each env's rows are joined across batches and cut where an episode starts (``is_init``) or the
+    previous step was done. A resumed collection (a new collector, fresh resets) cuts correctly too."""
+    if not batches:
+        return []
+    episodes = []
+    for e in range(batches[0]["data"].shape[0]):
+        stream = torch.cat([b["data"][e] for b in batches])
+        done = stream["next", "done"].reshape(-1)
+        start = stream["is_init"].reshape(-1).clone() if "is_init" in stream.keys() else torch.zeros_like(done)
+        start[0] = True
+        start[1:] |= done[:-1]
+        bounds = [*torch.nonzero(start).flatten().tolist(), stream.shape[0]]
+        episodes += [stream[a:b] for a, b in zip(bounds, bounds[1:])]
+    return episodes
+
+
+def split_heldout(episodes: list, every: int) -> tuple[list, list]:
+    """``(train, heldout)``: every ``every``-th episode held out (none for ``every=0`` or too few episodes)."""
+    if every <= 0 or len(episodes) < 2:
+        return list(episodes), []
+    heldout = [ep for i, ep in enumerate(episodes) if i % every == every - 1]
+    if not heldout:  # fewer episodes than `every`: hold out the last one
+        return list(episodes[:-1]), [episodes[-1]]
+    return [ep for i, ep in enumerate(episodes) if i % every != every - 1], heldout
+
+
+def fixed_batches(cfg, episodes: list, count: int, seed: int) -> list:
+    """``count`` batches of ``steer.batch_slices`` slices of ``episodes``, sampled once under a fixed seed
+    (the same slices before and after re-alignment)."""
+    replay = make_replay(cfg, off_policy_capacity=max(sum(ep.shape[0] for ep in episodes), int(cfg.steer.slice_len)))
+    for ep in episodes:
+        replay.warm_start(ep, policy_version=0)
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        return [replay.sample(int(cfg.steer.batch_slices)) for _ in range(count)]
 
 
 def run(cfg) -> dict:
@@ -32,6 +81,7 @@ def run(cfg) -> dict:
     w = cfg.warmup
     sigma = float(w.sigma)  # 1: the offline policy's own N(0, I)
     agent = build_agent(cfg, sigma_init=sigma, sigma_end=sigma, annealing_frames=1)
+    variant, seed, _ = agent.start
     saved = load_batches(rollouts)  # resume: batches already collected
     records = [r for b in saved for r in b["episodes"]]
     if len(records) < int(w.episodes):
@@ -50,10 +100,22 @@ def run(cfg) -> dict:
         finally:
             collector.shutdown()
             restore_threads(cfg)
-    replay = make_replay(cfg)
-    for b in saved:
-        replay.warm_start(b["data"], policy_version=0)
     device = torch.device(cfg.device)
+    train_eps, heldout_eps = split_heldout(warmup_episodes(saved), int(w.heldout_every))
+    replay = make_replay(cfg)
+    for ep in train_eps:
+        replay.warm_start(ep, policy_version=0)
+    check_batches = {}
+    if heldout_eps:
+        seed_check = int(cfg.seed) * 7 + 41_000
+        check_batches = {"heldout": [b.to(device) for b in fixed_batches(cfg, heldout_eps, int(w.heldout_batches), seed_check)],
+                         "train": [b.to(device) for b in fixed_batches(cfg, train_eps, int(w.heldout_batches), seed_check + 1)]}
+    before_path = out / "realign_before.json"  # the critic's loss before any update (kept across a resume)
+    if before_path.is_file():
+        before = json.loads(before_path.read_text())
+    else:
+        before = {k: agent.updater.critic_loss(v) for k, v in check_batches.items()}
+        write_json_atomic(before_path, before)
     logger = make_logger(cfg, "warmup")
     n = int(cfg.steer.batch_slices)
     last = {}
@@ -62,15 +124,36 @@ def run(cfg) -> dict:
                           step_fn=lambda i: dict(agent.updater.step(replay.sample(n).to(device), update_actor=False)),
                           state={"agent": agent}, ckpt_path=out / "checkpoint.pt", checkpoint_every=50,
                           logger=logger, prefix="realign/")
+    after = {k: agent.updater.critic_loss(v) for k, v in check_batches.items()}
+    ep_success = lambda ep: bool((ep["next", "reward"] > 0).any())  # noqa: E731
+    check = {
+        "heldout_loss_before": before.get("heldout"), "heldout_loss_after": after.get("heldout"),
+        "train_loss_before": before.get("train"), "train_loss_after": after.get("train"),
+        "improved": bool(after["heldout"] < before["heldout"]) if heldout_eps else None,
+        "heldout_episodes": len(heldout_eps), "heldout_successes": sum(ep_success(ep) for ep in heldout_eps),
+        "heldout_steps": sum(ep.shape[0] for ep in heldout_eps), "train_episodes": len(train_eps),
+        "train_successes": sum(ep_success(ep) for ep in train_eps), "heldout_every": int(w.heldout_every),
+        "heldout_batches": int(w.heldout_batches), "batch_slices": n, "updates": int(w.realign_updates),
+        "loss": "loss_qvalue of the action critic (categorical TD cross-entropy against its target networks)",
+    }
+    write_json_atomic(out / "realign_check.json", check)
     save_atomic(agent.state_dict(), out / "agent.pt")
     success = sum(r["success"] for r in records) / max(len(records), 1)
     steps = sum(b["data"].numel() for b in saved)
+    if heldout_eps:
+        check_line = (f"held-out critic loss {check['heldout_loss_before']:.3f} -> {check['heldout_loss_after']:.3f} "
+                      f"({len(heldout_eps)} episodes, {check['heldout_successes']} successful; training split "
+                      f"{check['train_loss_before']:.3f} -> {check['train_loss_after']:.3f})")
+    else:
+        check_line = "no held-out episodes (warmup.heldout_every=0 or too few episodes): re-alignment unchecked"
     return {
-        "line": f"{len(records)} offline-policy episodes ({success:.0%} successful, {steps} steps) in the off-policy "
-                f"buffer; critics re-aligned for {int(w.realign_updates)} updates "
-                f"(loss_qvalue {last.get('loss_qvalue', float('nan')):.3f})",
-        "episodes": len(records), "success": success, "steps": steps, "final_metrics": last,
-        "records": records,
+        "line": f"{len(records)} episodes of {variant} (seed {seed}) at σ={sigma:g} ({success:.0%} successful, "
+                f"{sum(r['success'] for r in records)} successes, {steps} steps) in the off-policy buffer; critics "
+                f"re-aligned for {int(w.realign_updates)} updates (loss_qvalue {last.get('loss_qvalue', float('nan')):.3f}); "
+                + check_line,
+        "episodes": len(records), "success": success, "successes": sum(r["success"] for r in records),
+        "steps": steps, "final_metrics": last, "records": records, "start_from": variant, "start_seed": seed,
+        "sigma": sigma, "realign_check": check,
     }
 
 

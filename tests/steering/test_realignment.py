@@ -74,3 +74,33 @@ def test_realignment_trains_critic_heads_with_the_backbone_frozen():
     # then the online phase also moves the predictor, and still not the backbone
     updater.step(batch)
     assert changed(before["predictor"], predictor) and not changed(before["backbone"], backbone)
+
+
+def test_realignment_lowers_the_critic_loss_on_held_out_rollouts():
+    """The re-alignment check of the warm-up: rollouts the updates never saw get a lower critic loss."""
+    torch.manual_seed(0)
+    cfg = GRRLConfig(state_dim=6, action_dim=3, chunk_len=4, cameras=(), d_model=32, num_atoms=11, max_instruction_len=8)
+    model = GRRLModel(cfg, WordTokenizer.build(TEXT, max_len=8)).freeze_backbone()
+    losses = make_steering_losses(
+        flow_policy=model.policy(num_steps=3),
+        noise_predictor=model.noise_predictor_network(),
+        noise_critic=model.noise_critic_network(),
+        qvalue_network=model.qvalue_networks(),
+        support=CategoricalSupport(num_atoms=cfg.num_atoms),
+        gamma=0.9,
+    )
+    updater = SteeringUpdater(*losses, lr=1e-2)
+    train = [rollout_slices(cfg, batch=8, seed=s) for s in range(4)]
+    heldout = [rollout_slices(cfg, batch=8, seed=100 + s) for s in range(2)]
+    heads = [p.detach().clone() for p in updater.critic_params]
+    before = updater.critic_loss(heldout)
+    assert updater.critic_loss(heldout) == before  # a measurement: deterministic, and nothing moves
+    assert all(torch.equal(h, p) for h, p in zip(heads, updater.critic_params))
+    for i in range(30):
+        updater.step(train[i % len(train)], update_actor=False)
+    after = updater.critic_loss(heldout)
+    assert after < 0.9 * before, (before, after)
+    import pytest
+
+    with pytest.raises(ValueError, match="no batches"):
+        updater.critic_loss([])
