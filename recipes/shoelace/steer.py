@@ -18,7 +18,7 @@ inside the steering loss's noise-space trust region (``steer.trust_region``, ``s
 
 Outputs ``<run>/steer/online.json`` (per-episode outcomes), ``online_curve.json`` =
 ``{"round": [...], "env_steps": [...], "episodes": [...], "success": [...], "eval_success": [...]}``
-(per round ``r``: the episodes the policy of version ``r`` -- after ``r`` update rounds -- collected,
+(per round ``r``: the episodes the policy after ``r`` update rounds collected,
 their success rate, the online env steps and episodes so far, the periodic evaluation of that version
 or ``null``) and its plot ``online_curve.png`` (the paper's Fig. 6 right: success against rounds and
 env steps, the starting policy's evaluated success dashed), ``final.json`` (the final evaluation),
