@@ -146,13 +146,17 @@ def run(cfg) -> dict:
                       f"{check['train_loss_before']:.3f} -> {check['train_loss_after']:.3f})")
     else:
         check_line = "no held-out episodes (warmup.heldout_every=0 or too few episodes): re-alignment unchecked"
+    from recipes.shoelace.rollouts import STAGE_FLAG_NAMES
+
+    stage_counts = {k: sum(bool(r.get(k)) for r in records) for k in STAGE_FLAG_NAMES}
     return {
         "line": f"{len(records)} episodes of {variant} (seed {seed}) at σ={sigma:g} ({success:.0%} successful, "
-                f"{sum(r['success'] for r in records)} successes, {steps} steps) in the off-policy buffer; critics "
+                f"{sum(r['success'] for r in records)} successes, threaded {stage_counts['threaded']}, pulled tight "
+                f"{stage_counts['pulled_tight']}, {steps} steps) in the off-policy buffer; critics "
                 f"re-aligned for {int(w.realign_updates)} updates (loss_qvalue {last.get('loss_qvalue', float('nan')):.3f}); "
                 + check_line,
         "episodes": len(records), "success": success, "successes": sum(r["success"] for r in records),
-        "steps": steps, "final_metrics": last, "records": records, "start_from": variant, "start_seed": seed,
+        "steps": steps, "stage_counts": stage_counts, "final_metrics": last, "records": records, "start_from": variant, "start_seed": seed,
         "sigma": sigma, "realign_check": check,
     }
 

@@ -58,6 +58,15 @@ def test_the_whole_pipeline_end_to_end(tmp_path):
     assert len(online["episodes"]) >= cfg.steer.rounds * cfg.steer.episodes_per_round
     assert len(online["evals"]) == cfg.steer.rounds  # eval_every=1
     assert sorted(run.glob("warmup/rollouts/batch_*.pt")) and (run / "warmup" / "agent.pt").is_file()
+    # the re-alignment check on held-out warm-up episodes, and the online curve per round
+    check = json.loads((run / "warmup" / "realign_check.json").read_text())
+    assert check["heldout_episodes"] >= 1 and check["heldout_loss_before"] > 0 and check["heldout_loss_after"] > 0
+    assert check["improved"] == (check["heldout_loss_after"] < check["heldout_loss_before"])
+    curve = json.loads((run / "steer" / "online_curve.json").read_text())
+    assert curve["start_from"] == "filtered_mirror" and 1 <= len(curve["round"]) <= cfg.steer.rounds
+    assert all(len(curve[k]) == len(curve["round"]) for k in ("env_steps", "episodes", "success", "eval_success"))
+    assert curve["env_steps"] == sorted(curve["env_steps"]) and curve["episodes"][-1] == len(online["episodes"])
+    assert (run / "steer" / "online_curve.png").is_file()
     # the report parses: its sections, one success-table row per policy, every image it links exists
     text = (run / "report" / "report.md").read_text()
     for heading in ("## Success of every stage", "## Online steering", "## Progress model and filter quality",
