@@ -40,22 +40,22 @@ from torchrl_grrl.io import save_atomic, savefig_atomic, write_json_atomic
 
 
 def online_curve(episodes: list[dict], evals: list[dict], steps_by_version: dict, rounds: int) -> dict:
-    """Per policy version ``r`` (0 .. rounds-1; ``r`` update rounds done): the success rate of the episodes
-    it collected, the online env steps and episodes up to the end of its collection, and its periodic
-    evaluation's success where one ran (``None`` elsewhere)."""
+    """Per policy ``r`` (after ``r`` update rounds, 0 .. rounds): the success rate of the episodes it
+    collected (``None`` for the last policy, which collects none), the online env steps and episodes up to
+    the end of its collection, and its periodic evaluation's success where one ran (``None`` elsewhere)."""
     evals_by_round = {int(e["round"]): e["summary"]["success"]["rate"] for e in evals}
     curve = {"round": [], "env_steps": [], "episodes": [], "success": [], "eval_success": []}
     steps = seen = 0
-    for r in range(rounds):
+    for r in range(rounds + 1):
         mine = [e for e in episodes if int(e["round"]) == r]
         steps += int(steps_by_version.get(str(r), 0))
         seen += len(mine)
-        if not mine:
+        if not mine and r not in evals_by_round:
             continue
         curve["round"].append(r)
         curve["env_steps"].append(steps)
         curve["episodes"].append(seen)
-        curve["success"].append(sum(bool(e["success"]) for e in mine) / len(mine))
+        curve["success"].append(sum(bool(e["success"]) for e in mine) / len(mine) if mine else None)
         curve["eval_success"].append(evals_by_round.get(r))
     return curve
 
@@ -71,7 +71,9 @@ def plot_online_curve(curve: dict, path, *, start_rate: float | None, start_name
     for ax, xkey, xlabel in ((axes[0], "round", "steering round (policy version)"),
                              (axes[1], "env_steps", "online env steps")):
         x = curve[xkey]
-        ax.plot(x, [100 * v for v in curve["success"]], "o-", color="tab:blue", ms=3, label="online episodes")
+        online = [(xi, 100 * v) for xi, v in zip(x, curve["success"]) if v is not None]
+        if online:
+            ax.plot(*zip(*online), "o-", color="tab:blue", ms=3, label="online episodes")
         ev = [(xi, v) for xi, v in zip(x, curve["eval_success"]) if v is not None]
         if ev:
             ax.plot(*zip(*[(xi, 100 * v) for xi, v in ev]), "s", color="tab:orange", ms=5, label="periodic evaluation")
@@ -82,6 +84,7 @@ def plot_online_curve(curve: dict, path, *, start_rate: float | None, start_name
         ax.set_xlabel(xlabel)
         ax.set_ylim(-3, 103)
         ax.grid(alpha=0.3)
+    axes[0].xaxis.get_major_locator().set_params(integer=True)
     axes[0].set_ylabel("success rate (%)")
     axes[0].legend(fontsize=7, loc="best")
     fig.suptitle("online steering: success per round", fontsize=9)
@@ -189,13 +192,14 @@ def run(cfg) -> dict:
                                                   "episodes_per_round": int(s.episodes_per_round)})
     plot_online_curve(curve, out / "online_curve.png", start_rate=start_rate, start_name=variant,
                       final_rate=fs["success"]["rate"])
-    first, last = (curve["success"][0], curve["success"][-1]) if curve["success"] else (0.0, 0.0)
+    rates = [v for v in curve["success"] if v is not None]
+    first, last = (rates[0], rates[-1]) if rates else (0.0, 0.0)
     start_txt = f"{start_rate:.0%}" if start_rate is not None else "not evaluated"
     return {
         "line": f"steered {variant} (seed {seed}; evaluated {start_txt}): {len(online)} online episodes in "
                 f"{state['rounds_done']} rounds ({sum(state['steps_by_version'].values())} env steps; success "
                 f"first round {first:.0%}, last round {last:.0%}; curve "
-                f"{' '.join(f'{v:.0%}' for v in curve['success'])}); steered policy {fs['success']['rate']:.0%} "
+                f"{' '.join(f'{v:.0%}' for v in rates)}); steered policy {fs['success']['rate']:.0%} "
                 f"over {fs['episodes']} evaluation episodes (picked {fs['picked']['rate']:.0%})",
         "online_episodes": len(online), "rounds": state["rounds_done"], "final_success": fs["success"]["rate"],
         "start_from": variant, "start_seed": seed, "start_success": start_rate, "online_curve": curve,

@@ -63,7 +63,7 @@ def test_the_whole_pipeline_end_to_end(tmp_path):
     assert check["heldout_episodes"] >= 1 and check["heldout_loss_before"] > 0 and check["heldout_loss_after"] > 0
     assert check["improved"] == (check["heldout_loss_after"] < check["heldout_loss_before"])
     curve = json.loads((run / "steer" / "online_curve.json").read_text())
-    assert curve["start_from"] == "filtered_mirror" and 1 <= len(curve["round"]) <= cfg.steer.rounds
+    assert curve["start_from"] == "filtered_mirror" and 1 <= len(curve["round"]) <= cfg.steer.rounds + 1
     assert all(len(curve[k]) == len(curve["round"]) for k in ("env_steps", "episodes", "success", "eval_success"))
     assert curve["env_steps"] == sorted(curve["env_steps"]) and curve["episodes"][-1] == len(online["episodes"])
     assert (run / "steer" / "online_curve.png").is_file()

@@ -120,10 +120,11 @@ def test_warmup_episodes_join_batches_per_env_and_split_deterministically():
 def test_online_curve_per_policy_version_and_its_plot(tmp_path):
     episodes = [{"round": 0, "success": False}, {"round": 0, "success": True}, {"round": 1, "success": True},
                 {"round": 1, "success": True}, {"round": 2, "success": False}]
-    evals = [{"round": 1, "summary": {"success": {"rate": 0.75}}}]
+    evals = [{"round": 1, "summary": {"success": {"rate": 0.75}}}, {"round": 4, "summary": {"success": {"rate": 0.5}}}]
     curve = online_curve(episodes, evals, {"0": 100, "1": 120, "2": 80}, rounds=4)
-    assert curve == {"round": [0, 1, 2], "env_steps": [100, 220, 300], "episodes": [2, 4, 5],
-                     "success": [0.5, 1.0, 0.0], "eval_success": [None, 0.75, None]}
+    # policy 3 collected nothing and was not evaluated: left out; policy 4 (after the last round): its evaluation
+    assert curve == {"round": [0, 1, 2, 4], "env_steps": [100, 220, 300, 300], "episodes": [2, 4, 5, 5],
+                     "success": [0.5, 1.0, 0.0, None], "eval_success": [None, 0.75, None, 0.5]}
     plot_online_curve(curve, tmp_path / "curve.png", start_rate=0.3, start_name="filtered_mirror", final_rate=0.5)
     from matplotlib.image import imread
 
