@@ -68,18 +68,18 @@ evaluate:
   noise: zero           # flow noise at evaluation: zero (ε = 0, the prior's mode; where steering starts) | sample (ε ~ N(0, I))
 
 warmup:
-  episodes: 8           # rollouts of the starting policy (steer.start_from) into the off-policy buffer
+  episodes: 16          # rollouts of the starting policy (steer.start_from) into the off-policy buffer
   realign_updates: 200  # critic re-alignment updates (backbone frozen, predictor untouched)
   workers: 2            # collector env workers
-  sigma: 1.0            # exploration std in noise space of these rollouts (1: the offline policy's own N(0, I))
-  heldout_every: 5      # every k-th warm-up episode is held out of re-alignment to check it (0: no check)
+  sigma: 0.5            # exploration std in noise space of these rollouts (1: the offline policy's own N(0, I); 0.5: 1 of 16 succeeded, threaded 6, in steer19's scratch run)
+  heldout_every: 4      # every k-th warm-up episode is held out of re-alignment to check it (0: no check)
   heldout_batches: 8    # fixed batches of held-out slices the check's loss is averaged over
 
 steer:
   start_from: filtered_mirror  # the offline policy steered (and warmed up): a train_policy variant, or best (by evaluation)
   start_seed: 0         # which training seed of that variant (runs with several seeds per variant)
   trust_region: norm    # noise-space trust region of the steering loss: norm (½‖ε‖² <= d s²/2) | box (|ε_i| <= s)
-  trust_scale: 0.5      # s: the exploration scale whose rollouts succeed
+  trust_scale: 0.5      # s: the exploration scale whose rollouts succeed (warmup.sigma)
   rounds: 6             # update rounds (each after `episodes_per_round` new episodes)
   episodes_per_round: 4 # new episodes between update rounds (the paper: 12)
   updates_per_round: 50 # updates per round (the paper: 50)
@@ -88,8 +88,8 @@ steer:
   steps_per_batch: 50   # collector steps per env between replay extensions
   lr: 0.0003            # Adam learning rate of the three steering optimisers
   tau: 0.005            # target soft-update rate
-  sigma_init: 0.6       # initial exploration std in noise space
-  sigma_end: 0.3        # final exploration std
+  sigma_init: 0.5       # initial exploration std in noise space (the warm-up's)
+  sigma_end: 0.25       # final exploration std
   penalty_coef: 1.0     # weight of the noise-norm penalty of the steering loss
   workers: 2            # collector env workers
   on_policy_capacity: 20000   # transitions kept on-policy (two most recent policy versions)
