@@ -299,8 +299,10 @@ def build_report(cfg) -> tuple[str, dict, dict]:
 
     stage_chart(pooled, out / "stage_success.png")
     if online is not None:
-        best_rate = pooled.get(evaluation["best"], {}).get("success", {}).get("rate")
-        online_curve(online, out / "online_success.png", offline_rate=best_rate,
+        # the dashed line: the offline policy steering started from (not evaluate's "best")
+        start_variant = steer_start(cfg)[0] or evaluation["best"]
+        start_rate = pooled.get(start_variant, {}).get("success", {}).get("rate")
+        online_curve(online, out / "online_success.png", offline_rate=start_rate,
                      final_rate=pooled["steered"]["success"]["rate"] if "steered" in pooled else None)
     if (run / "steer" / "online_curve.png").is_file():
         shutil.copy(run / "steer" / "online_curve.png", out / "online_curve.png")
