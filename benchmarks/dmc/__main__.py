@@ -25,7 +25,7 @@ import numpy as np
 
 from benchmarks.dmc.tasks import TASKS
 
-ROWS = ("filter", "bc", "mirror", "dropin", "qchunk")
+ROWS = ("filter", "bc", "mirror", "steer", "dropin", "qchunk")
 BUDGET_NAMES = ("small", "full", "tiny")  # tiny: a seconds-long smoke of the schema (tests)
 
 
@@ -44,6 +44,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--results", default=None, help="directory of the per-seed results and the summary")
     p.add_argument("--docs", action="store_true", help="write the results under docs/benchmarks/dmc/<budget>")
     p.add_argument("--cache", default=None, help="where the generated datasets go (default: ~/.cache/torchrl-grrl/benchmarks-dmc)")
+    p.add_argument("--critic", default="paper", help="row 1's distributional-critic setting: paper (TD3 target "
+                   "actor, min of the ensemble) | sarsa_mean (the data's next chunk, the members' mixture) | "
+                   "sarsa_mean_mc (the same after a Monte-Carlo warm start); rows 2 and 3 read its filter")
     p.add_argument("--jobs", type=int, default=1, help="(task, seed) units run in parallel processes (one thread each)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p.parse_args(argv)
@@ -76,6 +79,10 @@ def validate(args) -> tuple[list[str], list[str], int]:
     seeds = BUDGETS[args.budget].seeds if args.seeds is None else args.seeds
     if seeds < 1:
         raise InputError(f"--seeds must be at least 1, got {seeds}")
+    from benchmarks.dmc.rows import CRITIC_CONFIGS
+
+    if args.critic not in CRITIC_CONFIGS:
+        raise InputError(f"unknown critic setting {args.critic!r}; choose one of: {', '.join(CRITIC_CONFIGS)}")
     if args.jobs < 1:
         raise InputError(f"--jobs must be at least 1, got {args.jobs}")
     return tasks, [r for r in ROWS if r in rows], seeds
@@ -108,6 +115,7 @@ def summarise(results: dict, tasks, seeds: int, budget: str, wall_s: float,
               compute_s: float | None = None) -> tuple[dict, dict, str]:
     """``(headline JSON, full summary, markdown)`` from ``results[task][row][seed]``."""
     from benchmarks.dmc.rows import MIRROR_FRACTIONS, PROGRESS_MODELS
+    from benchmarks.dmc.steer import STEER_AGENTS
 
     def per_seed(task, row, fn):
         vals = [fn(r) for r in results.get(task, {}).get(row, {}).values()]
@@ -132,6 +140,9 @@ def summarise(results: dict, tasks, seeds: int, budget: str, wall_s: float,
             s[k] = per_seed(task, "dropin", lambda r, k=k: r[k])
         for k in ("h1_success", "chunked_success", "chunked_minus_h1"):
             s[k] = per_seed(task, "qchunk", lambda r, k=k: r[k])
+        s["steer_start"] = per_seed(task, "steer", lambda r: r["bc_success"])
+        s["steer_final"] = {a: per_seed(task, "steer", lambda r, a=a: r["final"][a]) for a in STEER_AGENTS}
+        s["steer_curve"] = _mean_curves(results.get(task, {}).get("steer", {}))
 
     def mean(stat):
         return None if stat is None else round(stat["mean"], 4)
@@ -142,7 +153,8 @@ def summarise(results: dict, tasks, seeds: int, budget: str, wall_s: float,
                              if summary[t]["auroc"]["distributional"] is not None else None) for t in tasks},
         "filtered_minus_bc": {t: mean(summary[t]["filtered_minus_bc"]) for t in tasks},
         "mirror_gain_25pct": {t: mean(summary[t]["gain_25pct"]) for t in tasks},
-        "steer_success": {t: None for t in tasks},  # row 4 is not implemented yet
+        "steer_success": {t: ({a: mean(summary[t]["steer_final"][a]) for a in STEER_AGENTS}
+                              if summary[t]["steer_start"] is not None else None) for t in tasks},
         "bc_success": {t: mean(summary[t]["bc_success"]) for t in tasks},
         "seeds": seeds,
         "budget": budget,
@@ -176,8 +188,15 @@ def summarise(results: dict, tasks, seeds: int, budget: str, wall_s: float,
         lines.append(f"| {t} | " + " | ".join(_fmt(s[k], True) for k in (
             "plain_25pct", "mirror_25pct", "plain_50pct", "mirror_50pct", "plain_100pct", "mirror_100pct",
             "gain_25pct")) + " |")
-    lines += ["", "## 4. Steering: not run (not implemented yet)", "",
-              "## 5. Drop-in use from TorchRL (H = 1, stock TorchRL offline TD3+BC loop; success %, ms/update)", "",
+    lines += ["", "## 4. Steering from the BC policy (success % at the end of equal env-step budgets)", "",
+              "| task | env steps | BC (start) | GR-RL steering | DSRL-style (N(0, I) only) | TD3 (actions) | SAC (actions) |",
+              "|---|---|---|---|---|---|---|"]
+    for t in tasks:
+        s = summary[t]
+        frames = s["steer_curve"]["grrl"][-1][0] if s["steer_curve"] else "-"
+        lines.append(f"| {t} | {frames} | {_fmt(s['steer_start'], True)} | "
+                     + " | ".join(_fmt(s["steer_final"][a], True) for a in STEER_AGENTS) + " |")
+    lines += ["", "## 5. Drop-in use from TorchRL (H = 1, stock TorchRL offline TD3+BC loop; success %, ms/update)", "",
               "| task | TorchRL TD3BCLoss | CategoricalTD3BCLoss H=1 | difference | ms/update TD3BCLoss | ms/update categorical |",
               "|---|---|---|---|---|---|"]
     for t in tasks:
@@ -193,6 +212,46 @@ def summarise(results: dict, tasks, seeds: int, budget: str, wall_s: float,
                      f"{_fmt(s['chunked_minus_h1'], True)} |")
     lines.append("")
     return headline, summary, "\n".join(lines)
+
+
+def _mean_curves(per_seed: dict) -> dict | None:
+    """``{agent: [[frames, mean success], ...]}`` over the seeds of row 4 (the checkpoints are the same)."""
+    from benchmarks.dmc.steer import STEER_AGENTS
+
+    if not per_seed:
+        return None
+    records = list(per_seed.values())
+    return {a: [[pts[0][0], float(np.mean([p[1] for p in pts]))] for pts in zip(*(r["curves"][a] for r in records))]
+            for a in STEER_AGENTS}
+
+
+def plot_steer(summary: dict, tasks, path: Path) -> Path | None:
+    """Row 4: success vs environment steps per task (mean over seeds), one line per agent."""
+    tasks = [t for t in tasks if summary[t]["steer_curve"]]
+    if not tasks:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from torchrl_grrl.io import savefig_atomic
+    from benchmarks.dmc.steer import STEER_AGENTS
+
+    fig, axes = plt.subplots(1, len(tasks), figsize=(3.6 * len(tasks), 3.2), squeeze=False)
+    for ax, t in zip(axes[0], tasks):
+        for a in STEER_AGENTS:
+            pts = np.asarray(summary[t]["steer_curve"][a])
+            ax.plot(pts[:, 0], pts[:, 1], marker="o", label=a)
+        ax.set_title(t, fontsize=9)
+        ax.set_xlabel("environment steps")
+        ax.set_ylim(-0.02, 1.02)
+    axes[0][0].set_ylabel("success")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    savefig_atomic(fig, path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def plot(summary: dict, tasks, path: Path) -> Path | None:
@@ -244,15 +303,20 @@ def main(argv=None) -> int:
         out = Path(args.results)
     else:
         out = Path.home() / ".cache" / "torchrl-grrl" / "benchmarks-dmc" / args.budget
+    if args.critic != "paper" and not args.results:  # another critic: its own results (rows 2, 3 read its filter)
+        out = out.with_name(f"{out.name}-{args.critic}")
     cache = Path(args.cache) if args.cache else Path.home() / ".cache" / "torchrl-grrl" / "benchmarks-dmc" / "data"
-    cache = cache / args.budget
+    # row 1 writes its filter into the dataset, which rows 2 and 3 read: each critic setting its own copy
+    cache = cache / (args.budget if args.critic == "paper" else f"{args.budget}-{args.critic}")
     out.mkdir(parents=True, exist_ok=True)
     jobs = [(t, r, s) for t in tasks for s in range(seeds) for r in rows
             if not (r == "mirror" and not R.has_mirror(t))]
     for task, row, seed in jobs:  # a result of another budget configuration stops the run before any work
         path = out / task / row / f"seed{seed}.json"
-        if path.is_file() and json.loads(path.read_text()).get("budget_config") != R.budget_json(budget):
-            print(f"benchmarks.dmc: error: {path} was made with another budget configuration; "
+        old = json.loads(path.read_text()) if path.is_file() else None
+        if old is not None and (old.get("budget_config") != R.budget_json(budget)
+                                or old.get("critic", "paper") != args.critic):
+            print(f"benchmarks.dmc: error: {path} was made with another budget configuration or critic setting; "
                   "delete it or use another --results directory", file=sys.stderr)
             return 2
     units = {}
@@ -265,14 +329,14 @@ def main(argv=None) -> int:
     total = sum(R.row_steps(r, budget) for _, r, _ in jobs)
     with tqdm(total=total, desc="dmc benchmark", unit="step", disable=args.no_progress, dynamic_ncols=True) as bar:
         if args.jobs == 1:
-            done = (((task, seed), R.run_unit(task, seed, unit_rows, args.budget, out, cache, bar))
+            done = (((task, seed), R.run_unit(task, seed, unit_rows, args.budget, out, cache, bar, args.critic))
                     for (task, seed), unit_rows in units.items())
         else:
             import multiprocessing
             from concurrent.futures import as_completed, ProcessPoolExecutor
 
             pool = ProcessPoolExecutor(max_workers=args.jobs, mp_context=multiprocessing.get_context("spawn"))
-            futures = {pool.submit(R.run_unit, task, seed, unit_rows, args.budget, out, cache, None): (task, seed)
+            futures = {pool.submit(R.run_unit, task, seed, unit_rows, args.budget, out, cache, None, args.critic): (task, seed)
                        for (task, seed), unit_rows in units.items()}
 
             def finished():
@@ -293,6 +357,8 @@ def main(argv=None) -> int:
     headline, summary, md = summarise(results, tasks, seeds, args.budget, wall, compute_s)
     plot(summary, tasks, out / "rows_1_2.png")
     md += "\n![rows 1 and 2](rows_1_2.png)\n"
+    if plot_steer(summary, tasks, out / "row_4_steering.png") is not None:
+        md += "\n![row 4](row_4_steering.png)\n"
     write_text_atomic(out / "results.md", md + "\n")
     write_json_atomic(out / "results.json", {"headline": headline, "summary": summary, "wall_s": wall,
                                              "compute_s": compute_s})

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.envs.transforms import ActionChunkTransform, Compose
 from torchrl.objectives import SoftUpdate
 
@@ -67,6 +67,11 @@ class Budget:
         bc_steps: gradient steps of each flow-BC policy.
         eval_episodes: evaluation episodes per policy (the same seeds for every policy).
         delta: δ of the drop filter.
+        steer_frames: environment steps of each row-4 agent (equal budgets).
+        steer_batch: frames per collector batch (updates follow each batch).
+        steer_start: frames collected before the first update.
+        steer_utd: gradient updates per collected frame.
+        steer_evals: evaluations along the row-4 curve (step 0 and the end included).
     """
 
     seeds: int
@@ -81,12 +86,19 @@ class Budget:
     batch_slices: int = 8
     slice_len: int = 16
     bc_batch: int = 256
+    steer_frames: int = 2000
+    steer_batch: int = 100
+    steer_start: int = 200
+    steer_utd: float = 0.25
+    steer_evals: int = 3
 
 
 BUDGETS = {
-    "tiny": Budget(seeds=1, num_demos=6, hidden=32, critic_steps=20, bc_steps=20, eval_episodes=2),
+    "tiny": Budget(seeds=1, num_demos=6, hidden=32, critic_steps=20, bc_steps=20, eval_episodes=2,
+                   steer_frames=40, steer_batch=20, steer_start=10, steer_utd=0.1, steer_evals=2),
     "small": Budget(seeds=3, num_demos=30, critic_steps=800, bc_steps=800),
-    "full": Budget(seeds=5, num_demos=100, hidden=256, critic_steps=6000, bc_steps=6000, eval_episodes=50),
+    "full": Budget(seeds=5, num_demos=100, hidden=256, critic_steps=6000, bc_steps=6000, eval_episodes=50,
+                   steer_frames=20000, steer_batch=200, steer_start=1000, steer_utd=0.25, steer_evals=6),
 }
 
 
@@ -129,15 +141,56 @@ _COLUMNS = ["observation", "action", "episode", ("next", "observation"), ("next"
             ("next", "terminated"), ("next", "truncated")]
 
 
-def _train_distributional(spec, ds, budget, progress=None, return_loss=False):
+#: Named settings of the distributional critic's temporal-difference target (row 1's ``--critic``).
+#: ``paper``: the paper's TD3 target (the target actor's chunk at the next state, the ensemble's
+#: lowest-mean member). ``sarsa_mean``: SARSA on the dataset's own next chunk (``bootstrap="data"``)
+#: and the members' mixture (``target_ensemble="mean"``), the setting under which the shoelace
+#: recipe's critic propagated value; ``sarsa_mean_mc``: the same after a Monte-Carlo warm start
+#: (the first quarter of the critic's steps regress every head on the data's discounted return).
+CRITIC_CONFIGS = {
+    "paper": dict(bootstrap="actor", target_ensemble="min", mc_warmstart=0.0),
+    "sarsa_mean": dict(bootstrap="data", target_ensemble="mean", mc_warmstart=0.0),
+    "sarsa_mean_mc": dict(bootstrap="data", target_ensemble="mean", mc_warmstart=0.25),
+}
+MC_RETURN = "mc_return"
+
+
+def _mc_warm_loss(loss: CategoricalTD3BCLoss, batch) -> torch.Tensor:
+    """Cross-entropy of every head of every ensemble member against the two-hot of the data's own
+    discounted return from the chunk's first step (``MC_RETURN``): under the data's behaviour, every
+    head of the chunk the data executed has that value."""
+    support = loss.support
+    target = support.two_hot(batch[MC_RETURN].reshape(batch.shape).clamp(support.v_min, support.v_max))
+    valid = ~batch["action_is_pad"]  # [B, T, H]
+    critic = loss.qvalue_network
+    total = 0.0
+    for i in range(loss.num_qvalue_nets):
+        with loss.qvalue_network_params[i].to_module(critic):
+            logits = critic(batch.select(*critic.in_keys, strict=False))["state_action_value_logits"]
+        ce = support.cross_entropy(logits, target.unsqueeze(-2).expand_as(logits))  # [B, T, H]
+        total = total + (ce * valid).sum() / valid.sum().clamp_min(1)
+    return total
+
+
+def _train_distributional(spec, ds, budget, progress=None, return_loss=False, critic: str = "paper"):
+    cfg = CRITIC_CONFIGS[critic]
     model = _model(spec, ds, budget)
     low, high = torch.full((model.action_dim,), -1.0), torch.full((model.action_dim,), 1.0)
     loss = CategoricalTD3BCLoss(model.actor_network(), model.qvalue_networks(), num_atoms=model.num_atoms,
                                 gamma=spec.gamma, alpha=0.05, policy_noise=0.05, noise_clip=0.1, bounds=(low, high),
-                                check_inputs=False, action_scale=model.action_normalizer.std.clone())
+                                check_inputs=False, action_scale=model.action_normalizer.std.clone(),
+                                bootstrap=cfg["bootstrap"], target_ensemble=cfg["target_ensemble"])
     updater = SoftUpdate(loss, tau=0.05)
+    warm = int(round(cfg["mc_warmstart"] * budget.critic_steps))
+    if warm:  # the data's discounted return from every step, a column of the in-memory storage
+        rows = ds.data.select(*_COLUMNS).to_tensordict()
+        rows[MC_RETURN] = discounted_return(rows["next", "reward"].reshape(1, -1), rows["next", "done"].reshape(1, -1),
+                                            spec.gamma).reshape(-1, 1).float()
+        storage = TensorStorage(rows)
+    else:
+        storage = ds.storage(_COLUMNS, in_memory=True)
     rb = TensorDictReplayBuffer(
-        storage=ds.storage(_COLUMNS, in_memory=True),
+        storage=storage,
         # span=True: slices overhang episode ends, so the rewarded last steps are not under-sampled
         sampler=SliceSampler(slice_len=budget.slice_len, traj_key="episode", output_layout="batch_time",
                              strict_length=False, span=True, cache_values=True),
@@ -145,9 +198,18 @@ def _train_distributional(spec, ds, budget, progress=None, return_loss=False):
     prepare = Compose(MarkSliceEnds(), ActionChunkTransform(budget.chunk))
     opt_q = torch.optim.Adam(_leaves(loss.qvalue_network_params), lr=1e-3)
     opt_a = torch.optim.Adam(_leaves(loss.actor_network_params), lr=1e-3)
+    # a critic that bootstraps on the data's next chunk reads no actor: train one only for row 5's actors
+    train_actor = cfg["bootstrap"] == "actor" or return_loss
     for i in range(budget.critic_steps):
-        td3_update_step(loss, prepare(rb.sample()), opt_q, opt_a if i % 2 == 0 else None)
-        updater.step()
+        batch = prepare(rb.sample())
+        if i < warm:
+            value = _mc_warm_loss(loss, batch)
+            opt_q.zero_grad(set_to_none=True)
+            value.backward()
+            opt_q.step()
+        else:
+            td3_update_step(loss, batch, opt_q, opt_a if train_actor and i % 2 == 0 else None)
+        updater.step()  # during the warm start too: the TD updates start from the warm critic
         if progress is not None:
             progress.update(1)
     if return_loss:
@@ -184,12 +246,13 @@ def _spearman(a: torch.Tensor, b: torch.Tensor) -> float:
     return float(r) if np.isfinite(r) else float("nan")
 
 
-def row_filter(spec: TaskSpec, budget: Budget, seed: int, root: Path, progress=None) -> dict:
-    """Row 1 on one seed; leaves the annotations ``progress_<model>`` / ``suboptimal_<model>`` in the dataset."""
+def row_filter(spec: TaskSpec, budget: Budget, seed: int, root: Path, progress=None, critic: str = "paper") -> dict:
+    """Row 1 on one seed (the distributional critic under ``CRITIC_CONFIGS[critic]``); leaves the
+    annotations ``progress_<model>`` / ``suboptimal_<model>`` in the dataset."""
     torch.manual_seed(seed)
     ds = dataset_for(spec, budget, seed, root)
     t0 = time.time()
-    dist, model = _train_distributional(spec, ds, budget, progress)
+    dist, model = _train_distributional(spec, ds, budget, progress, critic=critic)
     scalar, reg = _train_scalar(spec, ds, budget, model, progress)
     fit_regression_progress(reg, ds, steps=budget.critic_steps, batch_size=budget.batch_slices * budget.slice_len,
                             lr=1e-3, generator=torch.Generator().manual_seed(seed))
@@ -217,6 +280,7 @@ def row_filter(spec: TaskSpec, budget: Budget, seed: int, root: Path, progress=N
     out["labelled_steps"], out["positives"] = rep["steps"], rep["positives"]
     out["demo_success"] = float(np.mean([m.success for m in ds.metadata if m.source == "teleop"]))
     out["train_s"] = time.time() - t0
+    out["critic"] = {"name": critic, **CRITIC_CONFIGS[critic]}
     return out
 
 
@@ -345,7 +409,9 @@ def row_steps(row: str, budget: Budget) -> int:
     """Gradient steps a row takes (for the progress bar)."""
     return {"filter": 3 * budget.critic_steps, "bc": 2 * budget.bc_steps,
             "mirror": 2 * len(MIRROR_FRACTIONS) * budget.bc_steps, "dropin": 2 * budget.critic_steps,
-            "qchunk": 2 * budget.critic_steps}[row]
+            "qchunk": 2 * budget.critic_steps,
+            "steer": budget.bc_steps + budget.critic_steps
+            + 4 * int(budget.steer_utd * max(0, budget.steer_frames - budget.steer_start))}[row]
 
 
 def budget_json(budget: Budget) -> dict:
@@ -384,8 +450,8 @@ def _transitions(ds: TrajectoryDataset) -> TensorDict:
 
 
 @torch.no_grad()
-def _evaluate_actor(spec: TaskSpec, actor, key, *, episodes: int, seed: int) -> float:
-    """Success of a deterministic per-step actor (reads ``"observation"``, writes ``key``)."""
+def _evaluate_actor(spec: TaskSpec, actor, key, *, episodes: int, seed: int, obs_key="observation") -> float:
+    """Success of a deterministic per-step actor (reads ``obs_key``, writes ``key``)."""
     envs = [make_env(spec, EVAL_SEED + 1000 * seed + i) for i in range(episodes)]
     obs = []
     for env in envs:
@@ -396,7 +462,7 @@ def _evaluate_actor(spec: TaskSpec, actor, key, *, episodes: int, seed: int) -> 
     alive, success = np.ones(episodes, bool), np.zeros(episodes, bool)
     for _ in range(spec.max_steps):
         idx = np.flatnonzero(alive)
-        td = TensorDict({"observation": torch.from_numpy(np.stack([obs[i] for i in idx]))}, [len(idx)])
+        td = TensorDict({obs_key: torch.from_numpy(np.stack([obs[i] for i in idx]))}, [len(idx)])
         act = actor(td)[key].reshape(len(idx), -1).clamp(-1, 1).numpy()
         for j, i in enumerate(idx):
             obs[i] = flat_obs(envs[i].step(act[j]).observation)
@@ -493,12 +559,16 @@ def row_qchunk(spec: TaskSpec, budget: Budget, seed: int, root: Path, progress=N
     return out
 
 
-def run_unit(task: str, seed: int, rows: list[str], budget_name: str, out: Path, cache: Path, bar=None) -> dict:
+def run_unit(task: str, seed: int, rows: list[str], budget_name: str, out: Path, cache: Path, bar=None,
+             critic: str = "paper") -> dict:
     """Run (or reuse) the rows of one (task, seed); every result file is written atomically as it is done.
     Returns ``{row: record}`` (the file's content: ``result``, ``wall_s``, the budget)."""
     torch.set_num_threads(1)  # small MLPs: one thread per process beats oversubscribed cores
     budget = BUDGETS[budget_name]
-    fns = {"filter": row_filter, "bc": row_bc, "mirror": row_mirror, "dropin": row_dropin, "qchunk": row_qchunk}
+    from benchmarks.dmc.steer import row_steer
+
+    fns = {"filter": row_filter, "bc": row_bc, "mirror": row_mirror, "dropin": row_dropin, "qchunk": row_qchunk,
+           "steer": row_steer}
     results = {}
     for row in rows:
         path = out / task / row / f"seed{seed}.json"
@@ -510,8 +580,9 @@ def run_unit(task: str, seed: int, rows: list[str], budget_name: str, out: Path,
                 bar.update(row_steps(row, budget))
         else:
             start = time.time()
-            res = fns[row](TASKS[task], budget, seed, cache, progress=bar)
-            record = {"task": task, "row": row, "seed": seed, "budget": budget_name,
+            kwargs = {"critic": critic} if row == "filter" else {}
+            res = fns[row](TASKS[task], budget, seed, cache, progress=bar, **kwargs)
+            record = {"task": task, "row": row, "seed": seed, "budget": budget_name, "critic": critic,
                       "budget_config": budget_json(budget), "wall_s": time.time() - start, "result": res}
             path.parent.mkdir(parents=True, exist_ok=True)
             write_json_atomic(path, record)

@@ -112,7 +112,8 @@ def test_mirror_transform_on_demos_is_an_involution(name):
     (["--budget", "small", "--tasks", "walker-walk"], "unknown task 'walker-walk'"),
     (["--budget", "small", "--seeds", "0"], "--seeds must be at least 1, got 0"),
     (["--budget", "small", "--tasks", "point_mass-hard", "--rows", "mirror"], "does not publish"),
-    (["--budget", "small", "--rows", "steer"], "unknown row 'steer'"),
+    (["--budget", "small", "--rows", "steering"], "unknown row 'steering'"),
+    (["--budget", "small", "--critic", "sarsa"], "unknown critic setting 'sarsa'"),
     (["--budget", "small", "--jobs", "0"], "--jobs must be at least 1, got 0"),
 ])
 def test_cli_rejects_bad_input_in_one_line(argv, message, capsys, tmp_path):
@@ -123,7 +124,9 @@ def test_cli_rejects_bad_input_in_one_line(argv, message, capsys, tmp_path):
 
 
 def test_tiny_end_to_end_writes_the_schema_and_resumes(tmp_path):
+    # every row but steering (its own test below)
     cmd = [sys.executable, "-m", "benchmarks.dmc", "--budget", "tiny", "--tasks", "reacher-easy",
+           "--rows", "filter,bc,mirror,dropin,qchunk",
            "--results", str(tmp_path / "r"), "--cache", str(tmp_path / "c"), "--no-progress"]
     out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
@@ -136,7 +139,7 @@ def test_tiny_end_to_end_writes_the_schema_and_resumes(tmp_path):
     assert 0.0 <= line["bc_success"]["reacher-easy"] <= 1.0
     assert line["steer_success"] == {"reacher-easy": None}
     md = (tmp_path / "r" / "results.md").read_text()
-    assert "Steering: not run" in md
+    assert "| reacher-easy | - | not run | not run | not run | not run | not run |" in md  # row 4 not asked
     files = sorted(p.relative_to(tmp_path / "r").as_posix() for p in (tmp_path / "r").rglob("seed*.json"))
     assert files == ["reacher-easy/bc/seed0.json", "reacher-easy/dropin/seed0.json", "reacher-easy/filter/seed0.json",
                      "reacher-easy/mirror/seed0.json", "reacher-easy/qchunk/seed0.json"]
@@ -194,3 +197,77 @@ def test_the_benchmark_imports_only_the_library_and_public_packages():
             for name in names:
                 top = name.split(".")[0]
                 assert top in allowed or top in stdlib, f"{path.name} imports {name}"
+
+
+def test_suite_env_is_a_torchrl_env_with_the_sparse_success_reward():
+    from torchrl.envs.utils import check_env_specs
+
+    from benchmarks.dmc.steer import SuiteEnv
+
+    env = SuiteEnv(TASKS["reacher-easy"], seed=3)
+    check_env_specs(env)
+    td = env.rollout(TASKS["reacher-easy"].max_steps + 5, break_when_any_done=True)
+    assert td.shape[0] == TASKS["reacher-easy"].max_steps  # random actions: truncated at the task's limit
+    assert bool(td["next", "truncated"][-1]) and not bool(td["next", "terminated"].any())
+    assert float(td["next", "reward"].sum()) == 0.0
+    assert torch.equal(td["next", "observation", "last_action"], td["action"])  # the flow model's last command
+
+
+def _steering_losses(agent):
+    from benchmarks.dmc.rows import _model, BUDGETS
+    from benchmarks.dmc.steer import make_steering_agent
+
+    spec = TASKS["point_mass-easy"]
+    budget = BUDGETS["tiny"]
+
+    class _DS:  # the two schema entries _model reads, and the rows it normalises on
+        schema = {"observation/state": {"shape": [4]}, "action": {"shape": [2]}}
+
+    from tensordict import TensorDict
+
+    n = 40
+    rows = TensorDict({"observation": {"state": torch.randn(n, 4), "privileged": torch.zeros(n, 1),
+                                       "last_action": torch.zeros(n, 2)},
+                       "action": torch.rand(n, 2) * 2 - 1, "episode": torch.arange(n) // 10}, [n])
+    model = _model(spec, _DS(), budget, keep=torch.ones(n, dtype=torch.bool), rows=rows)
+    return make_steering_agent(spec, budget, model, model.qvalue_network(0), agent), rows, model
+
+
+@pytest.mark.parametrize("agent, prob", [("grrl", 0.5), ("dsrl", 1.0)])
+def test_dsrl_distils_from_gaussian_noise_only_and_grrl_from_the_50_50_mix(agent, prob):
+    (steered, losses, updater, executor), rows, model = _steering_losses(agent)
+    distillation = losses[1]
+    assert distillation.gaussian_prob == prob
+    with torch.no_grad():  # the predictor writes 5 everywhere: its noise is told apart from N(0, I) draws
+        model.noise_predictor.net[-1].bias.fill_(5.0)
+    seen = []
+    hook = model.flow.register_forward_pre_hook(lambda mod, args: seen.append(args[-1].detach().clone()))
+    torch.manual_seed(0)
+    states = rows.exclude("action", "episode").expand(64, 40).reshape(-1)
+    out = distillation(states)
+    hook.remove()
+    (noise,) = seen  # the noise the flow turned into the chunks the critic scored
+    from_predictor = (noise == 5.0).flatten(1).all(-1).float().mean()
+    assert float(from_predictor) == pytest.approx(1.0 - float(out["gaussian_fraction"]))
+    if prob == 1.0:
+        assert float(from_predictor) == 0.0
+    else:
+        assert 0.4 < float(from_predictor) < 0.6
+
+
+@pytest.mark.slow
+def test_tiny_steering_row_fills_the_schema(tmp_path):
+    cmd = [sys.executable, "-m", "benchmarks.dmc", "--budget", "tiny", "--tasks", "point_mass-easy", "--rows", "steer",
+           "--results", str(tmp_path / "r"), "--cache", str(tmp_path / "c"), "--no-progress"]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    line = json.loads(out.stdout.strip().splitlines()[-1])
+    assert set(line["steer_success"]["point_mass-easy"]) == {"grrl", "dsrl", "td3", "sac"}
+    assert all(0.0 <= v <= 1.0 for v in line["steer_success"]["point_mass-easy"].values())
+    record = json.loads((tmp_path / "r" / "point_mass-easy" / "steer" / "seed0.json").read_text())["result"]
+    from benchmarks.dmc.rows import BUDGETS
+
+    frames = BUDGETS["tiny"].steer_frames
+    for agent, curve in record["curves"].items():  # equal env-step budgets, from step 0
+        assert curve[0][0] == 0 and curve[-1][0] == frames, agent
+    assert (tmp_path / "r" / "row_4_steering.png").is_file()
