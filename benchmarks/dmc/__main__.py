@@ -46,7 +46,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--cache", default=None, help="where the generated datasets go (default: ~/.cache/torchrl-grrl/benchmarks-dmc)")
     p.add_argument("--critic", default="paper", help="row 1's distributional-critic setting: paper (TD3 target "
                    "actor, min of the ensemble) | sarsa_mean (the data's next chunk, the members' mixture) | "
-                   "sarsa_mean_mc (the same after a Monte-Carlo warm start); rows 2 and 3 read its filter")
+                   "sarsa_mean_mc (the same after a Monte-Carlo warm start) | mc (Monte-Carlo regression only, demos only) | "
+                   "mc_hindsight (the same with the hindsight failures); rows 2 and 3 read its filter")
     p.add_argument("--jobs", type=int, default=1, help="(task, seed) units run in parallel processes (one thread each)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p.parse_args(argv)

@@ -147,10 +147,14 @@ _COLUMNS = ["observation", "action", "episode", ("next", "observation"), ("next"
 #: and the members' mixture (``target_ensemble="mean"``), the setting under which the shoelace
 #: recipe's critic propagated value; ``sarsa_mean_mc``: the same after a Monte-Carlo warm start
 #: (the first quarter of the critic's steps regress every head on the data's discounted return).
+#: ``mc``: every step is that Monte-Carlo regression, on the demonstrations only (hindsight failures
+#: weigh 0), the shoelace recipe's final choice; ``mc_hindsight``: the same with the hindsight copies.
 CRITIC_CONFIGS = {
-    "paper": dict(bootstrap="actor", target_ensemble="min", mc_warmstart=0.0),
-    "sarsa_mean": dict(bootstrap="data", target_ensemble="mean", mc_warmstart=0.0),
-    "sarsa_mean_mc": dict(bootstrap="data", target_ensemble="mean", mc_warmstart=0.25),
+    "paper": dict(bootstrap="actor", target_ensemble="min", mc_warmstart=0.0, hindsight=True),
+    "sarsa_mean": dict(bootstrap="data", target_ensemble="mean", mc_warmstart=0.0, hindsight=True),
+    "sarsa_mean_mc": dict(bootstrap="data", target_ensemble="mean", mc_warmstart=0.25, hindsight=True),
+    "mc": dict(bootstrap="data", target_ensemble="mean", mc_warmstart=1.0, hindsight=False),
+    "mc_hindsight": dict(bootstrap="data", target_ensemble="mean", mc_warmstart=1.0, hindsight=True),
 }
 MC_RETURN = "mc_return"
 
@@ -182,11 +186,11 @@ def _train_distributional(spec, ds, budget, progress=None, return_loss=False, cr
                                 bootstrap=cfg["bootstrap"], target_ensemble=cfg["target_ensemble"])
     updater = SoftUpdate(loss, tau=0.05)
     warm = int(round(cfg["mc_warmstart"] * budget.critic_steps))
-    if warm:  # the data's discounted return from every step, a column of the in-memory storage
+    if warm or not cfg["hindsight"]:  # the data's discounted return from every step, a column in memory
         rows = ds.data.select(*_COLUMNS).to_tensordict()
         rows[MC_RETURN] = discounted_return(rows["next", "reward"].reshape(1, -1), rows["next", "done"].reshape(1, -1),
                                             spec.gamma).reshape(-1, 1).float()
-        storage = TensorStorage(rows)
+        storage = TensorStorage(rows if cfg["hindsight"] else rows[_teleop_rows(ds)])
     else:
         storage = ds.storage(_COLUMNS, in_memory=True)
     rb = TensorDictReplayBuffer(
