@@ -584,7 +584,7 @@ def run_unit(task: str, seed: int, rows: list[str], budget_name: str, out: Path,
                 bar.update(row_steps(row, budget))
         else:
             start = time.time()
-            kwargs = {"critic": critic} if row == "filter" else {}
+            kwargs = {"critic": critic} if row in ("filter", "steer") else {}
             res = fns[row](TASKS[task], budget, seed, cache, progress=bar, **kwargs)
             record = {"task": task, "row": row, "seed": seed, "budget": budget_name, "critic": critic,
                       "budget_config": budget_json(budget), "wall_s": time.time() - start, "result": res}

@@ -264,10 +264,11 @@ def _action_agent(spec, budget, seed, kind: str, progress):
                        explore_step=(explore[-1].step if kind == "td3" else None))
 
 
-def row_steer(spec: TaskSpec, budget, seed: int, root: Path, progress=None) -> dict:
+def row_steer(spec: TaskSpec, budget, seed: int, root: Path, progress=None, critic: str = "paper") -> dict:
     """Row 4 on one seed: the success curves (``[[env steps, success], ...]``) of the four agents from
     equal env-step budgets, the weak BC policy's success (their common start for ``grrl`` / ``dsrl``)
-    and each agent's final success."""
+    and each agent's final success. The steering agents' action critic starts from a distributional
+    critic trained offline under ``CRITIC_CONFIGS[critic]``."""
     from benchmarks.dmc.rows import _teleop_rows, _train_bc, _train_distributional, dataset_for, evaluate
 
     ds = dataset_for(spec, budget, seed, root)
@@ -276,7 +277,7 @@ def row_steer(spec: TaskSpec, budget, seed: int, root: Path, progress=None) -> d
     out = {"bc_success": evaluate(spec, bc, episodes=budget.eval_episodes, execute=budget.execute, seed=seed),
            "curves": {}, "final": {}, "wall_s": {}, "frames": budget.steer_frames}
     torch.manual_seed(seed)
-    critic_loss, critic_model = _train_distributional(spec, ds, budget, progress, return_loss=True)
+    critic_loss, critic_model = _train_distributional(spec, ds, budget, progress, return_loss=True, critic=critic)
     for agent in STEER_AGENTS:
         t0 = time.time()
         torch.manual_seed(seed)
@@ -289,4 +290,5 @@ def row_steer(spec: TaskSpec, budget, seed: int, root: Path, progress=None) -> d
         out["curves"][agent], out["final"][agent] = curve, curve[-1][1]
         out["wall_s"][agent] = time.time() - t0
     out["grrl_minus_bc"] = out["final"]["grrl"] - out["bc_success"]
+    out["critic"] = critic
     return out
