@@ -24,7 +24,7 @@ import torch
 
 from recipes.shoelace.demos import dataset_path, keep_mask, teleop_rows
 from recipes.shoelace.models import load_model, with_instructions
-from recipes.shoelace.rundir import require_done, run_dir, stage_dir, stage_main
+from recipes.shoelace.rundir import PROGRESS_CHECK, require_done, run_dir, stage_dir, stage_main
 from torchrl_grrl.io import save_atomic, write_json_atomic
 
 MODELS = ("distributional", "scalar", "regression")
@@ -40,8 +40,6 @@ def require_progress_check(cfg) -> dict:
     """The train_progress stage's held-out check; raise :class:`ProgressCheckFailed` unless it passed
     (or ``filter.require_progress_check`` is false, when it is only read)."""
     import json
-
-    from recipes.shoelace.train_progress import PROGRESS_CHECK
 
     path = run_dir(cfg) / "train_progress" / PROGRESS_CHECK
     required = bool(cfg.filter.require_progress_check)

@@ -38,7 +38,7 @@ from pathlib import Path
 from recipes.shoelace import stats
 from recipes.shoelace.config import STAGES
 from recipes.shoelace.rollouts import decode_actions, replay_episode, save_clip_gif, STAGE_FLAG_NAMES, summarize_records
-from recipes.shoelace.rundir import read_done, require_done, run_dir, stage_dir, stage_main
+from recipes.shoelace.rundir import PROGRESS_CHECK, read_done, require_done, run_dir, stage_dir, stage_main
 from torchrl_grrl.io import savefig_atomic, write_json_atomic, write_text_atomic
 
 PAPER = {"all": 45.7, "filtered": 61.6, "filtered_mirror": 72.7, "steered": 83.3}
@@ -221,8 +221,11 @@ def build_summary(cfg, rows: dict, headline: str, fq: dict | None, check: dict |
         t = paired(rows, row, ref, "zero" if "steered" in (row, ref) else headline)
         paired_p[key] = None if t is None else t["p"]
     fa = (fq or {}).get("models_failed_attempt") or {}
-    filt = {"auroc_failed_attempt": {m: fa.get(m, {}).get("auroc") for m in FILTER_MODELS},
-            "f1_failed_attempt": {m: fa.get(m, {}).get("f1") for m in FILTER_MODELS},
+    def defined(x):  # an AUROC without positive (or negative) labels is undefined (NaN): null, not a number
+        return None if x is None or x != x else x
+
+    filt = {"auroc_failed_attempt": {m: defined(fa.get(m, {}).get("auroc")) for m in FILTER_MODELS},
+            "f1_failed_attempt": {m: defined(fa.get(m, {}).get("f1")) for m in FILTER_MODELS},
             "progress_mae_heldout": (check or {}).get("mae_heldout")}
     return {"rows": out_rows, "paired_p": paired_p, "filter": filt}
 
@@ -289,7 +292,7 @@ def build_report(cfg) -> tuple[str, dict, dict]:
     rows, evaluation = loaded["rows"], loaded["evaluation"]
     headline = evaluation["noise"][0]
     fq = read_json(run / "filter" / "filter_quality.json")
-    check = read_json(run / "train_progress" / "progress_check.json")
+    check = read_json(run / "train_progress" / PROGRESS_CHECK)
     online = read_json(run / "steer" / "online.json")
     curve = read_json(run / "steer" / "online_curve.json")
     realign = read_json(run / "warmup" / "realign_check.json")
@@ -453,10 +456,17 @@ def build_report(cfg) -> tuple[str, dict, dict]:
     if check is None:
         L.append("Progress check (`train_progress/progress_check.json`): not run.\n")
     else:
-        L.append(f"Progress check on {check.get('episodes', '?')} held-out successful demos (gamma "
-                 f"{check.get('gamma', '?')}): mean absolute error of ρ against the discounted Monte-Carlo success "
-                 f"{check['mae_heldout']:.4f}, threshold {check.get('threshold', '?')}: "
-                 f"{'passed' if check.get('passed') else '**failed**'}.\n")
+        mae = check.get("mae_heldout")
+        waived = "" if check.get("passed") or cfg.filter.require_progress_check else \
+            " (the filter ran anyway: `filter.require_progress_check=false`)"
+        if mae is None:
+            L.append("Progress check: **not passed** -- no held-out successful demo to measure it on "
+                     f"(`train_progress.heldout_demos` = {cfg.train_progress.heldout_demos}).\n")
+        else:
+            L.append(f"Progress check on {check.get('episodes', '?')} held-out successful demos (gamma "
+                     f"{check.get('gamma', '?')}): mean absolute error of ρ against the discounted Monte-Carlo "
+                     f"success {mae:.4f}, threshold {check.get('threshold', '?')}: "
+                     f"{'passed' if check.get('passed') else '**failed**'}{waived}.\n")
     L.append(f"δ = {cfg.filter.delta}, window H = {cfg.chunk_len}; labels dilated over {cfg.filter.label_horizon} "
              f"steps; hindsight copies excluded. The distributional filter kept {_pct(filt['kept_fraction'])}% of "
              f"the demo steps.\n")

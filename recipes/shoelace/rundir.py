@@ -20,6 +20,9 @@ from omegaconf import DictConfig, OmegaConf
 from recipes.shoelace.config import ConfigError, forced_stages, load_config, STAGES, validate
 from torchrl_grrl.io import write_json_atomic
 
+#: train_progress's held-out progress check (``<run>/train_progress/<this>``), read by filter and report
+PROGRESS_CHECK = "progress_check.json"
+
 # config sections each stage's outputs depend on (upstream sections are added)
 _OWN_SECTIONS = {
     "collect_demos": ["env", "task", "teleop", "collect_demos", "seed"],

@@ -34,12 +34,9 @@ import torch
 from recipes.shoelace.demos import dataset_path, teleop_rows
 from recipes.shoelace.models import build_model, dataset_transform, OBS_KEYS, with_instructions
 from recipes.shoelace.rollouts import env_facts
-from recipes.shoelace.rundir import require_done, stage_dir, stage_main
+from recipes.shoelace.rundir import PROGRESS_CHECK, require_done, stage_dir, stage_main
 from recipes.shoelace.training import make_logger, train_loop
 from torchrl_grrl.io import save_atomic, write_json_atomic
-
-#: written by this stage, read by the filter stage
-PROGRESS_CHECK = "progress_check.json"
 
 
 def heldout_demos(ds, k: int) -> list[int]:

@@ -7,8 +7,8 @@ import torch
 
 from recipes.shoelace import filter as filter_stage
 from recipes.shoelace.config import BOOTSTRAPS, ConfigError, load_config, TARGET_ENSEMBLES, validate
-from recipes.shoelace.rundir import run_dir
-from recipes.shoelace.train_progress import heldout_demos, PROGRESS_CHECK, training_rows
+from recipes.shoelace.rundir import PROGRESS_CHECK, run_dir
+from recipes.shoelace.train_progress import heldout_demos, training_rows
 from torchrl_grrl.io import write_json_atomic
 
 
@@ -61,6 +61,8 @@ def test_the_heldout_demos_are_deterministic_successes_and_leave_their_hindsight
 
 
 def _cfg(tmp_path, *extra):
+    # the check enforced (the study's setting; the quick preset waives it), unless a test says otherwise
+    extra = extra or ("filter.require_progress_check=true",)
     return validate(load_config([f"run.root={tmp_path}", "run.name=check", *extra]))
 
 
