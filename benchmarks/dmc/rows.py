@@ -326,13 +326,9 @@ def _train_bc(spec, ds, budget, keep, *, mirror: bool, seed: int, progress=None)
 EVAL_SEED = 10_000_019  # evaluation episodes never share a seed with a demonstration
 
 
-@torch.no_grad()
-def evaluate(spec: TaskSpec, model: MLPChunkModel, *, episodes: int, execute: int, seed: int = 0,
-             policy=None) -> float:
-    """Success rate of the flow policy (ε = 0; or ``policy``, any module of the model's keys writing the
-    chunk) over ``episodes`` suite episodes run in lockstep, re-planning every ``execute`` steps (receding
-    horizon); the episode seeds depend only on ``seed``."""
-    policy = flow_policy(model, noise="zero") if policy is None else policy
+def _evaluation_envs(spec: TaskSpec, episodes: int, seed: int) -> tuple[list, list]:
+    """The fixed evaluation episodes of ``seed`` (the same for every policy) and their first observations;
+    an episode that starts already successful is reset again (it would measure nothing)."""
     envs = [make_env(spec, EVAL_SEED + 1000 * seed + i) for i in range(episodes)]
     obs = []
     for env in envs:
@@ -340,6 +336,17 @@ def evaluate(spec: TaskSpec, model: MLPChunkModel, *, episodes: int, execute: in
         while spec.success(env.physics):
             ts = env.reset()
         obs.append(flat_obs(ts.observation))
+    return envs, obs
+
+
+@torch.no_grad()
+def evaluate(spec: TaskSpec, model: MLPChunkModel, *, episodes: int, execute: int, seed: int = 0,
+             policy=None) -> float:
+    """Success rate of the flow policy (ε = 0; or ``policy``, any module of the model's keys writing the
+    chunk) over ``episodes`` suite episodes run in lockstep, re-planning every ``execute`` steps (receding
+    horizon); the episode seeds depend only on ``seed``."""
+    policy = flow_policy(model, noise="zero") if policy is None else policy
+    envs, obs = _evaluation_envs(spec, episodes, seed)
     A = model.action_dim
     last = np.zeros((episodes, A), np.float32)
     alive = np.ones(episodes, bool)
@@ -456,13 +463,7 @@ def _transitions(ds: TrajectoryDataset) -> TensorDict:
 @torch.no_grad()
 def _evaluate_actor(spec: TaskSpec, actor, key, *, episodes: int, seed: int, obs_key="observation") -> float:
     """Success of a deterministic per-step actor (reads ``obs_key``, writes ``key``)."""
-    envs = [make_env(spec, EVAL_SEED + 1000 * seed + i) for i in range(episodes)]
-    obs = []
-    for env in envs:
-        ts = env.reset()
-        while spec.success(env.physics):
-            ts = env.reset()
-        obs.append(flat_obs(ts.observation))
+    envs, obs = _evaluation_envs(spec, episodes, seed)
     alive, success = np.ones(episodes, bool), np.zeros(episodes, bool)
     for _ in range(spec.max_steps):
         idx = np.flatnonzero(alive)
