@@ -80,7 +80,7 @@ warmup:
   episodes: 16          # rollouts of the starting policy (steer.start_from) into the off-policy buffer
   realign_updates: 200  # critic re-alignment updates (backbone frozen, predictor untouched)
   workers: 2            # collector env workers
-  sigma: 0.5            # exploration std in noise space of these rollouts (1: the offline policy's own N(0, I); measured 2026-12-17 at 0.5: 1 of 16 rollouts succeeded, 6 threaded)
+  sigma: 0.5            # exploration std in noise space of these rollouts (1: the offline policy's own N(0, I)); why: docs/calibration-2026-12.md
   heldout_every: 4      # every k-th warm-up episode is held out of re-alignment to check it (0: no check)
   heldout_batches: 8    # fixed batches of held-out slices the check's loss is averaged over
 
