@@ -70,6 +70,7 @@ metadata dict.
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -150,6 +151,12 @@ class TeleopNoise:
         fail_prob (float): chance of an unrecoverable fumble per episode.
         jitter_label (float): tremor amplitude (m) above which a step is
             labelled suboptimal for jitter.
+        dart_std (float): std (m) of a slowly varying offset added to the
+            executed pinch targets but not to the recorded action (DART, Laskey
+            et al. 2017: the demos then visit states a little off the
+            operator's path, labelled with the operator's command, which
+            steers back to it). 0: off (what is executed is what is recorded).
+        dart_corr (float): per-step AR(1) correlation of that offset.
     """
 
     hesitation_prob: float = 0.25
@@ -161,6 +168,14 @@ class TeleopNoise:
     drop_prob: float = 0.08
     fail_prob: float = 0.05
     jitter_label: float = 0.003
+    dart_std: float = 0.0
+    dart_corr: float = 0.95
+
+    def __post_init__(self):
+        if not self.dart_std >= 0:
+            raise ValueError(f"TeleopNoise: dart_std must be >= 0 (m), got {self.dart_std!r}.")
+        if not 0 <= self.dart_corr < 1:
+            raise ValueError(f"TeleopNoise: dart_corr must be in [0, 1), got {self.dart_corr!r}.")
 
     @classmethod
     def clean(cls) -> "TeleopNoise":
@@ -230,6 +245,9 @@ class ScriptedTeleoperator:
 
     def __post_init__(self):
         self.rng = np.random.default_rng(self.seed)
+        # the execution perturbation draws from its own stream: the operator's choices (misses,
+        # pauses, speeds) for a seed are the same with and without it
+        self._dart_rng = np.random.default_rng([self.seed, 1])
 
     # -- plumbing --------------------------------------------------------------
     def run(self, env: ShoeLacingEnv, *, seed: int | None = None, options: dict | None = None) -> tuple[TensorDict, dict]:
@@ -249,6 +267,8 @@ class ScriptedTeleoperator:
         self._done = False
         self._shoe_moved = {"pull": False, "turn": False}
         self._jit = np.zeros((2, 3))
+        self._dart = np.zeros((2, 3))  # world-frame offset of the executed pinch targets (DART)
+        self._precise: set[int] = set()  # arms inside a grasp or an insertion: no DART offset
         self._base_cmd = np.zeros(3)
         sim = self.sim
         home = sim.pinch_pose_base()[0]
@@ -295,13 +315,15 @@ class ScriptedTeleoperator:
         }
         return td, meta
 
-    def _action(self) -> np.ndarray:
+    def _action(self, offset: np.ndarray | None = None) -> np.ndarray:
+        """The operator's command; ``offset`` (world, per arm) is added to the pinch targets."""
         sim = self.sim
         p0, Rb = sim.base_pose()
         base_yaw = sim.base_yaw()
         a = np.zeros(17)
         for k, h in enumerate(self.hands):
-            a[7 * k : 7 * k + 3] = Rb.T @ (h.pos + self._jit[k] - p0)
+            pos = h.pos + self._jit[k] if offset is None else h.pos + self._jit[k] + offset[k]
+            a[7 * k : 7 * k + 3] = Rb.T @ (pos - p0)
             a[7 * k + 3 : 7 * k + 6] = np.array([0.0, 0.0, _wrap(h.yaw - base_yaw)])
             a[7 * k + 6] = h.grip
         a[14:17] = self._base_cmd
@@ -316,8 +338,22 @@ class ScriptedTeleoperator:
             if label in _OPTIMAL and np.abs(self._jit).max() > n.jitter_label:
                 label = Label.JITTER
         action = torch.as_tensor(self._action(), dtype=torch.float32)
-        td = self.env.step(self._td.set("action", action))
-        self._steps.append(td.clone())
+        if n.dart_std > 0:
+            c = n.dart_corr
+            draw = self._dart_rng.normal(0, n.dart_std, (2, 3))  # drawn every step: the stream stays aligned
+            # an arm at precise work (a grasp, lining up and pushing through the eyelet) works unperturbed:
+            # its offset fades out within a few steps (an operator cannot take a lace end 3 mm off)
+            for k in range(2):
+                if k in self._precise:
+                    self._dart[k] *= 0.7
+                else:
+                    self._dart[k] = c * self._dart[k] + np.sqrt(1 - c * c) * draw[k]
+            executed = torch.as_tensor(self._action(self._dart), dtype=torch.float32)
+            td = self.env.step(self._td.set("action", executed))
+            td = td.clone().set("action", action)  # recorded: the operator's command (the DART label)
+        else:
+            td = self.env.step(self._td.set("action", action)).clone()
+        self._steps.append(td)
         self._labels.append(label)
         nxt = td["next"]
         if nxt["done"].item():
@@ -363,6 +399,16 @@ class ScriptedTeleoperator:
                 h.grip = g if g is not None else h.grip
             self._emit(label)
 
+    @contextmanager
+    def _precision(self, *arms: int):
+        """``arms`` at precise work: no DART offset on them while inside (the current one fades out)."""
+        before = set(self._precise)
+        self._precise.update(arms)
+        try:
+            yield
+        finally:
+            self._precise = before
+
     def _wait(self, steps: int, label: Label = Label.OPTIMAL) -> None:
         for _ in range(steps):
             self._emit(label)
@@ -374,7 +420,8 @@ class ScriptedTeleoperator:
         has arrived grasps above a lace lying low (a missed grasp).
         """
         for _ in range(max_steps):
-            if np.linalg.norm(self.sim.pinch_position(arm) - self.hands[arm].pos) < tol:
+            # with DART the arm tracks the perturbed target: wait for that one
+            if np.linalg.norm(self.sim.pinch_position(arm) - self.hands[arm].pos - self._dart[arm]) < tol:
                 return
             self._emit(label)
 
@@ -439,7 +486,8 @@ class ScriptedTeleoperator:
             self._base_cmd = np.zeros(3)
             self._ride_along(8)
         # 2. pick the end just behind its stiff tip
-        self._pick(ins, e)
+        with self._precision(ins):
+            self._pick(ins, e)
         # 3. carry it over the shoe to the outside of the target eyelet, push through
         if self.fail_now:
             self._fumble(ins)
@@ -653,6 +701,11 @@ class ScriptedTeleoperator:
         self._move({arm: (far + np.array([0, 0, lift]), yaw, 0.0)}, 1.2)
         self._move({arm: (far, yaw, 0.0)}, 0.7)
         # ... then line up just outside it
+        with self._precision(arm):
+            self._push_through(arm, e, T, pre, yaw, c, n)
+
+    def _push_through(self, arm: int, e: int, T: int, pre, yaw: float, c, n) -> None:
+        """Line up just outside the eyelet and push the end through (with retries)."""
         self._move({arm: (pre, yaw, 0.0)}, 0.6)
         label = Label.OPTIMAL
         for attempt in range(self.max_attempts):
@@ -745,6 +798,11 @@ class ScriptedTeleoperator:
         A retry takes it a little farther out (``take_step`` per attempt), away
         from whatever stopped the jaws (the other gripper, a rim, the lace).
         """
+        # both arms: the other one holds the end being taken
+        with self._precision(rec, 1 - rec):
+            return self._take_once(rec, e, T, label, attempt)
+
+    def _take_once(self, rec: int, e: int, T: int, label: Label, attempt: int) -> bool:
         info = self._info()
         c, n = info["ring_centres"][T], info["ring_normals"][T]
         yaw = float(np.arctan2(n[1], n[0]))
@@ -820,7 +878,8 @@ class ScriptedTeleoperator:
         puller, label = rec, Label.OPTIMAL
         for attempt in range(self.max_pull_attempts):
             t0 = len(self._steps)
-            self._pull(puller, T, label)
+            with self._precision(0, 1):  # a pull that wanders leaves the lace loose
+                self._pull(puller, T, label)
             if sim.stages[3]:
                 break
             # the lace did not come tight: the other (free) arm takes the end

@@ -158,6 +158,8 @@ class TeleopSchema:
     miss_offset: float = num(0.012, 0.0)
     drop_prob: float = num(0.02, 0.0, 1.0)
     fail_prob: float = num(0.02, 0.0, 1.0)
+    dart_std: float = num(0.0, 0.0, 0.05)
+    dart_corr: float = num(0.95, 0.0, 1.0, hi_open=True)
 
 
 @dataclass

@@ -270,3 +270,41 @@ def test_given_up_episode_is_not_a_success():
     td, meta = NoTake(noise=TeleopNoise.clean(), seed=2).run(env, seed=2)
     assert meta["stage_reached"]["threaded"] and not meta["success"]
     assert (td["suboptimal_reason"][:, 0] == 7).any()
+
+
+def test_dart_perturbs_what_is_executed_not_what_is_recorded():
+    """DART: the recorded action is the operator's command; the executed one carries the offset on the
+    pinch positions only, and none while an arm does precise work."""
+    import dataclasses
+
+    class SentActions(ShoeLacingEnv):
+        def step(self, td):
+            self.sent.append(td["action"].clone())
+            return super().step(td)
+
+    pos = torch.tensor([7 * k + i for k in range(2) for i in range(3)])
+    other = torch.tensor([i for i in range(17) if i not in pos.tolist()])
+    for std in (0.0, 0.004):
+        env = SentActions()
+        env.sent = []
+        td, _ = collect_episode(env, seed=3, noise=dataclasses.replace(TeleopNoise.clean(), dart_std=std))
+        sent = torch.stack(env.sent)
+        assert sent.shape == td["action"].shape
+        diff = sent - td["action"]
+        assert torch.equal(diff[:, other], torch.zeros_like(diff[:, other]))  # rotations, jaws, base: as recorded
+        if std == 0:
+            assert torch.equal(sent, td["action"])
+        else:
+            per_arm = diff[:, pos].reshape(-1, 2, 3).norm(dim=-1)  # [T, 2]
+            assert per_arm.max() > std  # perturbed by about the std (AR(1), stationary std per axis)
+            assert per_arm.max() < 8 * std
+            # precise work: within any stretch where an arm grasps, its offset has faded to ~0
+            assert (per_arm < 1e-4).any(0).all()
+            # still TED: each step's next observation is the following step's observation
+            torch.testing.assert_close(td["next", "observation", "state"][:-1], td["observation", "state"][1:])
+
+
+@pytest.mark.parametrize("kw", [dict(dart_std=-0.001), dict(dart_corr=1.0), dict(dart_corr=-0.1)])
+def test_dart_knobs_are_checked(kw):
+    with pytest.raises(ValueError, match=next(iter(kw))):
+        TeleopNoise(**kw)
