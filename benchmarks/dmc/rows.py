@@ -146,7 +146,8 @@ _COLUMNS = ["observation", "action", "episode", ("next", "observation"), ("next"
 #: lowest-mean member). ``sarsa_mean``: SARSA on the dataset's own next chunk (``bootstrap="data"``)
 #: and the members' mixture (``target_ensemble="mean"``), the setting under which the shoelace
 #: recipe's critic propagated value; ``sarsa_mean_mc``: the same after a Monte-Carlo warm start
-#: (the first quarter of the critic's steps regress every head on the data's discounted return).
+#: (the first quarter of the critic's steps regress every head on the data's discounted return,
+#: :meth:`~torchrl_grrl.objectives.CategoricalTD3BCLoss.return_loss`).
 #: ``mc``: every step is that Monte-Carlo regression, on the demonstrations only (hindsight failures
 #: weigh 0), the shoelace recipe's final choice; ``mc_hindsight``: the same with the hindsight copies.
 CRITIC_CONFIGS = {
@@ -156,24 +157,6 @@ CRITIC_CONFIGS = {
     "mc": dict(bootstrap="data", target_ensemble="mean", mc_warmstart=1.0, hindsight=False),
     "mc_hindsight": dict(bootstrap="data", target_ensemble="mean", mc_warmstart=1.0, hindsight=True),
 }
-MC_RETURN = "mc_return"
-
-
-def _mc_warm_loss(loss: CategoricalTD3BCLoss, batch) -> torch.Tensor:
-    """Cross-entropy of every head of every ensemble member against the two-hot of the data's own
-    discounted return from the chunk's first step (``MC_RETURN``): under the data's behaviour, every
-    head of the chunk the data executed has that value."""
-    support = loss.support
-    target = support.two_hot(batch[MC_RETURN].reshape(batch.shape).clamp(support.v_min, support.v_max))
-    valid = ~batch["action_is_pad"]  # [B, T, H]
-    critic = loss.qvalue_network
-    total = 0.0
-    for i in range(loss.num_qvalue_nets):
-        with loss.qvalue_network_params[i].to_module(critic):
-            logits = critic(batch.select(*critic.in_keys, strict=False))["state_action_value_logits"]
-        ce = support.cross_entropy(logits, target.unsqueeze(-2).expand_as(logits))  # [B, T, H]
-        total = total + (ce * valid).sum() / valid.sum().clamp_min(1)
-    return total
 
 
 def _train_distributional(spec, ds, budget, progress=None, return_loss=False, critic: str = "paper"):
@@ -188,7 +171,7 @@ def _train_distributional(spec, ds, budget, progress=None, return_loss=False, cr
     warm = int(round(cfg["mc_warmstart"] * budget.critic_steps))
     if warm or not cfg["hindsight"]:  # the data's discounted return from every step, a column in memory
         rows = ds.data.select(*_COLUMNS).to_tensordict()
-        rows[MC_RETURN] = discounted_return(rows["next", "reward"].reshape(1, -1), rows["next", "done"].reshape(1, -1),
+        rows[loss.tensor_keys.return_to_go] = discounted_return(rows["next", "reward"].reshape(1, -1), rows["next", "done"].reshape(1, -1),
                                             spec.gamma).reshape(-1, 1).float()
         storage = TensorStorage(rows if cfg["hindsight"] else rows[_teleop_rows(ds)])
     else:
@@ -207,7 +190,7 @@ def _train_distributional(spec, ds, budget, progress=None, return_loss=False, cr
     for i in range(budget.critic_steps):
         batch = prepare(rb.sample())
         if i < warm:
-            value = _mc_warm_loss(loss, batch)
+            value, _ = loss.return_loss(batch)
             opt_q.zero_grad(set_to_none=True)
             value.backward()
             opt_q.step()

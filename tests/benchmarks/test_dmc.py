@@ -271,3 +271,39 @@ def test_tiny_steering_row_fills_the_schema(tmp_path):
     for agent, curve in record["curves"].items():  # equal env-step budgets, from step 0
         assert curve[0][0] == 0 and curve[-1][0] == frames, agent
     assert (tmp_path / "r" / "row_4_steering.png").is_file()
+
+
+@pytest.mark.parametrize("critic, warm, demos_only", [("sarsa_mean_mc", 0.25, False), ("mc", 1.0, True)])
+def test_monte_carlo_critic_settings_regress_on_the_datas_return_through_the_library(critic, warm, demos_only,
+                                                                                      monkeypatch, tmp_path):
+    from torchrl_grrl.data import discounted_return
+    from torchrl_grrl.objectives import CategoricalTD3BCLoss
+    from benchmarks.dmc.rows import _train_distributional, BUDGETS, dataset_for
+
+    budget, spec = BUDGETS["tiny"], TASKS["reacher-easy"]
+    ds = dataset_for(spec, budget, 0, tmp_path)
+    hindsight = {i for i, m in enumerate(ds.metadata) if m.source == "hindsight"}
+    assert hindsight
+    data = ds.data
+    ret = discounted_return(data["next", "reward"].reshape(1, -1), data["next", "done"].reshape(1, -1),
+                            spec.gamma).reshape(-1)
+    if demos_only:  # the critic's storage holds the demonstration rows only: its indices are into those
+        ret = ret[~torch.isin(data["episode"], torch.tensor(sorted(hindsight)))]
+    seen = []
+    original = CategoricalTD3BCLoss.return_loss
+
+    def spy(self, batch):
+        seen.append(batch)
+        return original(self, batch)
+
+    monkeypatch.setattr(CategoricalTD3BCLoss, "return_loss", spy)
+    _train_distributional(spec, ds, budget, critic=critic)
+    assert len(seen) == round(warm * budget.critic_steps)  # the warm-start share of the steps, then TD
+    for batch in seen:
+        real = batch["collector", "mask"]
+        # every real step's target is the data's discounted return from that step
+        torch.testing.assert_close(batch["return_to_go"][real].reshape(-1), ret[batch["index"].reshape(real.shape)[real]].float())
+        episodes = set(batch["episode"][real].tolist())
+        assert not (episodes & hindsight) if demos_only else True
+    if not demos_only:  # the hindsight copies are regressed on too
+        assert any(set(b["episode"][b["collector", "mask"]].tolist()) & hindsight for b in seen)
