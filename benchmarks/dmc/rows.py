@@ -20,6 +20,7 @@
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import time
@@ -46,7 +47,7 @@ from torchrl_grrl.objectives import CategoricalTD3BCLoss, FlowMatchingChunkLoss,
 from torchrl_grrl.value import CategoricalSupport
 
 from benchmarks.dmc.demos import build_dataset
-from benchmarks.dmc.tasks import flat_obs, make_env, symmetry, TASKS, TaskSpec
+from benchmarks.dmc.tasks import flat_obs, make_env, reseed_env, symmetry, TASKS, TaskSpec
 
 __all__ = ["Budget", "BUDGETS", "row_filter", "row_bc", "row_mirror", "row_dropin", "row_qchunk", "run_unit", "dataset_for", "evaluate"]
 
@@ -159,20 +160,26 @@ CRITIC_CONFIGS = {
 }
 
 
-def _train_distributional(spec, ds, budget, progress=None, return_loss=False, critic: str = "paper"):
-    cfg = CRITIC_CONFIGS[critic]
-    model = _model(spec, ds, budget)
+def _distributional_loss(spec, model, cfg) -> CategoricalTD3BCLoss:
     low, high = torch.full((model.action_dim,), -1.0), torch.full((model.action_dim,), 1.0)
-    loss = CategoricalTD3BCLoss(model.actor_network(), model.qvalue_networks(), num_atoms=model.num_atoms,
+    return CategoricalTD3BCLoss(model.actor_network(), model.qvalue_networks(), num_atoms=model.num_atoms,
                                 gamma=spec.gamma, alpha=0.05, policy_noise=0.05, noise_clip=0.1, bounds=(low, high),
                                 check_inputs=False, action_scale=model.action_normalizer.std.clone(),
                                 bootstrap=cfg["bootstrap"], target_ensemble=cfg["target_ensemble"])
+
+
+def _train_distributional(spec, ds, budget, progress=None, critic: str = "paper", train_actor: bool | None = None):
+    """``(loss, model)``: the distributional critic under ``CRITIC_CONFIGS[critic]`` (and its TD3+BC actor
+    when ``train_actor``; default: when the TD target reads it), trained from the current torch RNG state."""
+    cfg = CRITIC_CONFIGS[critic]
+    model = _model(spec, ds, budget)
+    loss = _distributional_loss(spec, model, cfg)
     updater = SoftUpdate(loss, tau=0.05)
     warm = int(round(cfg["mc_warmstart"] * budget.critic_steps))
     if warm or not cfg["hindsight"]:  # the data's discounted return from every step, a column in memory
         rows = ds.data.select(*_COLUMNS).to_tensordict()
-        rows[loss.tensor_keys.return_to_go] = discounted_return(rows["next", "reward"].reshape(1, -1), rows["next", "done"].reshape(1, -1),
-                                            spec.gamma).reshape(-1, 1).float()
+        rows[loss.tensor_keys.return_to_go] = discounted_return(
+            rows["next", "reward"].reshape(1, -1), rows["next", "done"].reshape(1, -1), spec.gamma).reshape(-1, 1).float()
         storage = TensorStorage(rows if cfg["hindsight"] else rows[_teleop_rows(ds)])
     else:
         storage = ds.storage(_COLUMNS, in_memory=True)
@@ -185,8 +192,8 @@ def _train_distributional(spec, ds, budget, progress=None, return_loss=False, cr
     prepare = Compose(MarkSliceEnds(), ActionChunkTransform(budget.chunk))
     opt_q = torch.optim.Adam(_leaves(loss.qvalue_network_params), lr=1e-3)
     opt_a = torch.optim.Adam(_leaves(loss.actor_network_params), lr=1e-3)
-    # a critic that bootstraps on the data's next chunk reads no actor: train one only for row 5's actors
-    train_actor = cfg["bootstrap"] == "actor" or return_loss
+    # a critic that bootstraps on the data's next chunk reads no actor: train one only where it is used
+    train_actor = cfg["bootstrap"] == "actor" if train_actor is None else train_actor
     for i in range(budget.critic_steps):
         batch = prepare(rb.sample())
         if i < warm:
@@ -199,9 +206,40 @@ def _train_distributional(spec, ds, budget, progress=None, return_loss=False, cr
         updater.step()  # during the warm start too: the TD updates start from the warm critic
         if progress is not None:
             progress.update(1)
-    if return_loss:
+    return loss, model
+
+
+def distributional_critic(spec, ds, budget, seed: int, root: Path, progress=None,
+                          critic: str = "paper") -> tuple[CategoricalTD3BCLoss, MLPChunkModel]:
+    """``(loss, model)`` of the (task, seed)'s distributional critic under ``CRITIC_CONFIGS[critic]``, trained
+    once from ``torch.manual_seed(seed)`` and kept under ``root`` (rows 1, 4 and 5's H > 1 read the same
+    critic, whichever of them runs first; a fresh copy each call)."""
+    from torchrl_grrl.io import save_atomic
+
+    cfg = CRITIC_CONFIGS[critic]
+    key = json.dumps({"budget": budget_json(budget), "critic": cfg, "data": ds.root.name}, sort_keys=True)
+    path = root / spec.name / f"seed{seed}" / "critics" / f"{critic}-{hashlib.sha1(key.encode()).hexdigest()[:12]}.pt"
+    if path.is_file():
+        state = torch.load(path, weights_only=False)
+        model = MLPChunkModel.from_checkpoint_init(state["model_init"])
+        model.load_state_dict(state["model"])
+        loss = _distributional_loss(spec, model, cfg)
+        own = loss.state_dict(keep_vars=True)
+        # the ensemble's expanded views of the model's shared buffers (normalisers) take no copy: they
+        # came back with the model's state; every other tensor is loaded
+        shared = {k for k, v in own.items() if 0 in v.stride()}
+        if set(own) != set(state["loss"]) or any(not torch.equal(own[k], state["loss"][k]) for k in shared):
+            raise RuntimeError(f"{path}: the saved critic does not match this code's model and loss; delete it")
+        loss.load_state_dict({k: v for k, v in state["loss"].items() if k not in shared}, strict=False)
+        if progress is not None:
+            progress.update(budget.critic_steps)
         return loss, model
-    return load_trained_qvalue(loss, model.qvalue_network(0)), model
+    torch.manual_seed(seed)
+    loss, model = _train_distributional(spec, ds, budget, progress, critic=critic)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_atomic({"model_init": model.checkpoint_init(), "model": model.state_dict(), "loss": loss.state_dict(),
+                 "key": key}, path)
+    return loss, model
 
 
 def _train_scalar(spec, ds, budget, model, progress=None):
@@ -236,10 +274,11 @@ def _spearman(a: torch.Tensor, b: torch.Tensor) -> float:
 def row_filter(spec: TaskSpec, budget: Budget, seed: int, root: Path, progress=None, critic: str = "paper") -> dict:
     """Row 1 on one seed (the distributional critic under ``CRITIC_CONFIGS[critic]``); leaves the
     annotations ``progress_<model>`` / ``suboptimal_<model>`` in the dataset."""
-    torch.manual_seed(seed)
     ds = dataset_for(spec, budget, seed, root)
     t0 = time.time()
-    dist, model = _train_distributional(spec, ds, budget, progress, critic=critic)
+    loss, model = distributional_critic(spec, ds, budget, seed, root, progress, critic=critic)
+    dist = load_trained_qvalue(loss, model.qvalue_network(0))
+    torch.manual_seed(seed)  # the baselines' own stream, whether the critic was trained here or read
     scalar, reg = _train_scalar(spec, ds, budget, model, progress)
     fit_regression_progress(reg, ds, steps=budget.critic_steps, batch_size=budget.batch_slices * budget.slice_len,
                             lr=1e-3, generator=torch.Generator().manual_seed(seed))
@@ -307,12 +346,16 @@ def _train_bc(spec, ds, budget, keep, *, mirror: bool, seed: int, progress=None)
 
 
 EVAL_SEED = 10_000_019  # evaluation episodes never share a seed with a demonstration
+# per process and task: the evaluation envs, reseeded per evaluation (one evaluation at a time in a process)
+_ENV_POOL: dict[str, list] = {}
 
 
 def _evaluation_envs(spec: TaskSpec, episodes: int, seed: int) -> tuple[list, list]:
     """The fixed evaluation episodes of ``seed`` (the same for every policy) and their first observations;
     an episode that starts already successful is reset again (it would measure nothing)."""
-    envs = [make_env(spec, EVAL_SEED + 1000 * seed + i) for i in range(episodes)]
+    pool = _ENV_POOL.setdefault(spec.name, [])
+    pool.extend(make_env(spec, 0) for _ in range(episodes - len(pool)))
+    envs = [reseed_env(pool[i], EVAL_SEED + 1000 * seed + i) for i in range(episodes)]
     obs = []
     for env in envs:
         ts = env.reset()
@@ -536,9 +579,12 @@ def row_qchunk(spec: TaskSpec, budget: Budget, seed: int, root: Path, progress=N
     ds = dataset_for(spec, budget, seed, root)
     out = {}
     for H in (1, budget.chunk):
-        torch.manual_seed(seed)
-        b = dataclasses.replace(budget, chunk=H)
-        loss, model = _train_distributional(spec, ds, b, progress, return_loss=True)
+        if H == budget.chunk:  # the H > 1 critic and actor are row 1's (its paper setting trains the actor)
+            loss, model = distributional_critic(spec, ds, budget, seed, root, progress, critic="paper")
+        else:
+            torch.manual_seed(seed)
+            loss, model = _train_distributional(spec, ds, dataclasses.replace(budget, chunk=H), progress,
+                                                critic="paper")
         with loss.actor_network_params.to_module(loss.actor_network):
             out[f"h{H}_success"] = evaluate(spec, model, episodes=budget.eval_episodes,
                                             execute=min(H, budget.execute), seed=seed, policy=loss.actor_network)

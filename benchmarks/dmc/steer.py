@@ -35,7 +35,7 @@ from torchrl_grrl.deploy.steering import make_steering_losses, SteeredFlowPolicy
 from torchrl_grrl.objectives import load_trained_qvalue
 from torchrl_grrl.value import CategoricalSupport
 
-from benchmarks.dmc.tasks import flat_obs, make_env, TaskSpec
+from benchmarks.dmc.tasks import flat_obs, make_env, reseed_env, TaskSpec
 
 __all__ = ["SuiteEnv", "STEER_AGENTS", "GAUSSIAN_PROB", "make_steering_agent", "row_steer"]
 
@@ -70,7 +70,7 @@ class SuiteEnv(EnvBase):
                            "last_action": torch.as_tensor(last, dtype=torch.float32)}, [])
 
     def _reset(self, tensordict=None):
-        self._env = make_env(self.task_spec, self._seed + self._episodes)
+        reseed_env(self._env, self._seed + self._episodes)  # as a fresh make_env, without recompiling
         self._episodes += 1
         ts = self._env.reset()
         while self.task_spec.success(self._env.physics):
@@ -111,11 +111,12 @@ def _checkpoints(total: int, evals: int, frames_per_batch: int) -> list[int]:
     return sorted({int(round(p / frames_per_batch)) * frames_per_batch for p in pts})
 
 
-def _run_online(policy, collector, agent_update, evaluate_now, budget, explore_step=None) -> list[list]:
+def _run_online(policy, collector, agent_update, evaluate_now, budget, explore_step=None, start=None) -> list[list]:
     """Collect ``budget.steer_frames`` frames; after each batch, ``agent_update(batch, frames)``; the
-    success curve ``[[frames, success], ...]`` from ``evaluate_now()`` at the checkpoints."""
+    success curve ``[[frames, success], ...]`` from ``evaluate_now()`` at the checkpoints (at step 0
+    ``start`` where the caller already evaluated the same deterministic policy)."""
     points = _checkpoints(budget.steer_frames, budget.steer_evals, budget.steer_batch)
-    curve = [[0, evaluate_now()]]
+    curve = [[0, evaluate_now() if start is None else start]]
     frames = 0
     for batch in collector:
         frames += batch.numel()
@@ -151,7 +152,7 @@ def make_steering_agent(spec, budget, bc_model, qvalue_network, agent: str):
     return steered, losses, updater, executor
 
 
-def _steer_agent(spec, budget, seed, bc_model, critic_loss, critic_model, agent, progress):
+def _steer_agent(spec, budget, seed, bc_model, critic_loss, critic_model, agent, progress, bc_success=None):
     from benchmarks.dmc.rows import evaluate
 
     H = bc_model.chunk_len
@@ -184,7 +185,9 @@ def _steer_agent(spec, budget, seed, bc_model, critic_loss, critic_model, agent,
             return evaluate(spec, bc_model, episodes=budget.eval_episodes, execute=budget.execute, seed=seed,
                             policy=policy)
 
-    return _run_online(steered, collector, update, evaluate_now, budget, explore_step=steered.step)
+    # before any update the predictor (zero-initialised last layer) outputs ε = 0 exactly: its deterministic
+    # policy is the BC flow at ε = 0, whose success the caller measured on the same episodes
+    return _run_online(steered, collector, update, evaluate_now, budget, explore_step=steered.step, start=bc_success)
 
 
 def _action_agent(spec, budget, seed, kind: str, progress):
@@ -269,22 +272,22 @@ def row_steer(spec: TaskSpec, budget, seed: int, root: Path, progress=None, crit
     equal env-step budgets, the weak BC policy's success (their common start for ``grrl`` / ``dsrl``)
     and each agent's final success. The steering agents' action critic starts from a distributional
     critic trained offline under ``CRITIC_CONFIGS[critic]``."""
-    from benchmarks.dmc.rows import _teleop_rows, _train_bc, _train_distributional, dataset_for, evaluate
+    from benchmarks.dmc.rows import _teleop_rows, _train_bc, dataset_for, distributional_critic, evaluate
 
     ds = dataset_for(spec, budget, seed, root)
     torch.manual_seed(seed)
     bc = _train_bc(spec, ds, budget, _teleop_rows(ds), mirror=False, seed=seed, progress=progress)
     out = {"bc_success": evaluate(spec, bc, episodes=budget.eval_episodes, execute=budget.execute, seed=seed),
            "curves": {}, "final": {}, "wall_s": {}, "frames": budget.steer_frames}
-    torch.manual_seed(seed)
-    critic_loss, critic_model = _train_distributional(spec, ds, budget, progress, return_loss=True, critic=critic)
+    critic_loss, critic_model = distributional_critic(spec, ds, budget, seed, root, progress, critic=critic)
     for agent in STEER_AGENTS:
         t0 = time.time()
         torch.manual_seed(seed)
         if agent in ("grrl", "dsrl"):
             bc_copy = type(bc).from_checkpoint_init(bc.checkpoint_init())
             bc_copy.load_state_dict(bc.state_dict())  # each steering agent gets a fresh predictor and critic
-            curve = _steer_agent(spec, budget, seed, bc_copy, critic_loss, critic_model, agent, progress)
+            curve = _steer_agent(spec, budget, seed, bc_copy, critic_loss, critic_model, agent, progress,
+                                 bc_success=out["bc_success"])
         else:
             curve = _action_agent(spec, budget, seed, agent, progress)
         out["curves"][agent], out["final"][agent] = curve, curve[-1][1]

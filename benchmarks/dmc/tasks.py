@@ -30,7 +30,7 @@ os.environ.setdefault("MUJOCO_GL", "disable")  # no rendering: keep glfw from pr
 
 from torchrl_grrl.data.symmetry import SignedPermutation, Symmetry
 
-__all__ = ["TaskSpec", "TASKS", "make_env", "flat_obs", "symmetry", "mirror_physics"]
+__all__ = ["TaskSpec", "TASKS", "make_env", "reseed_env", "flat_obs", "symmetry", "mirror_physics"]
 
 STATE = ("observation", "state")
 LAST_ACTION = ("observation", "last_action")
@@ -263,11 +263,36 @@ TASKS: dict[str, TaskSpec] = {
 }
 
 
+def _reward_not_computed(physics) -> float:
+    return float("nan")
+
+
 def make_env(spec: TaskSpec, seed: int):
-    """The stock suite env (its own time limit is longer than ``max_steps``, which the callers apply)."""
+    """The stock suite env (its own time limit is longer than ``max_steps``, which the callers apply).
+
+    The suite's own reward is not computed (every ``TimeStep.reward`` is NaN): the benchmark's reward
+    is its sparse success predicate, and the suite's shaped tolerance reward costs 60-80% of a
+    point-mass or reacher step (measured: 155 -> 36 us per point_mass-easy step)."""
     from dm_control import suite
 
-    return suite.load(spec.domain, spec.task, task_kwargs={"random": int(seed)})
+    env = suite.load(spec.domain, spec.task, task_kwargs={"random": int(seed)})
+    env.task.get_reward = _reward_not_computed  # this instance only
+    return env
+
+
+def reseed_env(env, seed: int):
+    """``env`` (a :func:`make_env` env of the same task) made to run as ``make_env(spec, seed)`` would.
+
+    ``suite.load`` parses and compiles the model (~0.1 s, the cost of a 20-episode evaluation's
+    setup many times over); a suite task draws everything an episode depends on from its
+    ``RandomState`` at ``reset()`` (which also resets the simulator's data and overwrites the model
+    fields the task randomises), so a fresh ``RandomState(seed)`` replays the fresh env. dm-control
+    has no public setter: the task's ``_random`` is replaced (the tests compare with fresh loads).
+    """
+    if not isinstance(getattr(env.task, "_random", None), np.random.RandomState):
+        raise TypeError(f"{type(env.task).__name__} keeps no RandomState in _random; use make_env")
+    env.task._random = np.random.RandomState(int(seed))
+    return env
 
 
 def flat_obs(observation) -> np.ndarray:

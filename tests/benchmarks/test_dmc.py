@@ -307,3 +307,88 @@ def test_monte_carlo_critic_settings_regress_on_the_datas_return_through_the_lib
         assert not (episodes & hindsight) if demos_only else True
     if not demos_only:  # the hindsight copies are regressed on too
         assert any(set(b["episode"][b["collector", "mask"]].tolist()) & hindsight for b in seen)
+
+
+@pytest.mark.parametrize("name", list(TASKS))
+def test_a_reseeded_env_replays_a_freshly_loaded_one(name):
+    from benchmarks.dmc.tasks import reseed_env
+
+    spec = TASKS[name]
+    rng = np.random.default_rng(0)
+    used = make_env(spec, 5)
+    for seed in (11, 12):
+        used.reset()
+        for _ in range(25):  # leave the reused env mid-episode, its model randomised by another seed
+            used.step(rng.uniform(-1, 1, used.action_spec().shape))
+        fresh = make_env(spec, seed)
+        reseed_env(used, seed)
+        if seed == 11:  # make_env skips the suite's reward only: the stock env steps the same
+            from dm_control import suite
+
+            stock, twin = suite.load(spec.domain, spec.task, task_kwargs={"random": seed}), make_env(spec, seed)
+            np.testing.assert_array_equal(flat_obs(stock.reset().observation), flat_obs(twin.reset().observation))
+            for _ in range(40):
+                act = rng.uniform(-1, 1, stock.action_spec().shape)
+                a, b = stock.step(act), twin.step(act)
+                np.testing.assert_array_equal(flat_obs(a.observation), flat_obs(b.observation))
+                assert np.isnan(b.reward) and np.isfinite(a.reward)
+        for episode in range(2):  # the second reset draws on from the same stream
+            a, b = fresh.reset(), used.reset()
+            np.testing.assert_array_equal(flat_obs(a.observation), flat_obs(b.observation))
+            np.testing.assert_array_equal(fresh.physics.model.wrap_prm, used.physics.model.wrap_prm)
+            np.testing.assert_array_equal(fresh.physics.model.geom_pos, used.physics.model.geom_pos)
+            np.testing.assert_array_equal(fresh.physics.model.geom_size, used.physics.model.geom_size)
+            for _ in range(40):
+                act = rng.uniform(-1, 1, fresh.action_spec().shape)
+                a, b = fresh.step(act), used.step(act)
+                np.testing.assert_array_equal(flat_obs(a.observation), flat_obs(b.observation))
+                assert spec.success(fresh.physics) == spec.success(used.physics)
+
+
+def test_rows_share_one_trained_critic_per_task_seed_and_setting(monkeypatch, tmp_path):
+    from benchmarks.dmc import rows as R
+
+    budget, spec = R.BUDGETS["tiny"], TASKS["reacher-easy"]
+    ds = R.dataset_for(spec, budget, 0, tmp_path)
+    trained = []
+    original = R._train_distributional
+    monkeypatch.setattr(R, "_train_distributional", lambda *a, **k: trained.append(k) or original(*a, **k))
+    loss, model = R.distributional_critic(spec, ds, budget, 0, tmp_path)
+    again, model2 = R.distributional_critic(spec, ds, budget, 0, tmp_path)  # read back, not retrained
+    assert len(trained) == 1
+    batch = ds.data[:64].select(*R.OBS_KEYS, "action").to_tensordict()
+    with loss.actor_network_params.to_module(loss.actor_network), \
+            again.actor_network_params.to_module(again.actor_network):
+        chunk = loss.actor_network(batch.clone())["vla_action", "chunk"]
+        torch.testing.assert_close(again.actor_network(batch.clone())["vla_action", "chunk"], chunk, rtol=0, atol=0)
+    batch["vla_action", "chunk"] = chunk
+    q1 = R.load_trained_qvalue(loss, model.qvalue_network(0))(batch.clone())["state_action_value_logits"]
+    q2 = R.load_trained_qvalue(again, model2.qvalue_network(0))(batch.clone())["state_action_value_logits"]
+    torch.testing.assert_close(q2, q1, rtol=0, atol=0)
+    assert not torch.equal(q1, R.MLPChunkModel.from_checkpoint_init(model.checkpoint_init())
+                           .qvalue_network(0)(batch.clone())["state_action_value_logits"])  # trained, not fresh
+    R.distributional_critic(spec, ds, budget, 0, tmp_path, critic="mc")  # another setting: its own critic
+    R.distributional_critic(spec, ds, budget, 1, tmp_path)  # another seed too
+    assert len(trained) == 3
+
+
+def test_an_unupdated_steering_agent_is_the_bc_flow_at_zero_noise(tmp_path):
+    # row 4 reuses the BC policy's success as the steering agents' step-0 point: check that it is theirs
+    from tensordict.nn import TensorDictSequential
+
+    from torchrl_grrl.modules.family import flow_policy
+    from benchmarks.dmc import rows as R
+    from benchmarks.dmc.steer import make_steering_agent
+
+    budget, spec = R.BUDGETS["tiny"], TASKS["point_mass-easy"]
+    ds = R.dataset_for(spec, budget, 0, tmp_path)
+    bc = R._train_bc(spec, ds, budget, R._teleop_rows(ds), mirror=False, seed=0)
+    steered, losses, _, _ = make_steering_agent(spec, budget, bc, bc.qvalue_network(0), "grrl")
+    predictor, flow = steered.module[-3], steered.module[-1]
+    with losses[2].noise_predictor_params.to_module(predictor):
+        policy = TensorDictSequential(predictor, flow)
+        batch = ds.data[:200].select(*R.OBS_KEYS).to_tensordict()
+        torch.testing.assert_close(policy(batch.clone())["vla_action", "chunk"],
+                                   flow_policy(bc, noise="zero")(batch.clone())["vla_action", "chunk"], rtol=0, atol=0)
+        assert R.evaluate(spec, bc, episodes=3, execute=budget.execute, seed=0, policy=policy) == \
+            R.evaluate(spec, bc, episodes=3, execute=budget.execute, seed=0)
