@@ -271,7 +271,7 @@ def make_env(spec: TaskSpec, seed: int):
     """The stock suite env (its own time limit is longer than ``max_steps``, which the callers apply).
 
     The suite's own reward is not computed (every ``TimeStep.reward`` is NaN): the benchmark's reward
-    is its sparse success predicate, and the suite's shaped tolerance reward costs 60-80% of a
+    is its sparse success predicate, and the suite's shaped tolerance reward costs 57-80% of a
     point-mass or reacher step (measured: 155 -> 36 us per point_mass-easy step)."""
     from dm_control import suite
 
