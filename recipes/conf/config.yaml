@@ -62,6 +62,7 @@ train_policy:
   ema_decay: 0.999      # moving average of the weights, saved as the policy (0: the last iterate)
   mirror_p: 0.5         # probability that a sample is mirrored (filtered_mirror)
   checkpoint_every: 500 # steps between checkpoints
+  workers: 2            # (variant, seed) trainings run at a time, in their own processes (one torch thread each)
 
 executor:
   kind: receding        # evaluate's executor: receding (execute_steps, then re-plan) | temporal_ensemble (ACT); warmup and steer always recede

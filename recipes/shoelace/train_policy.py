@@ -159,19 +159,49 @@ def train_variant(cfg, ds, facts, variant: str, logger, seed: int = 0) -> dict:
     return {"loss_flow": last.get("loss_flow"), "rows": rows_used, "seed": int(seed)}
 
 
+def _train_job(cfg_container: dict, facts: dict, variant: str, seed: int) -> dict:
+    """One (variant, seed) training in a worker process (one torch thread, its own logger)."""
+    from omegaconf import OmegaConf
+
+    from torchrl_grrl.data import TrajectoryDataset
+
+    torch.set_num_threads(1)
+    cfg = OmegaConf.create(cfg_container)
+    return train_variant(cfg, TrajectoryDataset(dataset_path(cfg)), facts, variant,
+                         make_logger(cfg, "train_policy"), seed=seed)
+
+
+def _train_all(cfg, ds, facts, jobs: list[tuple[str, int]]) -> dict:
+    """``{(variant, seed): result}``; ``train_policy.workers`` trainings at a time. Each training seeds itself
+    from (``cfg.seed``, its seed) and runs on one thread, so the results do not depend on the worker count."""
+    workers = min(int(cfg.train_policy.workers), len(jobs))
+    if workers <= 1:
+        logger = make_logger(cfg, "train_policy")
+        return {(v, s): train_variant(cfg, ds, facts, v, logger, seed=s) for v, s in jobs}
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from omegaconf import OmegaConf
+
+    container = OmegaConf.to_container(cfg, resolve=True)
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = {(v, s): pool.submit(_train_job, container, facts, v, s) for v, s in jobs}
+        return {k: f.result() for k, f in futures.items()}
+
+
 def run(cfg) -> dict:
     from torchrl_grrl.data import TrajectoryDataset
 
     require_done(cfg, "filter", "train_policy")
     ds = TrajectoryDataset(dataset_path(cfg))
     facts = env_facts(cfg)
-    logger = make_logger(cfg, "train_policy")
     seeds = [int(s) for s in cfg.train_policy.seeds]
     if "oracle_filtered" in cfg.train_policy.variants:
         oracle_keep_mask(ds)  # fail before any training when the ground-truth column is missing
+    trained = _train_all(cfg, ds, facts, [(v, s) for v in cfg.train_policy.variants for s in seeds])
     results = {}
     for v in cfg.train_policy.variants:
-        per_seed = {str(s): train_variant(cfg, ds, facts, v, logger, seed=s) for s in seeds}
+        per_seed = {str(s): trained[(v, s)] for s in seeds}
         # the variant's policy for the online stages: the first seed's (fixed in advance, not picked by evaluation)
         first = seed_dir(cfg, v, seeds[0]) / "policy_model.pt"
         with atomic_path(first.parent.parent / "policy_model.pt") as tmp:

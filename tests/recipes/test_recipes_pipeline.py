@@ -40,6 +40,23 @@ def test_first_stages_produce_their_outputs_and_resume(tmp_path):
     assert {"distributional", "scalar"} <= set(table)
     assert all(0.0 <= table[m]["auroc"] <= 1.0 for m in table)
     assert list((tmp_path / "tiny" / "filter").glob("progress_*.png"))
+    # BC trainings in worker processes give the weights the sequential stage gives
+    from recipes.shoelace import train_policy
+
+    def policies(workers):
+        c = validate(load_config(tiny(tmp_path, "collect_demos.num_demos=2", "collect_demos.workers=1",
+                                      "collect_demos.checkpoint_every=1", "task.max_steps=60",
+                                      "train_policy.variants=[all,oracle_filtered]", "train_policy.seeds=[0,1]",
+                                      "steer.start_from=best", f"train_policy.workers={workers}")))
+        run_stage(c, "train_policy", train_policy.run, force=True)
+        root = tmp_path / "tiny" / "train_policy"
+        return {p.relative_to(root): torch.load(p, weights_only=False) for p in sorted(root.glob("*/seed_*/policy_model.pt"))}
+
+    sequential, parallel = policies(1), policies(2)
+    assert len(sequential) == 4 and sequential.keys() == parallel.keys()
+    for k in sequential:
+        a, b = sequential[k]["state_dict"], parallel[k]["state_dict"]
+        assert a.keys() == b.keys() and all(torch.equal(a[n], b[n]) for n in a), k
 
 
 #: the evaluation protocol on tiny sizes: two training seeds, both noise passes (one worker: no spawn per pass)
