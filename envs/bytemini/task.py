@@ -101,6 +101,7 @@ __all__ = [
     "TaskConfig",
     "ShoeLacingSim",
     "ACTION_STATE_PAIRS",
+    "EGOCENTRIC_POINTS",
     "make_dm_env",
     "STAGE_NAMES",
     "FAILURE_CODES",
@@ -119,6 +120,13 @@ ACTION_DIM = 17
 #: predict pose targets relative to the measured pose use it.
 ACTION_STATE_PAIRS = tuple(
     (7 * a + i, 6 + 21 * a + 14 + i) for a in range(2) for i in range(6)
+)
+#: ``(anchors, points)`` for egocentric features (``MLPChunkModel(egocentric=...)``): the two pinch
+#: positions in the state, the 22 lace keypoints and 10 eyelet centres in the privileged vector of the
+#: default scene (all in the base frame)
+EGOCENTRIC_POINTS = (
+    tuple(tuple(6 + 21 * a + 14 + i for i in range(3)) for a in range(2)),
+    tuple(tuple(3 * k + i for i in range(3)) for k in range(22 + 10)),
 )
 
 

@@ -171,6 +171,7 @@ class MLPModelSchema:
     actor_scale: float = num(3.0, 0.0, lo_open=True)
     relative_actions: str = choice("measured", ("command", "measured", "none"))
     command_features: bool = False
+    egocentric: bool = False
     critic_init_value: Optional[float] = num(0.0, 0.0, 1.0)
 
 

@@ -18,7 +18,7 @@ def build_model(cfg, *, state_dim: int, privileged_dim: int, action_dim: int, ca
     """The model named by ``cfg.model.kind`` (``mlp`` or ``grrl``), sized from the env."""
     m = cfg.model
     if model_class(cfg) is MLPChunkModel:
-        from bytemini import ACTION_STATE_PAIRS  # the robot's (action, state) pose pairs
+        from bytemini import ACTION_STATE_PAIRS, EGOCENTRIC_POINTS  # the robot's (action, state) pose pairs
 
         return MLPChunkModel(state_dim=state_dim, privileged_dim=privileged_dim, action_dim=action_dim,
                              chunk_len=cfg.chunk_len, hidden=tuple(m.hidden), num_atoms=cfg.num_atoms,
@@ -26,7 +26,8 @@ def build_model(cfg, *, state_dim: int, privileged_dim: int, action_dim: int, ca
                              actor_scale=m.actor_scale, relative_pairs=ACTION_STATE_PAIRS,
                              relative_to=m.relative_actions,
                              critic_init_value=m.get("critic_init_value"),
-                             command_features=m.get("command_features", True))
+                             command_features=m.get("command_features", True),
+                             egocentric=EGOCENTRIC_POINTS if m.get("egocentric", False) else ((), ()))
     config = GRRLConfig(state_dim=state_dim, action_dim=action_dim, chunk_len=cfg.chunk_len,
                         cameras=tuple(cameras), image_size=tuple(image_size), d_model=m.d_model,
                         num_heads=m.num_heads, backbone_layers=m.backbone_layers, mlp_ratio=m.mlp_ratio,

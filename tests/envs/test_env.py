@@ -256,3 +256,26 @@ def test_action_state_pairs_name_the_measured_pose():
     # the hold action commands the measured pinch pose: its pose entries are those state entries
     np.testing.assert_allclose(hold[a_idx], obs["state"][s_idx], atol=1e-5)
     assert len(set(a_idx)) == 12 and not set(a_idx) & {6, 13, 14, 15, 16}  # grippers and base are absolute
+
+
+def test_egocentric_points_index_the_pinches_keypoints_and_eyelets():
+    """``bytemini.EGOCENTRIC_POINTS``: state triplets = the pinch positions, privileged triplets = the lace
+    keypoints then the eyelet centres, all in the base frame."""
+    import numpy as np
+
+    from bytemini import EGOCENTRIC_POINTS, make_env
+
+    env = make_env()
+    td = env.reset()
+    sim = env.sim
+    st, pr = td["observation", "state"].numpy(), td["observation", "privileged"].numpy()
+    p0, Rb = sim.base_pose()
+    info = sim.privileged_info()
+    anchors, points = EGOCENTRIC_POINTS
+    for a, idx in enumerate(anchors):
+        np.testing.assert_allclose(st[list(idx)], (sim.pinch_position(a) - p0) @ Rb, atol=1e-6)
+    world = np.concatenate([info["keypoints"], info["ring_centres"]])
+    assert len(points) == len(world)
+    for idx, w in zip(points, world):
+        np.testing.assert_allclose(pr[list(idx)], (w - p0) @ Rb, atol=1e-6)
+    env.close()

@@ -136,6 +136,41 @@ def test_command_features_decide_whether_the_last_command_reaches_the_networks(c
     torch.testing.assert_close(blob.policy()(td.clone())[CHUNK], out)
 
 
+def test_egocentric_features_are_points_minus_anchors_and_survive_vmap_and_reload():
+    torch.manual_seed(0)
+    ego = ([(0, 1, 2), (2, 3, 4)], [(0, 0, 1), (1, 0, 0)])  # anchors in the state, points in the privileged
+    model = MLPChunkModel(state_dim=5, privileged_dim=2, action_dim=3, chunk_len=4, hidden=(16,),
+                          relative_pairs=[(0, 2)], relative_to="measured", command_features=False, egocentric=ego)
+    model.fit_normalizers_to_rows(_data())
+    assert model.obs_dim == model.obs_normalizer.size == 5 + 2 + 3 * 2 * 2
+    td = _data(10).select("observation")
+    st, pr = td["observation", "state"], td["observation", "privileged"]
+    feats = model.flow.obs.features(st, pr, td["observation", "last_action"])
+    expected = torch.stack([pr[:, list(p)] - st[:, list(a)] for a in ego[0] for p in ego[1]], 1).flatten(1)
+    torch.testing.assert_close(feats[:, 7:], expected)
+    # the networks read them: moving a point relative to the grippers changes the chunk
+    td.set("noise", torch.randn(10, 4, 3))
+    other = td.clone()
+    other["observation", "privileged"] = pr + torch.tensor([0.0, 1.0])
+    out = model.policy()(td.clone())[CHUNK]
+    assert not torch.allclose(out, model.policy()(other)[CHUNK])
+    # vmapped critic ensembles (the losses' functional calls) index the same entries
+    nets = model.qvalue_networks()
+    x = td.clone().set(CHUNK, torch.randn(10, 4, 3))
+    direct = torch.stack([net(x.clone())["state_action_value_logits"] for net in nets])
+    params = TensorDict.from_modules(*nets, as_module=True)
+
+    def call(p, y):
+        with p.to_module(nets[0]):
+            return nets[0](y)["state_action_value_logits"]
+
+    torch.testing.assert_close(torch.vmap(call, (0, None))(params, x.clone()), direct)
+    # a model rebuilt from its kwargs (the checkpoint's init) reads the same features
+    blob = MLPChunkModel(**model.kwargs)
+    blob.load_state_dict(model.state_dict())
+    torch.testing.assert_close(blob.policy()(td.clone())[CHUNK], out)
+
+
 def test_both_families_implement_the_interface():
     from torchrl_grrl.modules import GRRLConfig, WordTokenizer
 

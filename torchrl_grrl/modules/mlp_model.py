@@ -55,16 +55,26 @@ class _Obs(nn.Module):
     They are optional: a policy that sees its last command learns to repeat it (the "copycat"
     failure of behaviour cloning with action history), and stalls wherever the demos hold still."""
 
-    def __init__(self, norm: Normalizer, offset: RelativeActions, command_features: bool = True):
+    def __init__(self, norm: Normalizer, offset: RelativeActions, command_features: bool = True,
+                 egocentric=((), ())):
         super().__init__()
         self.norm, self.offset, self.command_features = norm, offset, command_features
+        anchors, points = egocentric
+        # index triplets: anchors in the state (e.g. the grippers' positions), points in the privileged
+        # vector (e.g. object keypoints); their differences are what a precise reach needs, and an MLP
+        # computes differences of its inputs only coarsely
+        self.register_buffer("anchors", torch.as_tensor(anchors, dtype=torch.long).reshape(-1, 3), persistent=False)
+        self.register_buffer("points", torch.as_tensor(points, dtype=torch.long).reshape(-1, 3), persistent=False)
 
     def features(self, state: Tensor, privileged: Tensor, last_action: Tensor) -> Tensor:
-        if not self.command_features:
-            return torch.cat([state, privileged], -1)
-        command = last_action - self.offset.measured(state)
-        command = torch.where(torch.isnan(command), torch.zeros_like(command), command)
-        return torch.cat([state, privileged, command], -1)
+        parts = [state, privileged]
+        if self.anchors.numel() and self.points.numel():
+            rel = privileged[..., self.points].unsqueeze(-3) - state[..., self.anchors].unsqueeze(-2)
+            parts.append(rel.flatten(-3))
+        if self.command_features:
+            command = last_action - self.offset.measured(state)
+            parts.append(torch.where(torch.isnan(command), torch.zeros_like(command), command))
+        return torch.cat(parts, -1)
 
     def forward(self, state: Tensor, privileged: Tensor, last_action: Tensor) -> Tensor:
         return self.norm(self.features(state, privileged, last_action))
@@ -171,6 +181,10 @@ class MLPChunkModel(nn.Module):
         command_features (bool): whether the networks also read the last command relative to the
             measured pose (see ``_Obs``). ``("observation", "last_action")`` is read either way
             (``relative_to="command"`` needs it).
+        egocentric (pair of sequences of index triplets): ``(anchors, points)``: the networks also
+            read every point (a triplet of privileged indices, e.g. a keypoint's position) minus every
+            anchor (a triplet of state indices, e.g. a gripper's position), supplied by the robot;
+            empty (default): none.
 
     Examples:
         >>> import torch
@@ -190,21 +204,23 @@ class MLPChunkModel(nn.Module):
                  hidden=(256, 256), num_atoms: int = 51, num_critics: int = 2, flow_steps: int = 10,
                  noise_bound: float | None = None, actor_scale: float = 3.0, relative_pairs=(),
                  relative_to: str = "command", critic_init_value: float | None = None,
-                 command_features: bool = True):
+                 command_features: bool = True, egocentric=((), ())):
         super().__init__()
         self.kwargs = dict(state_dim=state_dim, privileged_dim=privileged_dim, action_dim=action_dim,
                            chunk_len=chunk_len, hidden=list(hidden), num_atoms=num_atoms,
                            num_critics=num_critics, flow_steps=flow_steps, noise_bound=noise_bound,
                            actor_scale=actor_scale, relative_pairs=[list(map(int, p)) for p in relative_pairs],
                            relative_to=relative_to, critic_init_value=critic_init_value,
-                           command_features=bool(command_features))
+                           command_features=bool(command_features),
+                           egocentric=[[list(map(int, t)) for t in egocentric[0]],
+                                       [list(map(int, t)) for t in egocentric[1]]])
         obs_dim = self.obs_dim
         H, A = chunk_len, action_dim
         self.chunk_len, self.action_dim, self.num_atoms = H, A, num_atoms
         self.obs_normalizer = Normalizer(obs_dim)
         self.action_normalizer = Normalizer(action_dim)
         self.offset = RelativeActions(state_dim, A, relative_pairs, relative_to)
-        obs = _Obs(self.obs_normalizer, self.offset, command_features)
+        obs = _Obs(self.obs_normalizer, self.offset, command_features, self.kwargs["egocentric"])
         self.chunk_norm = _ChunkNorm(self.offset, self.action_normalizer)
         # flow in normalised units; clip at ±6 std (never binding on real data)
         self.flow = _Flow(obs, MLPChunkFlow(obs_dim, A, H, hidden=hidden, num_steps=flow_steps, low=-6.0, high=6.0),
@@ -224,7 +240,8 @@ class MLPChunkModel(nn.Module):
         """Width of the observation vector the networks read."""
         k = self.kwargs
         command = k["action_dim"] if k.get("command_features", True) else 0
-        return k["state_dim"] + k["privileged_dim"] + command
+        anchors, points = k.get("egocentric", ((), ()))
+        return k["state_dim"] + k["privileged_dim"] + command + 3 * len(anchors) * len(points)
 
     # -- data-dependent state -------------------------------------------------------
     def fit_normalizers(self, *, state: Tensor, privileged: Tensor, last_action: Tensor, action: Tensor,
