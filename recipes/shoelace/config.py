@@ -158,7 +158,7 @@ class TeleopSchema:
     miss_offset: float = num(0.012, 0.0)
     drop_prob: float = num(0.02, 0.0, 1.0)
     fail_prob: float = num(0.02, 0.0, 1.0)
-    dart_std: float = num(0.0, 0.0, 0.05)
+    dart_std: float = num(0.003, 0.0, 0.05)
     dart_corr: float = num(0.95, 0.0, 1.0, hi_open=True)
 
 
@@ -171,7 +171,7 @@ class MLPModelSchema:
     actor_scale: float = num(3.0, 0.0, lo_open=True)
     relative_actions: str = choice("measured", ("command", "measured", "none"))
     command_features: bool = False
-    egocentric: bool = False
+    egocentric: bool = True
     critic_init_value: Optional[float] = num(0.0, 0.0, 1.0)
 
 

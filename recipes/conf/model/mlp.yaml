@@ -6,5 +6,5 @@ noise_bound: 3.0        # tanh bound of the predicted noise (null: unbounded)
 actor_scale: 3.0        # TD3+BC actor range in normalised action units (±std multiples)
 relative_actions: measured  # wrist-pose targets relative to: measured (the measured pinch pose) | command (the last command) | none (absolute)
 command_features: false  # also read the last command minus the measured pose
-egocentric: false       # also read every lace keypoint and eyelet centre minus each pinch position (bytemini.EGOCENTRIC_POINTS)
+egocentric: true        # also read every lace keypoint and eyelet centre minus each pinch position (bytemini.EGOCENTRIC_POINTS)
 critic_init_value: 0.0  # chunk critics start near value 0 (sparse success reward); null: default init

@@ -21,5 +21,5 @@ teleop:
   miss_offset: 0.012    # aiming error of a missed attempt (m)
   drop_prob: 0.02       # chance of dropping the end during transport (then re-grasped)
   fail_prob: 0.02       # chance of an unrecoverable fumble per episode
-  dart_std: 0.0         # std (m) of a slow offset on the executed pinch targets, not recorded (DART): demos that show corrections
+  dart_std: 0.003       # std (m) of a slow offset on the executed pinch targets, not recorded (DART): demos that show corrections
   dart_corr: 0.95       # its per-step AR(1) correlation
