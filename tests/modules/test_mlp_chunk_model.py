@@ -165,6 +165,9 @@ def test_egocentric_features_are_points_minus_anchors_and_survive_vmap_and_reloa
             return nets[0](y)["state_action_value_logits"]
 
     torch.testing.assert_close(torch.vmap(call, (0, None))(params, x.clone()), direct)
+    # the progress baselines read the same observation vector
+    reg, scalar, actor = model.progress_baselines()
+    assert reg(td.clone())["progress_regression"].shape[0] == 10 and actor(td.clone())[CHUNK].shape == (10, 4, 3)
     # a model rebuilt from its kwargs (the checkpoint's init) reads the same features
     blob = MLPChunkModel(**model.kwargs)
     blob.load_state_dict(model.state_dict())
