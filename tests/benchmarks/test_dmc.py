@@ -206,8 +206,11 @@ def test_suite_env_is_a_torchrl_env_with_the_sparse_success_reward():
 
     env = SuiteEnv(TASKS["reacher-easy"], seed=3)
     check_env_specs(env)
+    # random actions drawn from torch's global stream: seeded, or a lucky draw of the suite's order of tests
+    # touches the target (it did once: terminated at step 168)
+    torch.manual_seed(0)
     td = env.rollout(TASKS["reacher-easy"].max_steps + 5, break_when_any_done=True)
-    assert td.shape[0] == TASKS["reacher-easy"].max_steps  # random actions: truncated at the task's limit
+    assert td.shape[0] == TASKS["reacher-easy"].max_steps  # these random actions: truncated at the task's limit
     assert bool(td["next", "truncated"][-1]) and not bool(td["next", "terminated"].any())
     assert float(td["next", "reward"].sum()) == 0.0
     assert torch.equal(td["next", "observation", "last_action"], td["action"])  # the flow model's last command
