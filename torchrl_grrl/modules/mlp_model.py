@@ -62,16 +62,15 @@ class _Obs(nn.Module):
         anchors, points = egocentric
         # index triplets: anchors in the state (e.g. the grippers' positions), points in the privileged
         # vector (e.g. object keypoints); their differences are what a precise reach needs, and an MLP
-        # computes differences of its inputs only coarsely. Plain lists, not buffers: the losses swap a
-        # module's tensors for functional copies (and expand a critic ensemble's), indices must stay put
-        self.anchors = [list(map(int, t)) for t in anchors]
-        self.points = [list(map(int, t)) for t in points]
+        # computes differences of its inputs only coarsely. Buffers (not persistent: the model's kwargs
+        # rebuild them), so they follow the model to its device instead of being made on every call
+        self.register_buffer("anchors", torch.as_tensor(anchors, dtype=torch.long).reshape(-1, 3), persistent=False)
+        self.register_buffer("points", torch.as_tensor(points, dtype=torch.long).reshape(-1, 3), persistent=False)
 
     def features(self, state: Tensor, privileged: Tensor, last_action: Tensor) -> Tensor:
         parts = [state, privileged]
-        if self.anchors and self.points:
-            pts = privileged[..., torch.tensor(self.points, device=privileged.device)]  # [..., P, 3]
-            anc = state[..., torch.tensor(self.anchors, device=state.device)]  # [..., A, 3]
+        if self.anchors.numel() and self.points.numel():
+            pts, anc = privileged[..., self.points], state[..., self.anchors]  # [..., P, 3], [..., A, 3]
             parts.append((pts.unsqueeze(-3) - anc.unsqueeze(-2)).flatten(-3))
         if self.command_features:
             command = last_action - self.offset.measured(state)
@@ -307,7 +306,7 @@ class MLPChunkModel(nn.Module):
         The regression writes ``"progress_regression"``, the scalar critic ``"state_action_value"``."""
         k = self.kwargs
         obs_dim, hidden = self.obs_dim, tuple(k["hidden"])
-        obs = _Obs(self.obs_normalizer, self.offset, k.get("command_features", True), k.get("egocentric", ((), ())))
+        obs = self.flow.obs  # the model's own observation vector (normalisers, features)
         reg = TensorDictModule(_ConcatRegression(obs, RegressionProgressModel(obs_dim, hidden=hidden)),
                                OBS_KEYS, ["progress_regression"])
         scalar = TensorDictModule(
