@@ -28,6 +28,7 @@ collect_demos:
   num_demos: 150        # teleoperated episodes to record
   workers: 2            # processes that run the simulator + operator in parallel
   checkpoint_every: 4   # episodes appended to the dataset per atomic write (resume granularity)
+  max_steps: null       # the operator's time budget per demo (steps); null: task.max_steps, the policies' limit
 
 train_progress:
   steps: 1500           # gradient steps of the categorical critic (the first mc_warmstart of them Monte-Carlo)

@@ -74,6 +74,22 @@ def to_dataset_record(td, meta):
     return traj, info
 
 
+def demo_max_steps(cfg) -> int:
+    """The operator's time budget per demo: ``collect_demos.max_steps``, or the task's own limit."""
+    m = cfg.collect_demos.get("max_steps")
+    return int(cfg.task.max_steps) if m is None else int(m)
+
+
+def demo_env_kwargs(cfg) -> dict:
+    """The env the operator records in: the task's, with the operator's time budget as its step limit
+    (a teleoperator is not cut off at the policy's evaluation limit; the policies still are)."""
+    import dataclasses
+
+    kw = env_kwargs(cfg)
+    kw["config"] = dataclasses.replace(kw["config"], max_steps=demo_max_steps(cfg))
+    return kw
+
+
 def run(cfg) -> dict:
     from bytemini import make_env
 
@@ -86,7 +102,7 @@ def run(cfg) -> dict:
     have = sum(m.source == "teleop" for m in ds.metadata) if ds is not None else 0
     from torchrl.envs import TransformedEnv
 
-    probe = TransformedEnv(make_env(**env_kwargs(cfg)), last_action_transform())
+    probe = TransformedEnv(make_env(**demo_env_kwargs(cfg)), last_action_transform())
     spec = probe.observation_spec
     probe.close()
     seeds = [int(cfg.seed) * 100_000 + i for i in range(have, n)]
@@ -96,7 +112,7 @@ def run(cfg) -> dict:
     pending: dict[int, tuple] = {}
     if seeds:
         with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                    initargs=(env_kwargs(cfg), teleop_noise(cfg))) as pool:
+                                    initargs=(demo_env_kwargs(cfg), teleop_noise(cfg))) as pool:
             futures = [pool.submit(_episode, s) for s in seeds]
             buffered = []
             next_seed = 0  # write in seed order so a resume continues where the dataset stops
@@ -115,7 +131,7 @@ def run(cfg) -> dict:
                     trajs, metas = zip(*part)
                     if ds is None:
                         ds = TrajectoryDataset.create(root, list(trajs), list(metas), env_spec=spec,
-                                                      env_id="ByteMini-v2/ShoeLacing", capacity=2 * n * int(cfg.task.max_steps))
+                                                      env_id="ByteMini-v2/ShoeLacing", capacity=2 * n * demo_max_steps(cfg))
                     else:
                         ds.append(list(trajs), list(metas))
     bar.close()

@@ -174,6 +174,38 @@ def test_egocentric_features_are_points_minus_anchors_and_survive_vmap_and_reloa
     torch.testing.assert_close(blob.policy()(td.clone())[CHUNK], out)
 
 
+def test_policy_only_egocentric_features_leave_the_value_networks_the_rest_of_the_vector(tmp_path):
+    torch.manual_seed(0)
+    ego = ([(0, 1, 2), (2, 3, 4)], [(0, 0, 1), (1, 0, 0)])
+    kw = dict(state_dim=5, privileged_dim=2, action_dim=3, chunk_len=4, hidden=(16,), relative_pairs=[(0, 2)],
+              relative_to="measured", command_features=True, egocentric=ego)
+    model = MLPChunkModel(**kw, egocentric_readers="policy")
+    model.fit_normalizers_to_rows(_data())
+    td = _data(10).select("observation")
+    st, pr, la = (td["observation", k] for k in ("state", "privileged", "last_action"))
+    full = model.obs_normalizer(model.flow.obs.features(st, pr, la))  # [state 5, privileged 2, ego 12, command 3]
+    assert full.shape[-1] == model.obs_dim == 5 + 2 + 12 + 3
+    keep = [*range(7), *range(19, 22)]
+    torch.testing.assert_close(model.value_obs(st, pr, la), full[:, keep])
+    assert model.value_obs.size == 10 and model.critics[0].critic.obs_dim == 10 and model.actor.actor.net[0].in_features == 10
+    # the policy and the noise predictor read the whole vector; the value side never the egocentric block
+    td.set("noise", torch.randn(10, 4, 3)).set(CHUNK, torch.randn(10, 4, 3))
+    nets = [model.qvalue_network(0), model.qvalue_network(1), model.actor_network(), model.noise_critic_network(),
+            *model.progress_baselines()]
+    outs = [net(td.clone()) for net in nets]
+    assert outs[0]["state_action_value_logits"].shape == (10, 4, 51)  # one head per chunk step
+    assert model.policy()(td.clone())[CHUNK].shape == (10, 4, 3)
+    assert model.noise_predictor.net[0].in_features == 22 and model.critics[0].obs is model.noise_critic.obs
+    # a checkpoint keeps the choice, and the state dict has the same keys as the all-readers model's
+    again = load_checkpoint(model.save(tmp_path / "m.pt"))
+    assert again.kwargs["egocentric_readers"] == "policy"
+    torch.testing.assert_close(again.qvalue_network(0)(td.clone())["state_action_value_logits"],
+                               outs[0]["state_action_value_logits"])
+    assert set(MLPChunkModel(**kw).state_dict()) == set(model.state_dict())
+    with pytest.raises(ValueError, match="egocentric_readers must be one of"):
+        MLPChunkModel(**kw, egocentric_readers="critic")
+
+
 def test_both_families_implement_the_interface():
     from torchrl_grrl.modules import GRRLConfig, WordTokenizer
 

@@ -28,7 +28,10 @@ from torchrl_grrl.modules.mlp_chunk import (MLPChunkActor, MLPChunkCritic, MLPCh
                                             ScalarChunkCritic)
 from torchrl_grrl.modules.normalizer import Normalizer
 
-__all__ = ["MLPChunkModel", "OBS_KEYS", "CHUNK", "NORM_CHUNK"]
+__all__ = ["MLPChunkModel", "OBS_KEYS", "CHUNK", "NORM_CHUNK", "EGOCENTRIC_READERS"]
+
+#: which networks read the egocentric features (``MLPChunkModel(egocentric_readers=...)``)
+EGOCENTRIC_READERS = ("all", "policy")
 
 #: what every network of the family reads
 OBS_KEYS = [("observation", "state"), ("observation", "privileged"), ("observation", "last_action")]
@@ -56,7 +59,7 @@ class _Obs(nn.Module):
     failure of behaviour cloning with action history), and stalls wherever the demos hold still."""
 
     def __init__(self, norm: Normalizer, offset: RelativeActions, command_features: bool = True,
-                 egocentric=((), ())):
+                 egocentric=((), ()), read_egocentric: bool = True):
         super().__init__()
         self.norm, self.offset, self.command_features = norm, offset, command_features
         anchors, points = egocentric
@@ -66,10 +69,24 @@ class _Obs(nn.Module):
         # rebuild them), so they follow the model to its device instead of being made on every call
         self.register_buffer("anchors", torch.as_tensor(anchors, dtype=torch.long).reshape(-1, 3), persistent=False)
         self.register_buffer("points", torch.as_tensor(points, dtype=torch.long).reshape(-1, 3), persistent=False)
+        # a reader without the egocentric block (e.g. the critics when only the policy reads it) shares
+        # the one normaliser, fitted on the full vector, and keeps every other column of it
+        self.read_egocentric = bool(read_egocentric) or not (len(anchors) and len(points))
+        columns = torch.arange(norm.size)
+        if not self.read_egocentric:  # the block sits after [state, privileged], before the command features
+            ego = 3 * len(anchors) * len(points)
+            start = norm.size - ego - (offset.select.shape[1] if command_features else 0)
+            columns = torch.cat([columns[:start], columns[start + ego:]])
+        self.register_buffer("columns", columns, persistent=False)
 
-    def features(self, state: Tensor, privileged: Tensor, last_action: Tensor) -> Tensor:
+    @property
+    def size(self) -> int:
+        """Width of the vector this reader returns."""
+        return self.columns.numel()
+
+    def features(self, state: Tensor, privileged: Tensor, last_action: Tensor, egocentric: bool = True) -> Tensor:
         parts = [state, privileged]
-        if self.anchors.numel() and self.points.numel():
+        if egocentric and self.anchors.numel() and self.points.numel():
             pts, anc = privileged[..., self.points], state[..., self.anchors]  # [..., P, 3], [..., A, 3]
             parts.append((pts.unsqueeze(-3) - anc.unsqueeze(-2)).flatten(-3))
         if self.command_features:
@@ -78,7 +95,10 @@ class _Obs(nn.Module):
         return torch.cat(parts, -1)
 
     def forward(self, state: Tensor, privileged: Tensor, last_action: Tensor) -> Tensor:
-        return self.norm(self.features(state, privileged, last_action))
+        if self.read_egocentric:
+            return self.norm(self.features(state, privileged, last_action))
+        mean, std = self.norm.mean[self.columns], self.norm.std[self.columns]
+        return (self.features(state, privileged, last_action, egocentric=False) - mean) / std
 
 
 class _Flow(nn.Module):
@@ -186,6 +206,10 @@ class MLPChunkModel(nn.Module):
             read every point (a triplet of privileged indices, e.g. a keypoint's position) minus every
             anchor (a triplet of state indices, e.g. a gripper's position), supplied by the robot;
             empty (default): none.
+        egocentric_readers (str): which networks read those features: ``"all"`` (default) or
+            ``"policy"`` (the flow policy and the noise predictor, the networks that act; the critics,
+            the TD3+BC actor, the noise critic and the progress baselines read the rest of the vector,
+            normalised with the same statistics).
 
     Examples:
         >>> import torch
@@ -205,8 +229,10 @@ class MLPChunkModel(nn.Module):
                  hidden=(256, 256), num_atoms: int = 51, num_critics: int = 2, flow_steps: int = 10,
                  noise_bound: float | None = None, actor_scale: float = 3.0, relative_pairs=(),
                  relative_to: str = "command", critic_init_value: float | None = None,
-                 command_features: bool = True, egocentric=((), ())):
+                 command_features: bool = True, egocentric=((), ()), egocentric_readers: str = "all"):
         super().__init__()
+        if egocentric_readers not in EGOCENTRIC_READERS:
+            raise ValueError(f"egocentric_readers must be one of {EGOCENTRIC_READERS}, got {egocentric_readers!r}.")
         self.kwargs = dict(state_dim=state_dim, privileged_dim=privileged_dim, action_dim=action_dim,
                            chunk_len=chunk_len, hidden=list(hidden), num_atoms=num_atoms,
                            num_critics=num_critics, flow_steps=flow_steps, noise_bound=noise_bound,
@@ -214,7 +240,8 @@ class MLPChunkModel(nn.Module):
                            relative_to=relative_to, critic_init_value=critic_init_value,
                            command_features=bool(command_features),
                            egocentric=[[list(map(int, t)) for t in egocentric[0]],
-                                       [list(map(int, t)) for t in egocentric[1]]])
+                                       [list(map(int, t)) for t in egocentric[1]]],
+                           egocentric_readers=egocentric_readers)
         obs_dim = self.obs_dim
         H, A = chunk_len, action_dim
         self.chunk_len, self.action_dim, self.num_atoms = H, A, num_atoms
@@ -222,19 +249,29 @@ class MLPChunkModel(nn.Module):
         self.action_normalizer = Normalizer(action_dim)
         self.offset = RelativeActions(state_dim, A, relative_pairs, relative_to)
         obs = _Obs(self.obs_normalizer, self.offset, command_features, self.kwargs["egocentric"])
+        # the value side (critics, TD3+BC actor, noise critic, progress baselines) reads its own view
+        value_obs = obs if egocentric_readers == "all" else _Obs(
+            self.obs_normalizer, self.offset, command_features, self.kwargs["egocentric"], read_egocentric=False)
+        value_dim = value_obs.size
         self.chunk_norm = _ChunkNorm(self.offset, self.action_normalizer)
         # flow in normalised units; clip at ±6 std (never binding on real data)
         self.flow = _Flow(obs, MLPChunkFlow(obs_dim, A, H, hidden=hidden, num_steps=flow_steps, low=-6.0, high=6.0),
                           self.action_normalizer, self.offset)
         self.critics = nn.ModuleList(
-            _Critic(obs, MLPChunkCritic(obs_dim, A, H, num_atoms=num_atoms, hidden=hidden,
-                                       init_value=critic_init_value), self.chunk_norm)
+            _Critic(value_obs, MLPChunkCritic(value_dim, A, H, num_atoms=num_atoms, hidden=hidden,
+                                             init_value=critic_init_value), self.chunk_norm)
             for _ in range(num_critics)
         )
-        self.actor = _Actor(obs, MLPChunkActor(obs_dim, A, H, hidden=hidden), self.action_normalizer, actor_scale,
-                            self.offset)
+        self.actor = _Actor(value_obs, MLPChunkActor(value_dim, A, H, hidden=hidden), self.action_normalizer,
+                            actor_scale, self.offset)
         self.noise_predictor = _NoisePredictor(obs, obs_dim, H, A, hidden, noise_bound)
-        self.noise_critic = _NoiseCritic(obs, obs_dim, H, A, hidden, num_atoms)
+        self.noise_critic = _NoiseCritic(value_obs, value_dim, H, A, hidden, num_atoms)
+
+    @property
+    def value_obs(self) -> _Obs:
+        """The value side's observation reader (not a submodule of its own: the state dict stays that of
+        the networks that use it)."""
+        return self.critics[0].obs
 
     @property
     def obs_dim(self) -> int:
@@ -305,8 +342,8 @@ class MLPChunkModel(nn.Module):
         (paper Sec. 3.1, :mod:`torchrl_grrl.data.progress_baselines`) sharing this model's normalisers.
         The regression writes ``"progress_regression"``, the scalar critic ``"state_action_value"``."""
         k = self.kwargs
-        obs_dim, hidden = self.obs_dim, tuple(k["hidden"])
-        obs = self.flow.obs  # the model's own observation vector (normalisers, features)
+        obs = self.value_obs  # the model's own value-side observation vector (normalisers, features)
+        obs_dim, hidden = obs.size, tuple(k["hidden"])
         reg = TensorDictModule(_ConcatRegression(obs, RegressionProgressModel(obs_dim, hidden=hidden)),
                                OBS_KEYS, ["progress_regression"])
         scalar = TensorDictModule(
