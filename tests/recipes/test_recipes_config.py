@@ -67,6 +67,8 @@ def test_full_preset_composes_validates_and_builds_the_grrl_model():
     ("model.command_features=maybe", "model.command_features"),
     ("evaluate.noise=gaussian", "evaluate.noise"),
     ("gamma=1.5", "gamma"),
+    ("collect_demos.max_steps=0", "collect_demos.max_steps"),
+    ("model.egocentric_readers=critic", "model.egocentric_readers"),
     ("model.hidden=[0]", "model.hidden"),
     ("env=pixels", "model.kind"),  # the MLP model cannot read cameras
     ("train_progress.lr=abc", "train_progress.lr"),

@@ -284,3 +284,13 @@ def test_the_full_preset_code_path_runs_with_a_tiny_transformer_and_cameras(tmp_
     for v in (*cfg.train_policy.variants, "steered"):
         assert imread(run / "report" / f"frames_{v}.png").ndim == 3
         assert f"videos/{v}_failure.gif" in text or f"videos/{v}_success.gif" in text
+
+
+def test_the_operator_records_under_its_own_time_budget_and_the_policies_keep_the_tasks(tmp_path):
+    from recipes.shoelace.rollouts import env_kwargs
+
+    cfg = validate(load_config(tiny(tmp_path, "task.max_steps=60", "collect_demos.max_steps=70")))
+    assert collect_demos.demo_env_kwargs(cfg)["config"].max_steps == 70
+    assert env_kwargs(cfg)["config"].max_steps == 60  # evaluation, warm-up and steering keep the task's limit
+    cfg = validate(load_config(tiny(tmp_path, "task.max_steps=60")))  # null: the task's limit
+    assert collect_demos.demo_env_kwargs(cfg)["config"].max_steps == 60
