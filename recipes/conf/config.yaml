@@ -28,7 +28,7 @@ collect_demos:
   num_demos: 150        # teleoperated episodes to record
   workers: 2            # processes that run the simulator + operator in parallel
   checkpoint_every: 4   # episodes appended to the dataset per atomic write (resume granularity)
-  max_steps: null       # the operator's time budget per demo (steps); null: task.max_steps, the policies' limit
+  max_steps: 700        # the operator's time budget per demo (steps; null: task.max_steps, the policies' limit): at 500, 13% of the demos timed out mid-retry and the progress check missed (docs/calibration-2026-12.md)
 
 train_progress:
   steps: 1500           # gradient steps of the categorical critic (the first mc_warmstart of them Monte-Carlo)

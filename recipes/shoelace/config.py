@@ -172,7 +172,7 @@ class MLPModelSchema:
     relative_actions: str = choice("measured", ("command", "measured", "none"))
     command_features: bool = False
     egocentric: bool = True
-    egocentric_readers: str = choice("all", ("all", "policy"))
+    egocentric_readers: str = choice("policy", ("all", "policy"))
     critic_init_value: Optional[float] = num(0.0, 0.0, 1.0)
 
 
@@ -196,7 +196,7 @@ class CollectDemosSchema:
     num_demos: int = num(150, 2)
     workers: int = num(2, 1)
     checkpoint_every: int = num(4, 1)
-    max_steps: Optional[int] = num(None, 1)
+    max_steps: Optional[int] = num(700, 1)
 
 
 @dataclass

@@ -4,6 +4,7 @@ TINY = [
     "collect_demos.num_demos=3",
     "collect_demos.checkpoint_every=2",
     "task.max_steps=80",
+    "collect_demos.max_steps=null",  # the operator stops at the task's (tiny) limit too
     "train_progress.steps=30",
     "train_progress.baseline_steps=20",
     "train_progress.checkpoint_every=10",

@@ -259,7 +259,7 @@ def test_evaluate_pauses_at_its_time_limit_and_the_same_command_continues(tmp_pa
 
 FULL_TINY = [
     "preset=full", "collect_demos.num_demos=2", "collect_demos.workers=1", "collect_demos.checkpoint_every=1",
-    "task.max_steps=40", "env.cameras=[head]", "env.image_size=32", "model.d_model=32", "model.num_heads=2",
+    "task.max_steps=40", "collect_demos.max_steps=null", "env.cameras=[head]", "env.image_size=32", "model.d_model=32", "model.num_heads=2",
     "model.backbone_layers=2", "model.mlp_ratio=2", "train_progress.steps=4", "train_progress.batch_slices=2",
     "train_progress.baseline_steps=0", "filter.require_progress_check=false", "train_policy.steps=4", "train_policy.batch_size=4", "evaluate.episodes=1",
     "evaluate.workers=1", "torch_threads=1", "warmup.episodes=1", "warmup.workers=1", "warmup.realign_updates=2",

@@ -7,5 +7,5 @@ actor_scale: 3.0        # TD3+BC actor range in normalised action units (±std m
 relative_actions: measured  # wrist-pose targets relative to: measured (the measured pinch pose) | command (the last command) | none (absolute)
 command_features: false  # also read the last command minus the measured pose
 egocentric: true        # also read every lace keypoint and eyelet centre minus each pinch position (bytemini.EGOCENTRIC_POINTS)
-egocentric_readers: all # which networks read them: all | policy (the flow and the noise predictor; the critics and progress baselines do not)
+egocentric_readers: policy  # which networks read them: policy (the flow and the noise predictor; the critics and progress baselines do not) | all
 critic_init_value: 0.0  # chunk critics start near value 0 (sparse success reward); null: default init
