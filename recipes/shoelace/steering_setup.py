@@ -187,11 +187,13 @@ def finished_episodes(batch) -> list[dict]:
     return out
 
 
-def make_collector(cfg, agent, *, workers: int, seed: int, steps_per_env: int):
+def make_collector(cfg, agent, *, workers: int, seed: int, steps_per_env: int, policy=None):
+    """A TorchRL ``Collector`` of ``policy`` (default: the agent's executor) over ``workers`` simulators."""
     from torchrl.collectors import Collector
 
     env = make_batched_env(cfg, workers, seed)
-    return Collector(env, agent.executor, frames_per_batch=workers * steps_per_env, total_frames=-1)
+    return Collector(env, agent.executor if policy is None else policy, frames_per_batch=workers * steps_per_env,
+                     total_frames=-1)
 
 
 def collect_episodes(collector, agent, episodes: int, desc: str, on_batch=None) -> list[dict]:

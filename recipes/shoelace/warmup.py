@@ -22,11 +22,12 @@ Outputs ``<run>/warmup/rollouts/batch_*.pt`` (resumable per batch), ``agent.pt``
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import torch
 
 from recipes.shoelace.rollouts import restore_threads
-from recipes.shoelace.rundir import load_batches, require_done, stage_dir, stage_main
+from recipes.shoelace.rundir import load_batches, require_done, run_dir, stage_dir, stage_main
 from recipes.shoelace.steering_setup import build_agent, collect_episodes, for_replay, make_collector, make_replay
 from recipes.shoelace.training import make_logger, train_loop
 from torchrl_grrl.io import save_atomic, write_json_atomic
@@ -71,6 +72,49 @@ def fixed_batches(cfg, episodes: list, count: int, seed: int) -> list:
         return [replay.sample(int(cfg.steer.batch_slices)) for _ in range(count)]
 
 
+def warmup_sources(cfg, start: tuple) -> list[tuple[str, int, Path]]:
+    """``(variant, seed, checkpoint)`` of the policies whose rollouts warm the off-policy buffer.
+
+    ``warmup.source=start``: the steered policy alone; ``offline``: every offline-trained (variant, seed)
+    that ``evaluate/results.json`` lists, the starting one first (the paper warms the buffer "with online
+    rollouts of offline-trained checkpoints")."""
+    if str(cfg.warmup.source) == "start":
+        return [tuple(start)]
+    results = json.loads((run_dir(cfg) / "evaluate" / "results.json").read_text())
+    out = [tuple(start)]
+    for variant, policy in results.get("policies", {}).items():
+        for seed, entry in sorted((policy.get("seeds") or {}).items(), key=lambda kv: int(kv[0])):
+            path = run_dir(cfg) / entry["policy"]
+            if (variant, int(seed)) != (start[0], int(start[1])):
+                if not path.is_file():
+                    raise FileNotFoundError(f"warmup.source=offline: {variant} seed {seed}'s checkpoint {path} "
+                                            f"(named by evaluate/results.json) is missing.")
+                out.append((variant, int(seed), path))
+    return out
+
+
+def quotas(total: int, k: int) -> list[int]:
+    """``total`` episodes split over ``k`` sources as evenly as possible, the first ones taking the rest."""
+    return [total // k + (i < total % k) for i in range(k)]
+
+
+def source_executor(cfg, agent, source: tuple, sigma: float):
+    """The agent's own executor for the starting policy; for another offline checkpoint, that policy behind
+    its own (untrained, zero) noise predictor at exploration scale ``sigma``, executed the same way."""
+    if (source[0], int(source[1])) == (agent.start[0], int(agent.start[1])):
+        return agent.executor
+    from torchrl_grrl.deploy.steering import SteeredFlowPolicy
+
+    from recipes.shoelace.models import load_model
+    from recipes.shoelace.rollouts import make_executor
+
+    model = load_model(source[2]).to(torch.device(cfg.device))
+    steered = SteeredFlowPolicy(model.noise_predictor_network(), model.policy(), horizon=int(cfg.chunk_len),
+                                action_dim=agent.facts["action_dim"], sigma_init=sigma, sigma_end=sigma,
+                                annealing_num_steps=1)
+    return make_executor(cfg, steered, agent.facts, kind="receding")
+
+
 def run(cfg) -> dict:
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -83,23 +127,37 @@ def run(cfg) -> dict:
     agent = build_agent(cfg, sigma_init=sigma, sigma_end=sigma, annealing_frames=1)
     variant, seed, _ = agent.start
     saved = load_batches(rollouts)  # resume: batches already collected
-    records = [r for b in saved for r in b["episodes"]]
-    if len(records) < int(w.episodes):
+    sources = warmup_sources(cfg, agent.start)
+    start_key = [agent.start[0], int(agent.start[1])]
+    for source, quota in zip(sources, quotas(int(w.episodes), len(sources))):
+        key = [source[0], int(source[1])]
+        have = sum(len(b["episodes"]) for b in saved if b.get("source", start_key) == key)
+        if have >= quota:
+            continue
+        executor = source_executor(cfg, agent, source, sigma)
         collector = make_collector(cfg, agent, workers=int(w.workers), seed=int(cfg.seed) * 7 + 40_000 + len(saved),
-                                   steps_per_env=int(cfg.steer.steps_per_batch))
+                                   steps_per_env=int(cfg.steer.steps_per_batch), policy=executor)
 
-        def keep(batch, recs):
-            item = {"data": for_replay(batch, keep_text=agent.policy_model.reads_instruction).cpu(), "episodes": recs}
+        def keep(batch, recs, key=key):
+            item = {"data": for_replay(batch, keep_text=agent.policy_model.reads_instruction).cpu(), "episodes": recs,
+                    "source": key}
             save_atomic(item, rollouts / f"batch_{len(saved):05d}.pt")
             saved.append(item)
 
         try:
             with set_exploration_type(ExplorationType.RANDOM):
-                records += collect_episodes(collector, agent, int(w.episodes) - len(records), "warmup rollouts",
-                                            on_batch=keep)
+                collect_episodes(collector, agent, quota - have, f"warmup rollouts ({key[0]} seed {key[1]})",
+                                 on_batch=keep)
         finally:
             collector.shutdown()
             restore_threads(cfg)
+    records = [r for b in saved for r in b["episodes"]]
+    per_source = {}
+    for b in saved:
+        name = "{} seed {}".format(*b.get("source", start_key))
+        c = per_source.setdefault(name, {"episodes": 0, "successes": 0})
+        c["episodes"] += len(b["episodes"])
+        c["successes"] += sum(r["success"] for r in b["episodes"])
     device = torch.device(cfg.device)
     train_eps, heldout_eps = split_heldout(warmup_episodes(saved), int(w.heldout_every))
     replay = make_replay(cfg)
@@ -149,15 +207,16 @@ def run(cfg) -> dict:
     from recipes.shoelace.rollouts import STAGE_FLAG_NAMES
 
     stage_counts = {k: sum(bool(r.get(k)) for r in records) for k in STAGE_FLAG_NAMES}
+    of = f"{variant} (seed {seed})" if len(sources) == 1 else f"{len(sources)} offline policies"
     return {
-        "line": f"{len(records)} episodes of {variant} (seed {seed}) at σ={sigma:g} ({success:.0%} successful, "
+        "line": f"{len(records)} episodes of {of} at σ={sigma:g} ({success:.0%} successful, "
                 f"{sum(r['success'] for r in records)} successes, threaded {stage_counts['threaded']}, pulled tight "
                 f"{stage_counts['pulled_tight']}, {steps} steps) in the off-policy buffer; critics "
                 f"re-aligned for {int(w.realign_updates)} updates (loss_qvalue {last.get('loss_qvalue', float('nan')):.3f}); "
                 + check_line,
         "episodes": len(records), "success": success, "successes": sum(r["success"] for r in records),
         "steps": steps, "stage_counts": stage_counts, "final_metrics": last, "records": records, "start_from": variant, "start_seed": seed,
-        "sigma": sigma, "realign_check": check,
+        "sigma": sigma, "realign_check": check, "source": str(w.source), "per_source": per_source,
     }
 
 

@@ -218,6 +218,20 @@ def test_the_whole_pipeline_end_to_end(tmp_path):
     run_stage(cfg, "evaluate", evaluate_stage.run)
     assert (run / "evaluate" / "filtered" / "seed_1_sample.json").is_file()
     assert (run / "evaluate" / "filtered" / "seed_0_zero.json").stat().st_mtime_ns == kept  # not evaluated again
+    # the warm-up from every offline checkpoint: each (variant, seed) rolled out, its batches tagged with it
+    import shutil
+
+    from recipes.shoelace import warmup as warmup_stage
+
+    shutil.rmtree(run / "warmup")
+    offline = validate(load_config(tiny(tmp_path, *PROTOCOL, "warmup.source=offline", "warmup.episodes=8")))
+    done = run_stage(offline, "warmup", warmup_stage.run)
+    info = done["summary"]
+    names = {f"{v} seed {s}" for v in offline.train_policy.variants for s in (0, 1)}
+    assert set(info["per_source"]) == names and all(c["episodes"] >= 1 for c in info["per_source"].values())
+    batches = [torch.load(p, weights_only=False) for p in sorted((run / "warmup" / "rollouts").glob("batch_*.pt"))]
+    assert batches[0]["source"] == ["filtered_mirror", 0]  # the steered policy first
+    assert info["episodes"] >= 8 and "8 offline policies" in done["line"]
 
 
 def test_evaluate_pauses_at_its_time_limit_and_the_same_command_continues(tmp_path, monkeypatch):

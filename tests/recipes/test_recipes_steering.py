@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from recipes.shoelace.config import ConfigError, load_config, validate
 from recipes.shoelace.steer import online_curve, plot_online_curve
 from recipes.shoelace.steering_setup import start_policy, start_success
-from recipes.shoelace.warmup import split_heldout, warmup_episodes
+from recipes.shoelace.warmup import quotas, split_heldout, warmup_episodes, warmup_sources
 
 from recipes_helpers import tiny
 
@@ -24,6 +24,7 @@ def test_steering_starts_from_filtered_mirror_by_default():
     (["steer.trust_region=ball"], "steer.trust_region"),
     (["steer.trust_scale=0"], "steer.trust_scale"),
     (["warmup.heldout_every=-1"], "warmup.heldout_every"),
+    (["warmup.source=demos"], "warmup.source"),
 ])
 def test_bad_steering_config_is_refused_naming_the_field(overrides, message):
     with pytest.raises(ConfigError, match=message):
@@ -100,6 +101,21 @@ def batch(num_envs, steps, done_at=(), init_at=(), reward_at=()):
     step = torch.arange(steps).expand(num_envs, steps).unsqueeze(-1).float()
     return {"data": TensorDict({"observation": step.clone(), "is_init": init,
                                 "next": {"done": done, "reward": reward}}, [num_envs, steps])}
+
+
+def test_warmup_sources_are_the_start_alone_or_every_offline_checkpoint_start_first(tmp_path):
+    run = fake_run(tmp_path, ["all", "filtered", "filtered_mirror"], seeds=[0, 1])
+    cfg = load_config(tiny(tmp_path))
+    start = start_policy(cfg)
+    assert warmup_sources(cfg, start) == [start]
+    cfg = load_config(tiny(tmp_path, "warmup.source=offline"))
+    sources = warmup_sources(cfg, start)
+    assert sources[0] == start and len(sources) == 6 and len(set((v, s) for v, s, _ in sources)) == 6
+    assert ("all", 1, run / "train_policy" / "all" / "seed_1" / "policy_model.pt") in sources
+    assert quotas(16, 6) == [3, 3, 3, 3, 2, 2] and sum(quotas(5, 6)) == 5
+    (run / "train_policy" / "filtered" / "seed_1" / "policy_model.pt").unlink()
+    with pytest.raises(FileNotFoundError, match="filtered seed 1's checkpoint"):
+        warmup_sources(cfg, start)
 
 
 def test_warmup_episodes_join_batches_per_env_and_split_deterministically():
