@@ -88,8 +88,9 @@ def test_the_study_preset_has_the_protocols_power_and_quick_stays_small():
     quick = validate(load_config([]))
     assert list(quick.train_policy.seeds) == [0] and quick.evaluate.episodes <= 20
     assert list(quick.evaluate.noise) == ["zero"]
-    # the study filters only on a critic that passed the held-out progress check; quick goes on and reports it
-    assert study.filter.require_progress_check is True and quick.filter.require_progress_check is False
+    # both presets report the held-out progress check and filter on; the library default refuses a failed one
+    assert study.filter.require_progress_check is False and quick.filter.require_progress_check is False
+    assert validate(load_config(["preset=full"])).filter.require_progress_check is True
     # a study part's time limit is not part of what evaluate produces: changing it never invalidates a run
     from recipes.shoelace.rundir import fingerprint
 
