@@ -80,7 +80,7 @@ evaluate:
 
 warmup:
   episodes: 16          # rollouts into the off-policy buffer (split evenly over the sources)
-  source: start         # whose: start (the steered policy, steer.start_from) | offline (every offline-trained variant and seed, the start first; the paper's "offline-trained checkpoints")
+  source: offline       # whose: start (the steered policy, steer.start_from) | offline (every offline-trained variant and seed, the start first; the paper's "offline-trained checkpoints")
   realign_updates: 200  # critic re-alignment updates (backbone frozen, predictor untouched)
   workers: 2            # collector env workers
   sigma: 0.5            # exploration std in noise space of these rollouts (1: the offline policy's own N(0, I)); why: docs/calibration-2026-12.md

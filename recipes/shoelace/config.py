@@ -260,7 +260,7 @@ class EvaluateSchema:
 @dataclass
 class WarmupSchema:
     episodes: int = num(8, 1)
-    source: str = choice("start", ("start", "offline"))
+    source: str = choice("offline", ("start", "offline"))
     realign_updates: int = num(200, 0)
     workers: int = num(2, 1)
     sigma: float = num(1.0, 0.0, lo_open=True)

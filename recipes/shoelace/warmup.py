@@ -1,13 +1,17 @@
-"""Stage 6: rollouts of the starting policy into the off-policy buffer; critic re-alignment, checked.
+"""Stage 6: rollouts of offline-trained policies into the off-policy buffer; critic re-alignment, checked.
 
     python -m recipes.shoelace.warmup [key=value ...]
 
 The starting offline policy (``steer.start_from``, by default filtered + mirror as in the paper;
-:func:`recipes.shoelace.steering_setup.start_policy`) runs with ``N(0, warmup.sigma^2 I)`` noise
-(the steered policy with a zero noise predictor and exploration scale ``warmup.sigma``; 1 is
-exactly the offline policy, less stays nearer its ε = 0 mode, where evaluation runs it) in a
-TorchRL ``Collector`` over ``warmup.workers`` parallel simulators. Its rollouts warm-start the
-off-policy buffer of :class:`torchrl_grrl.data.DualReplayBuffer`; then the action and noise critics
+:func:`recipes.shoelace.steering_setup.start_policy`) -- and with ``warmup.source=offline`` (default)
+every other offline-trained (variant, seed) too, ``warmup.episodes`` split evenly (the paper warms
+the buffer "with online rollouts of offline-trained checkpoints") -- runs with
+``N(0, warmup.sigma^2 I)`` noise (the policy behind a zero noise predictor at exploration scale
+``warmup.sigma``; 1 is exactly the offline policy, less stays nearer its ε = 0 mode, where
+evaluation runs it) in a TorchRL ``Collector`` over ``warmup.workers`` parallel simulators. The
+rollouts warm-start the off-policy buffer of :class:`torchrl_grrl.data.DualReplayBuffer` (the
+action critic learns from any policy's transitions; the noise critic is distilled through the
+steered flow, whatever noise the data carries); then the action and noise critics
 are re-aligned on them (``SteeringUpdater.step(..., update_actor=False)``; backbone frozen, noise
 predictor untouched) so that online steering starts from critics of the policy it steers.
 

@@ -105,7 +105,7 @@ def batch(num_envs, steps, done_at=(), init_at=(), reward_at=()):
 
 def test_warmup_sources_are_the_start_alone_or_every_offline_checkpoint_start_first(tmp_path):
     run = fake_run(tmp_path, ["all", "filtered", "filtered_mirror"], seeds=[0, 1])
-    cfg = load_config(tiny(tmp_path))
+    cfg = load_config(tiny(tmp_path, "warmup.source=start"))
     start = start_policy(cfg)
     assert warmup_sources(cfg, start) == [start]
     cfg = load_config(tiny(tmp_path, "warmup.source=offline"))

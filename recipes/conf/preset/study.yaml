@@ -39,6 +39,7 @@ evaluate:
   episodes: 100         # fixed layouts per policy (>= 100), the same for every row and pass
   noise: [zero, sample] # both evaluation passes: ε = 0 (the headline, summary.json) and sampled ε
 
-warmup: {}              # slot (steering helper): warm-up episodes / sigma so the off-policy buffer holds successes
+warmup:                 # every offline-trained policy (4 variants x 3 seeds) rolled out 4 times at sigma 0.5: the
+  episodes: 48          # off-policy buffer holds the successes of the rows that have any (~2-3 min of rollouts)
 
 steer: {}               # slot (steering helper): rounds, episodes per round, trust region
