@@ -93,7 +93,11 @@ def make_batched_env(cfg, workers: int, seed: int):
     from torchrl.envs import Compose, EnvCreator, InitTracker, ParallelEnv, SerialEnv, TransformedEnv
 
     fn = partial(_make_worker_env, 1, **env_kwargs(cfg))
-    base = ParallelEnv(workers, EnvCreator(fn), mp_start_method="spawn") if workers > 1 else SerialEnv(1, fn)
+    # use_buffers=False: the parent blocks on the workers' pipes instead of spin-polling shared memory
+    # (TorchRL's default), which on a machine with no core to spare starves the simulators
+    # (benchmarks/bench_batched_env.py)
+    base = (ParallelEnv(workers, EnvCreator(fn), mp_start_method="spawn", use_buffers=False) if workers > 1
+            else SerialEnv(1, fn))
     env = TransformedEnv(base, Compose(InitTracker(), last_action_transform()))
     env.set_seed(seed)
     return env
