@@ -10,6 +10,7 @@
 * :mod:`.symmetry` / :mod:`.mirror`: the mirror interface and MirrorTransform.
 * :mod:`.replay`: off-/on-policy replay with policy-version tags.
 * :mod:`.synthetic`: a state-only demonstrator with labelled mistakes.
+* :mod:`.lerobot`: LeRobot v3.0 datasets in and out (pyarrow, no ``lerobot`` package).
 """
 from torchrl_grrl.data.actions import episode_chunks, RelativeActions
 from torchrl_grrl.data.dataset import (
@@ -27,6 +28,7 @@ from torchrl_grrl.data.hindsight import (
     hindsight_failures,
     terminal_success_reward,
 )
+from torchrl_grrl.data.lerobot import export_lerobot, import_lerobot, LeRobotFormatError
 from torchrl_grrl.data.mirror import append_mirrored, MirrorTransform
 from torchrl_grrl.data.progress import (
     DROP_KEY,
@@ -57,6 +59,9 @@ __all__ = [
     "discounted_return",
     "hindsight_failures",
     "terminal_success_reward",
+    "export_lerobot",
+    "import_lerobot",
+    "LeRobotFormatError",
     "append_mirrored",
     "MirrorTransform",
     "DROP_KEY",
