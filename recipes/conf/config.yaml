@@ -30,6 +30,9 @@ collect_demos:
   checkpoint_every: 4   # episodes appended to the dataset per atomic write (resume granularity)
   max_steps: 700        # the operator's time budget per demo (steps; null: task.max_steps, the policies' limit): at 500, 13% of the demos timed out mid-retry and the progress check missed (docs/calibration-2026-12.md)
 
+data:
+  source: teleop        # where collect_demos gets the demos: teleop (the scripted operator records them) | lerobot:<path> (import a LeRobot v3 dataset from disk with the recipe's keys, docs/lerobot.md)
+
 train_progress:
   steps: 1500           # gradient steps of the categorical critic (the first mc_warmstart of them Monte-Carlo)
   batch_slices: 8       # slices per batch

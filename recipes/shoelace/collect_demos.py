@@ -7,6 +7,10 @@ memory-mapped) of the teleoperated episodes with their metadata (instruction, su
 keyframes, ground-truth labels: every suboptimal step, and the failed attempts alone) followed by the hindsight failures of every
 successful episode with retries (:func:`torchrl_grrl.data.add_hindsight_failures`).
 
+With ``data.source=lerobot:<path>`` the demos are imported from a LeRobot v3 dataset on disk instead
+(:func:`torchrl_grrl.data.import_lerobot`; e.g. one written by :func:`torchrl_grrl.data.export_lerobot`
+from another run): it must carry the keys the later stages read, with this env's shapes.
+
 The scripted operator plans on privileged simulator facts and drives the env step by step, so it
 cannot be a TorchRL collector policy; ``collect_demos.workers`` processes each run a simulator and an
 operator. Episodes are appended in groups of ``checkpoint_every`` (atomic appends): an interrupted
@@ -19,7 +23,8 @@ import multiprocessing as mp
 
 import torch
 
-from recipes.shoelace.demos import dataset_path
+from recipes.shoelace.config import lerobot_source
+from recipes.shoelace.demos import dataset_path, teleop_rows
 from recipes.shoelace.rollouts import add_last_action, env_kwargs, last_action_transform, teleop_noise
 from recipes.shoelace.rundir import stage_dir, stage_main
 from recipes.shoelace.training import progress_bar
@@ -90,6 +95,75 @@ def demo_env_kwargs(cfg) -> dict:
     return kw
 
 
+def _env_spec(cfg):
+    from bytemini import make_env
+    from torchrl.envs import TransformedEnv
+
+    probe = TransformedEnv(make_env(**demo_env_kwargs(cfg)), last_action_transform())
+    spec, action = probe.observation_spec, probe.full_action_spec
+    probe.close()
+    return spec, action
+
+
+def import_demos(cfg, source) -> None:
+    """``data.source=lerobot:<path>``: the demos come from a LeRobot v3 dataset on disk.
+
+    Every trajectory is checked against this env's spec (the observation and action keys the later
+    stages read, with their per-step shapes and dtypes) before anything is written; the previous
+    action is derived from the actions when the dataset has none (as the teleop path does)."""
+    from torchrl_grrl.data import DatasetSpecError, import_lerobot, spec_signature
+    from recipes.shoelace.rollouts import LAST_ACTION_KEY
+
+    spec, action = _env_spec(cfg)
+    want = {**spec_signature(spec), **spec_signature(action)}
+    needed = ["observation/state", "observation/privileged", "observation/last_action", "action"]
+    if cfg.env.pixels:
+        needed += [f"observation/image/{c}" for c in cfg.env.cameras]
+
+    def check(td):
+        if LAST_ACTION_KEY not in td.keys(True):
+            add_last_action(td)
+        for name in needed:
+            key = tuple(name.split("/"))
+            key = key[0] if len(key) == 1 else key
+            if key not in td.keys(True, True):
+                raise DatasetSpecError(f"collect_demos: data.source={cfg.data.source}: the dataset has no {name!r} "
+                                       f"(needed by the later stages; env shape {want[name]['shape']}).")
+            v = td.get(key)
+            got = {"shape": list(v.shape[1:]), "dtype": str(v.dtype)}
+            if got != {k: want[name][k] for k in ("shape", "dtype")}:
+                raise DatasetSpecError(f"collect_demos: data.source={cfg.data.source}: {name!r} is {got}, this env's "
+                                       f"spec says {want[name]['shape']} {want[name]['dtype']}.")
+        return td
+
+    import_lerobot(source, dataset_path(cfg), transform=check, env_id="ByteMini-v2/ShoeLacing")
+
+
+def summary(ds, root) -> dict:
+    """What collect_demos reports about the dataset (teleop rows: recorded or imported demos)."""
+    teleop = [m for m in ds.metadata if m.source == "teleop"]
+    hind = sum(m.source == "hindsight" for m in ds.metadata)
+    success = sum(m.success for m in teleop) / len(teleop)
+    rows = teleop_rows(ds)
+    steps = int(rows.sum())
+    labels = ds.data["suboptimal_label"][rows].float().mean().item()
+    has_failed = "failed_attempt_label" in ds.data.keys()
+    failed = ds.data["failed_attempt_label"][rows].float().mean().item() if has_failed else None
+    retries = sum(len(m.retry_keyframes) for m in teleop)
+    known = all("stage_reached" in m.extra for m in teleop)  # recorded by the operator, not by LeRobot
+    stage = {k: (sum(bool(m.extra["stage_reached"].get(k)) for m in teleop) / len(teleop) if known else None)
+             for k in ("picked", "threaded", "handed_over", "pulled_tight", "put_down")}
+    return {
+        "line": f"{len(teleop)} demos ({success:.0%} successful, {steps} steps, {retries} retries, "
+                f"{labels:.0%} steps labelled suboptimal, "
+                f"{f'{failed:.0%}' if failed is not None else 'no'} failed attempts) + {hind} hindsight failures",
+        "demos": len(teleop), "demo_success": success, "demo_steps": steps, "hindsight_failures": hind,
+        "retry_keyframes": retries, "suboptimal_fraction": labels,
+        "failed_attempt_fraction": failed, "demo_stage_rates": stage,
+        "dataset": str(root),
+    }
+
+
 def run(cfg) -> dict:
     from bytemini import make_env
 
@@ -97,6 +171,12 @@ def run(cfg) -> dict:
 
     stage_dir(cfg, "collect_demos")
     root = dataset_path(cfg)
+    source = lerobot_source(cfg)
+    if source is not None:
+        if not root.exists():
+            import_demos(cfg, source)
+        add_hindsight_failures(TrajectoryDataset(root))  # (a dataset exported from a run has them already)
+        return summary(TrajectoryDataset(root), root)
     n = int(cfg.collect_demos.num_demos)
     ds = TrajectoryDataset(root) if root.exists() else None
     have = sum(m.source == "teleop" for m in ds.metadata) if ds is not None else 0
@@ -137,24 +217,7 @@ def run(cfg) -> dict:
     bar.close()
     ds = TrajectoryDataset(root, env_spec=spec)
     add_hindsight_failures(ds)
-    ds = TrajectoryDataset(root)
-    teleop = [m for m in ds.metadata if m.source == "teleop"]
-    hind = sum(m.source == "hindsight" for m in ds.metadata)
-    success = sum(m.success for m in teleop) / len(teleop)
-    steps = int(sum(m.extra["num_steps"] for m in teleop))
-    labels = ds.data["suboptimal_label"][: steps].float().mean().item()
-    failed = ds.data["failed_attempt_label"][: steps].float().mean().item()
-    retries = sum(len(m.retry_keyframes) for m in teleop)
-    stage = {k: sum(bool(m.extra["stage_reached"].get(k)) for m in teleop) / len(teleop)
-             for k in ("picked", "threaded", "handed_over", "pulled_tight", "put_down")}
-    return {
-        "line": f"{len(teleop)} demos ({success:.0%} successful, {steps} steps, {retries} retries, "
-                f"{labels:.0%} steps labelled suboptimal, {failed:.0%} failed attempts) + {hind} hindsight failures",
-        "demos": len(teleop), "demo_success": success, "demo_steps": steps, "hindsight_failures": hind,
-        "retry_keyframes": retries, "suboptimal_fraction": labels,
-        "failed_attempt_fraction": failed, "demo_stage_rates": stage,
-        "dataset": str(root),
-    }
+    return summary(TrajectoryDataset(root), root)
 
 
 def main(argv=None):

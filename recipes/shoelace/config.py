@@ -200,6 +200,11 @@ class CollectDemosSchema:
 
 
 @dataclass
+class DataSchema:
+    source: str = "teleop"  # teleop | lerobot:<path> (checked by _data)
+
+
+@dataclass
 class TrainProgressSchema:
     steps: int = num(1500, 1)
     batch_slices: int = num(8, 1)
@@ -316,6 +321,7 @@ class ConfigSchema:
     task: TaskSchema = field(default_factory=TaskSchema)
     teleop: TeleopSchema = field(default_factory=TeleopSchema)
     collect_demos: CollectDemosSchema = field(default_factory=CollectDemosSchema)
+    data: DataSchema = field(default_factory=DataSchema)
     train_progress: TrainProgressSchema = field(default_factory=TrainProgressSchema)
     filter: FilterSchema = field(default_factory=FilterSchema)
     train_policy: TrainPolicySchema = field(default_factory=TrainPolicySchema)
@@ -431,9 +437,29 @@ def _steer(cfg) -> None:
           f"'{START_BEST}'", start)
 
 
+#: ``data.source`` prefix of a LeRobot v3 dataset on disk
+LEROBOT_PREFIX = "lerobot:"
+
+
+def lerobot_source(cfg) -> Path | None:
+    """The LeRobot dataset ``data.source`` names (``lerobot:<path>``), or ``None`` for ``teleop``."""
+    source = cfg.data.source
+    return Path(source[len(LEROBOT_PREFIX):]).expanduser() if source.startswith(LEROBOT_PREFIX) else None
+
+
+def _data(cfg) -> None:
+    source = cfg.data.source
+    _rule(source == "teleop" or source.startswith(LEROBOT_PREFIX), "data.source",
+          f"must be 'teleop' or '{LEROBOT_PREFIX}<path>'", source)
+    path = lerobot_source(cfg)
+    if path is not None:
+        _rule((path / "meta" / "info.json").is_file(), "data.source",
+              f"names no LeRobot dataset (no {path / 'meta' / 'info.json'})", source)
+
+
 #: checks that tie fields together, run after the schema's (types, ranges, choices)
 RULES: tuple[Callable[[DictConfig], None], ...] = (
-    _run, _device, _stages, _logger, _env, _scene, _teleop, _model, _executor, _steer,
+    _run, _device, _stages, _logger, _env, _scene, _teleop, _model, _executor, _steer, _data,
 )
 
 

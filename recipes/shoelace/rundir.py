@@ -25,7 +25,7 @@ PROGRESS_CHECK = "progress_check.json"
 
 # config sections each stage's outputs depend on (upstream sections are added)
 _OWN_SECTIONS = {
-    "collect_demos": ["env", "task", "teleop", "collect_demos", "seed"],
+    "collect_demos": ["env", "task", "teleop", "collect_demos", "seed", "data.source"],
     "train_progress": ["model", "chunk_len", "num_atoms", "gamma", "train_progress"],
     "filter": ["filter"],
     "train_policy": ["train_policy"],
@@ -36,6 +36,9 @@ _OWN_SECTIONS = {
     "steer": ["steer"],
     "report": [],
 }
+# fields added after runs were made, at the value those runs had: left out of the fingerprint at that
+# value, so that such runs still resume
+_ADDED_AT_DEFAULT = {"data.source": "teleop"}
 # settings that change how fast a stage runs (or how much of it one invocation does), not what it produces
 _NEUTRAL = {"workers", "checkpoint_every", "device", "torch_threads", "time_limit_min"}
 
@@ -93,7 +96,10 @@ def fingerprint(cfg, stage: str) -> dict:
     for k in sections:  # a section, or one field of a section ("steer.start_from")
         head, _, field = k.partition(".")
         if head in container and (not field or field in container[head]):
-            out[k] = _strip(container[head] if not field else container[head][field])
+            value = _strip(container[head] if not field else container[head][field])
+            if k in _ADDED_AT_DEFAULT and value == _ADDED_AT_DEFAULT[k]:
+                continue
+            out[k] = value
     return out
 
 

@@ -58,7 +58,7 @@ import shutil
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -717,6 +717,7 @@ def import_lerobot(
     source: str = "teleop",
     env_spec=None,
     env_id: str | None = None,
+    transform: Callable[[TensorDictBase], TensorDictBase] | None = None,
 ) -> TrajectoryDataset:
     """Read a LeRobot v3 dataset from disk into a new :class:`~torchrl_grrl.data.TrajectoryDataset`.
 
@@ -757,6 +758,9 @@ def import_lerobot(
             Defaults to ``"teleop"``.
         env_spec (Composite, optional), env_id (str, optional): passed to
             :meth:`TrajectoryDataset.create`.
+        transform (callable, optional): applied to every completed ``[T]``
+            trajectory before it is written (derived columns, checks of the
+            keys a consumer needs); an error it raises leaves nothing written.
 
     Examples:
         >>> import tempfile
@@ -889,6 +893,8 @@ def import_lerobot(
                 for k in annotations:
                     annotations[k].append(cols[k][sl])
                 meta, td = _complete(td, r, ep, rel, text, rebuilt, success=success, source=source)
+                if transform is not None:
+                    td = transform(td)
                 trajs.append(td)
                 metas.append(meta)
             if ds is None:
