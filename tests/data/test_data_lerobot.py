@@ -402,3 +402,16 @@ def test_names_map_both_ways():
     assert lerobot_feature_name(("next", "observation", "image", "wrist")) == "next.observation.images.wrist"
     with pytest.raises(LeRobotFormatError, match="'a.b'"):
         lerobot_feature_name(("a.b", "c"))
+
+
+def test_command_line_export_then_import(ted, tmp_path, capsys):
+    from torchrl_grrl.data.lerobot import main
+
+    main(["export", str(ted.root), str(tmp_path / "lr"), "--fps", "25", "--robot-type", "toy"])
+    assert json.loads((tmp_path / "lr/meta/info.json").read_text())["fps"] == 25
+    main(["import", str(tmp_path / "lr"), str(tmp_path / "back"), "--map", "stage_flags=flags/stage"])
+    back = TrajectoryDataset(tmp_path / "back")
+    assert torch.equal(back.data["flags", "stage"], ted.data["stage_flags"])
+    assert "[lerobot] wrote" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["import", str(tmp_path / "lr"), str(tmp_path / "x"), "--map", "nonsense"])

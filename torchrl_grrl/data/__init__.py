@@ -28,7 +28,6 @@ from torchrl_grrl.data.hindsight import (
     hindsight_failures,
     terminal_success_reward,
 )
-from torchrl_grrl.data.lerobot import export_lerobot, import_lerobot, LeRobotFormatError
 from torchrl_grrl.data.mirror import append_mirrored, MirrorTransform
 from torchrl_grrl.data.progress import (
     DROP_KEY,
@@ -81,3 +80,15 @@ __all__ = [
     "SignedPermutation",
     "Symmetry",
 ]
+
+
+_LAZY = {"export_lerobot", "import_lerobot", "LeRobotFormatError"}
+
+
+def __getattr__(name):
+    # imported on first use: `python -m torchrl_grrl.data.lerobot` then runs a module not yet imported
+    if name in _LAZY:
+        from torchrl_grrl.data import lerobot
+
+        return getattr(lerobot, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

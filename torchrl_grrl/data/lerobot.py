@@ -951,3 +951,55 @@ def _complete(td, row, ep, rel, text, rebuilt, *, success, source):
     else:
         meta = TrajectoryMetadata(text, ok, source=source, extra={"lerobot_episode_index": ep})
     return meta, td
+
+
+# ----------------------------------------------------------------------------- command line
+def main(argv: Sequence[str] | None = None) -> Path:
+    """``python -m torchrl_grrl.data.lerobot export|import SRC DEST [...]`` (see ``docs/lerobot.md``)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m torchrl_grrl.data.lerobot",
+                                     description="LeRobot v3 datasets in and out of a TrajectoryDataset.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    ex = sub.add_parser("export", help="TrajectoryDataset SRC -> LeRobot v3 dataset DEST")
+    ex.add_argument("src")
+    ex.add_argument("dest")
+    ex.add_argument("--fps", type=float, required=True, help="frames per second of the data")
+    ex.add_argument("--robot-type", default=None)
+    ex.add_argument("--no-next-observations", action="store_true",
+                    help="leave out next.observation.* (the importer rebuilds them from the next frame)")
+    ex.add_argument("--no-annotations", action="store_true", help="leave out progress / filter annotations")
+    im = sub.add_parser("import", help="LeRobot v3 dataset SRC -> TrajectoryDataset DEST")
+    im.add_argument("src")
+    im.add_argument("dest")
+    im.add_argument("--map", action="append", default=[], metavar="NAME=KEY",
+                    help="feature NAME -> TED key KEY (parts joined by '/'), e.g. "
+                         "observation.environment_state=observation/privileged")
+    im.add_argument("--ignore", action="append", default=[], metavar="NAME", help="a feature not to read")
+    im.add_argument("--require", action="append", default=None, metavar="NAME",
+                    help="a feature that must be there (default: action and observation.state)")
+    im.add_argument("--failures", action="store_true",
+                    help="episodes without success information are failures (default: successes)")
+    args = parser.parse_args(argv)
+    if args.command == "export":
+        fps = int(args.fps) if float(args.fps).is_integer() else args.fps
+        out = export_lerobot(TrajectoryDataset(args.src), args.dest, fps=fps, robot_type=args.robot_type,
+                             next_observations=not args.no_next_observations,
+                             annotations=not args.no_annotations)
+        print(f"[lerobot] wrote {out}")
+        return out
+    key_map = {}
+    for item in args.map:
+        name, sep, key = item.partition("=")
+        if not sep or not name or not key:
+            parser.error(f"--map expects NAME=KEY, got {item!r}")
+        key_map[name] = unravel_key(tuple(key.split("/")))
+    ds = import_lerobot(args.src, args.dest, key_map=key_map, ignore_features=args.ignore,
+                        require=tuple(args.require) if args.require is not None else ("action", "observation.state"),
+                        success=not args.failures)
+    print(f"[lerobot] wrote {ds}")
+    return ds.root
+
+
+if __name__ == "__main__":
+    main()
