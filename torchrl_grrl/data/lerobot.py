@@ -244,7 +244,8 @@ def _png(frames: torch.Tensor) -> list[bytes]:
     out = []
     for frame in frames.permute(0, 2, 3, 1).contiguous().numpy():  # CHW -> HWC
         buf = io.BytesIO()
-        Image.fromarray(frame[..., 0] if frame.shape[-1] == 1 else frame).save(buf, format="PNG")
+        # fast zlib level (LeRobot writes its PNGs at 1 too): a few % larger, several times faster
+        Image.fromarray(frame[..., 0] if frame.shape[-1] == 1 else frame).save(buf, format="PNG", compress_level=1)
         out.append(buf.getvalue())
     return out
 
@@ -272,31 +273,31 @@ class _Stats:
         self.acc: dict[str, list] = {}
 
     def update(self, feature: _Feature, values: torch.Tensor) -> None:
-        if feature.image:
-            x = values.double().div(255.0).permute(0, 2, 3, 1).reshape(-1, values.shape[1])
+        v = values.as_subclass(torch.Tensor).numpy()  # numpy: torch ops on memory-mapped subclasses dispatch slowly
+        if feature.image:  # uint8, per channel, exact integer sums, scaled to [0, 1]
+            x = np.moveaxis(v, 1, 0).reshape(v.shape[1], -1).astype(np.int64)
+            stat = [np.full(x.shape[0], x.shape[1]), x.sum(1) / 255.0, (x * x).sum(1) / 255.0**2,
+                    x.min(1) / 255.0, x.max(1) / 255.0, v.shape[0]]
         else:
-            x = values.double().reshape(values.shape[0], -1)
-        ok = ~torch.isnan(x)
-        z = torch.where(ok, x, torch.zeros_like(x))
-        mn = torch.where(ok, x, torch.full_like(x, math.inf)).amin(0)
-        mx = torch.where(ok, x, torch.full_like(x, -math.inf)).amax(0)
+            x = v.reshape(v.shape[0], -1).astype(np.float64)
+            ok = ~np.isnan(x)
+            z = np.where(ok, x, 0.0)
+            stat = [ok.sum(0), z.sum(0), (z * z).sum(0), np.where(ok, x, np.inf).min(0),
+                    np.where(ok, x, -np.inf).max(0), v.shape[0]]
         a = self.acc.get(feature.name)
-        stat = [ok.sum(0).double(), z.sum(0), (z * z).sum(0), mn, mx, values.shape[0]]
-        if a is None:
-            self.acc[feature.name] = stat
-        else:
-            self.acc[feature.name] = [a[0] + stat[0], a[1] + stat[1], a[2] + stat[2],
-                                      torch.minimum(a[3], mn), torch.maximum(a[4], mx), a[5] + stat[5]]
+        self.acc[feature.name] = stat if a is None else [
+            a[0] + stat[0], a[1] + stat[1], a[2] + stat[2], np.minimum(a[3], stat[3]), np.maximum(a[4], stat[4]),
+            a[5] + stat[5]]
 
     def to_json(self, features: Sequence[_Feature]) -> dict:
         out = {}
         for f in features:
             n, s, ss, mn, mx, count = self.acc[f.name]
-            mean = s / n.clamp_min(1)
-            std = (ss / n.clamp_min(1) - mean * mean).clamp_min(0).sqrt()
+            mean = s / np.maximum(n, 1)
+            std = np.sqrt(np.maximum(ss / np.maximum(n, 1) - mean * mean, 0.0))
 
             def shaped(t):
-                t = torch.where(n > 0, t, torch.full_like(t, math.nan))
+                t = np.where(n > 0, t, np.nan)
                 return t.reshape(-1, 1, 1).tolist() if f.image else t.tolist()
 
             out[f.name] = {"min": shaped(mn), "max": shaped(mx), "mean": shaped(mean), "std": shaped(std),
