@@ -19,6 +19,7 @@ run resumes after the last group written.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import dataclasses
 import multiprocessing as mp
 
 import torch
@@ -88,8 +89,6 @@ def demo_max_steps(cfg) -> int:
 def demo_env_kwargs(cfg) -> dict:
     """The env the operator records in: the task's, with the operator's time budget as its step limit
     (a teleoperator is not cut off at the policy's evaluation limit; the policies still are)."""
-    import dataclasses
-
     kw = env_kwargs(cfg)
     kw["config"] = dataclasses.replace(kw["config"], max_steps=demo_max_steps(cfg))
     return kw
@@ -110,7 +109,9 @@ def import_demos(cfg, source) -> None:
 
     Every trajectory is checked against this env's spec (the observation and action keys the later
     stages read, with their per-step shapes and dtypes) before anything is written; the previous
-    action is derived from the actions when the dataset has none (as the teleop path does)."""
+    action is derived from the actions when the dataset has none (as the teleop path does), and a failed
+    demo without the operator's failure name gets ``extra["failure"] = "imported"`` (the filter's
+    plots name it)."""
     from torchrl_grrl.data import DatasetSpecError, import_lerobot, spec_signature
     from recipes.shoelace.rollouts import LAST_ACTION_KEY
 
@@ -120,7 +121,9 @@ def import_demos(cfg, source) -> None:
     if cfg.env.pixels:
         needed += [f"observation/image/{c}" for c in cfg.env.cameras]
 
-    def check(td):
+    def check(td, meta):
+        if meta.source == "teleop" and not meta.success and "failure" not in meta.extra:
+            meta = dataclasses.replace(meta, extra={**meta.extra, "failure": "imported"})
         if LAST_ACTION_KEY not in td.keys(True):
             add_last_action(td)
         for name in needed:
@@ -134,7 +137,7 @@ def import_demos(cfg, source) -> None:
             if got != {k: want[name][k] for k in ("shape", "dtype")}:
                 raise DatasetSpecError(f"collect_demos: data.source={cfg.data.source}: {name!r} is {got}, this env's "
                                        f"spec says {want[name]['shape']} {want[name]['dtype']}.")
-        return td
+        return td, meta
 
     import_lerobot(source, dataset_path(cfg), transform=check, env_id="ByteMini-v2/ShoeLacing")
 

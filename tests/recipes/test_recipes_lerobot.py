@@ -18,7 +18,7 @@ from torchrl_grrl.data import (
 from recipes_helpers import tiny
 
 
-def fake_demos(cfg, root, lengths=(12, 9), state_dim=None):
+def fake_demos(cfg, root, lengths=(12, 9), state_dim=None, failure="gave_up"):
     """Trajectories with this env's observation keys and shapes (random values), as a TED dataset."""
     spec, action_spec = collect_demos._env_spec(cfg)
     trajs = []
@@ -37,7 +37,8 @@ def fake_demos(cfg, root, lengths=(12, 9), state_dim=None):
         td["failed_attempt_label"] = torch.rand(T) < 0.2
         trajs.append(add_last_action(td))
     meta = [TrajectoryMetadata("lace the shoe", True, retry_keyframes=(4,), extra={"num_steps": lengths[0]}),
-            TrajectoryMetadata("lace the shoe", False, extra={"num_steps": lengths[1]})]
+            TrajectoryMetadata("lace the shoe", False, extra={"num_steps": lengths[1],
+                                                              **({"failure": failure} if failure else {})})]
     ds = TrajectoryDataset.create(root, trajs, meta)
     add_hindsight_failures(ds)
     return TrajectoryDataset(root)
@@ -76,3 +77,25 @@ def test_a_dataset_for_another_robot_is_refused_before_anything_is_written(tmp_p
 def test_bad_sources_fail_validation_naming_the_field(source):
     with pytest.raises(ConfigError, match="'data.source'"):
         validate(load_config([f"data.source={source}"]))
+
+
+def test_the_progress_critic_trains_and_filters_an_imported_dataset(tmp_path):
+    """The issue's acceptance: data.source=lerobot:<path>, then train_progress and filter as on recorded demos."""
+    from recipes.shoelace import filter as filter_stage, train_progress
+    from recipes.shoelace.rundir import run_stage
+
+    base = validate(load_config(tiny(tmp_path)))
+    # no operator's failure name on the failed demo (as in another robot's data)
+    lerobot = export_lerobot(fake_demos(base, tmp_path / "ted", lengths=(40, 30), failure=None), tmp_path / "lerobot",
+                             fps=25)
+    cfg = validate(load_config(tiny(tmp_path, f"data.source=lerobot:{lerobot}", "train_progress.heldout_demos=0",
+                                    "train_progress.baseline_steps=0")))
+    for stage, fn in (("collect_demos", collect_demos.run), ("train_progress", train_progress.run),
+                      ("filter", filter_stage.run)):
+        run_stage(cfg, stage, fn, skip_done=True)
+    ds = TrajectoryDataset(dataset_path(cfg))
+    rho = ds.annotation("progress_distributional")
+    assert rho.shape == (len(ds),) and bool(((rho >= 0) & (rho <= 1)).all())
+    assert ds.annotation("suboptimal_distributional").dtype == torch.bool
+    assert ds.metadata[1].extra["failure"] == "imported"
+    assert list((tmp_path / "tiny" / "filter").glob("progress_*.png"))

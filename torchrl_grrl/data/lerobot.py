@@ -718,7 +718,8 @@ def import_lerobot(
     source: str = "teleop",
     env_spec=None,
     env_id: str | None = None,
-    transform: Callable[[TensorDictBase], TensorDictBase] | None = None,
+    transform: Callable[[TensorDictBase, TrajectoryMetadata], tuple[TensorDictBase, TrajectoryMetadata]]
+    | None = None,
 ) -> TrajectoryDataset:
     """Read a LeRobot v3 dataset from disk into a new :class:`~torchrl_grrl.data.TrajectoryDataset`.
 
@@ -759,9 +760,11 @@ def import_lerobot(
             Defaults to ``"teleop"``.
         env_spec (Composite, optional), env_id (str, optional): passed to
             :meth:`TrajectoryDataset.create`.
-        transform (callable, optional): applied to every completed ``[T]``
-            trajectory before it is written (derived columns, checks of the
-            keys a consumer needs); an error it raises leaves nothing written.
+        transform (callable, optional): ``(trajectory, metadata) ->
+            (trajectory, metadata)``, applied to every completed ``[T]``
+            trajectory and its :class:`TrajectoryMetadata` before they are
+            written (derived columns, facts a consumer reads, checks of the
+            keys it needs); an error it raises leaves nothing written.
 
     Examples:
         >>> import tempfile
@@ -895,7 +898,7 @@ def import_lerobot(
                     annotations[k].append(cols[k][sl])
                 meta, td = _complete(td, r, ep, rel, text, rebuilt, success=success, source=source)
                 if transform is not None:
-                    td = transform(td)
+                    td, meta = transform(td, meta)
                 trajs.append(td)
                 metas.append(meta)
             if ds is None:
