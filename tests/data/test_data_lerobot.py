@@ -373,6 +373,13 @@ def test_export_refuses_bad_arguments_and_leaves_nothing(ted, tmp_path):
         export_lerobot(ted, tmp_path / "a", fps=10, instructions=["x"])
     with pytest.raises(ValueError, match="feature_names for unknown features"):
         export_lerobot(ted, tmp_path / "a", fps=10, feature_names={"nope": ["a"]})
+    with pytest.raises(ValueError, match=r"feature_names\['action'\] has 3 names for a feature of shape \[2\]"):
+        export_lerobot(ted, tmp_path / "a", fps=10, feature_names={"action": ["x", "y", "z"]})
+    twins = TrajectoryDataset.create(tmp_path / "twins", [make_traj(3, 0).set(("observation", "images", "head"),
+                                                                              torch.zeros(3, 2))],
+                                     [TrajectoryMetadata("x", True)])
+    with pytest.raises(LeRobotFormatError, match="both become the LeRobot feature 'observation.images.head'"):
+        export_lerobot(twins, tmp_path / "a", fps=10)
     (tmp_path / "exists").mkdir()
     with pytest.raises(FileExistsError):
         export_lerobot(ted, tmp_path / "exists", fps=10)

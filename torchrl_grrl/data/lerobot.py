@@ -234,6 +234,10 @@ def _features_of(td: TensorDictBase, annotation_keys: set, *, next_observations:
                 f"export_lerobot: feature {name!r} (key {key!r}) has per-step shape {list(shape)}; only "
                 "scalars, vectors and images are written (flatten it first)."
             )
+        clash = next((f.key for f in features if f.name == name), None)
+        if clash is not None:
+            raise LeRobotFormatError(f"export_lerobot: the keys {clash!r} and {key!r} both become the LeRobot "
+                                     f"feature {name!r}; rename one of them.")
         features.append(_Feature(key, name, is_image, value.dtype, shape, _key_str(key) in annotation_keys))
     return features, dropped
 
@@ -407,6 +411,10 @@ def export_lerobot(
     unknown = set(names) - {f.name for f in features}
     if unknown:
         raise ValueError(f"export_lerobot: feature_names for unknown features {sorted(unknown)}.")
+    for f in features:
+        if f.name in names and (f.image or len(names[f.name]) != f.lerobot_shape[0]):
+            raise ValueError(f"export_lerobot: feature_names[{f.name!r}] has {len(names[f.name])} names for a "
+                             f"feature of shape {f.lerobot_shape}.")
     tasks = list(dict.fromkeys(texts))
     task_index = {t: i for i, t in enumerate(tasks)}
 
