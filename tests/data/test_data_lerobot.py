@@ -303,6 +303,9 @@ def _big_image(table):
     # videos are not decoded
     (lambda r: _edit_info(r, lambda i: i["features"]["observation.images.head"].update(dtype="video")),
      r"feature 'observation.images.head' in meta/info.json is stored as video.*ignore_features"),
+    # info.json and our meta/grrl.json disagree about an image's size
+    (lambda r: _edit_info(r, lambda i: i["features"]["observation.images.head"].update(shape=[4, 5, 3])),
+     r"feature 'observation.images.head': meta/info.json declares image \[4, 5, 3\] but meta/grrl.json says"),
     (lambda r: _edit_info(r, lambda i: i.update(codebase_version="v2.1")), r"meta/info.json.*'v2.1'.*v3"),
     (lambda r: (r / "meta/tasks.parquet").unlink(), r"meta/tasks.parquet is missing"),
     (lambda r: (r / "data/chunk-000/file-000.parquet").unlink(),

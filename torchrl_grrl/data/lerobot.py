@@ -612,13 +612,14 @@ def _in_features(info: dict, grrl: dict | None, *, key_map, ignore: set, info_re
         if name in exact:  # our own export: the exact TED key, shape and dtype
             e = exact[name]
             key = unravel_key(tuple(e["key"].split("/"))) if not (key_map and name in key_map) else key
-            ted_shape, annotation = tuple(e["shape"]), bool(e.get("annotation", False))
+            exact_shape, annotation = tuple(e["shape"]), bool(e.get("annotation", False))
             want = e["dtype"].split(".")[-1]
-            if want != ("uint8" if image else dtype) or math.prod(ted_shape) != math.prod(
-                    (shape if not image else ted_shape)):
+            fits = exact_shape == ted_shape if image else math.prod(exact_shape) == shape[0]
+            if want != ("uint8" if image else dtype) or not fits:
                 raise LeRobotFormatError(
                     f"import_lerobot: feature {name!r}: {info_rel} declares {dtype} {list(shape)} but "
                     f"{GRRL_PATH} says {e['dtype']} {e['shape']}.")
+            ted_shape = exact_shape
         if key in seen:
             raise LeRobotFormatError(f"import_lerobot: features {seen[key]!r} and {name!r} of {info_rel} both "
                                      f"map to the key {key!r}; pass a key_map.")
