@@ -10,6 +10,7 @@
 * :mod:`.symmetry` / :mod:`.mirror`: the mirror interface and MirrorTransform.
 * :mod:`.replay`: off-/on-policy replay with policy-version tags.
 * :mod:`.synthetic`: a state-only demonstrator with labelled mistakes.
+* :mod:`.lerobot`: LeRobot v3.0 datasets in and out (pyarrow, no ``lerobot`` package).
 """
 from torchrl_grrl.data.actions import episode_chunks, RelativeActions
 from torchrl_grrl.data.dataset import (
@@ -57,6 +58,9 @@ __all__ = [
     "discounted_return",
     "hindsight_failures",
     "terminal_success_reward",
+    "export_lerobot",
+    "import_lerobot",
+    "LeRobotFormatError",
     "append_mirrored",
     "MirrorTransform",
     "DROP_KEY",
@@ -76,3 +80,15 @@ __all__ = [
     "SignedPermutation",
     "Symmetry",
 ]
+
+
+_LAZY = {"export_lerobot", "import_lerobot", "LeRobotFormatError"}
+
+
+def __getattr__(name):
+    # imported on first use: `python -m torchrl_grrl.data.lerobot` then runs a module not yet imported
+    if name in _LAZY:
+        from torchrl_grrl.data import lerobot
+
+        return getattr(lerobot, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
