@@ -217,49 +217,133 @@ def decode_actions(blob: dict) -> torch.Tensor:
     return torch.from_numpy(a.copy())
 
 
+#: per spawned evaluation process: its envs (by their kwargs) and the last executor it was sent
+_EVAL_WORKER: dict = {}
+#: the evaluation process pools, by size, kept between calls (a spawn costs seconds of imports)
+_EVAL_POOLS: dict = {}
+
+
+def _episode_env(env_kw: dict):
+    """One env with ``InitTracker`` and the last action in the observation (cached per kwargs)."""
+    key = repr(sorted(env_kw.items()))
+    envs = _EVAL_WORKER.setdefault("envs", {})
+    if key not in envs:
+        from bytemini import make_env
+        from torchrl.envs import Compose, InitTracker, TransformedEnv
+
+        envs.clear()  # one env at a time: another config's env is not needed again
+        envs[key] = TransformedEnv(make_env(**env_kw), Compose(InitTracker(), last_action_transform()))
+    return envs[key]
+
+
+@torch.no_grad()
+def _one_episode(env_kw: dict, executor_blob, max_steps: int, layout: int, env_seed: int, keep_frames,
+                 threads: int = 1):
+    """One evaluation episode on its layout: the env seeded with ``env_seed`` (the layout), torch's RNG
+    too (sampled noise is the same for the same layout, whichever process runs it). ``executor_blob`` is
+    the executor or ``(token, pickled executor)`` (a process unpickles each executor once)."""
+    import pickle
+
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    torch.set_num_threads(threads)
+    if isinstance(executor_blob, tuple):
+        token, blob = executor_blob
+        if _EVAL_WORKER.get("token") != token:
+            _EVAL_WORKER.update(token=token, executor=pickle.loads(blob))
+        executor = _EVAL_WORKER["executor"]
+    else:
+        executor = executor_blob
+    env = _episode_env(env_kw)
+    env.set_seed(int(env_seed))
+    torch.manual_seed(int(env_seed))
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        ro = env.rollout(int(max_steps), executor, break_when_any_done=True).unsqueeze(0)
+    rec = episode_records(ro)[0]
+    rec.update(layout=int(layout), env_seed=int(env_seed))
+    frames = ro["next", "observation", "image", keep_frames][0, : rec["length"]].clone() if keep_frames else None
+    return rec, ro["action"][0, : rec["length"]].clone(), frames
+
+
+def _eval_pool(workers: int):
+    import atexit
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    if workers not in _EVAL_POOLS:
+        if not _EVAL_POOLS:
+            atexit.register(close_eval_pools)
+        _EVAL_POOLS[workers] = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+    return _EVAL_POOLS[workers]
+
+
+def close_eval_pools() -> None:
+    """Shut the evaluation processes down (at exit, or to free their memory)."""
+    for pool in _EVAL_POOLS.values():
+        pool.shutdown(wait=True, cancel_futures=True)
+    _EVAL_POOLS.clear()
+
+
+def episode_layouts(seed: int, episodes: int, workers: int) -> list[int]:
+    """The env seed of each evaluation layout ``0..episodes-1``: layout ``r * workers + i`` is worker ``i``'s
+    seed of round ``r`` of a ``workers``-env batch seeded with ``seed + r * workers`` (the layouts every
+    earlier evaluation used; :func:`worker_seeds`)."""
+    return [worker_seeds(seed + (k // workers) * workers, workers)[k % workers] for k in range(episodes)]
+
+
 @torch.no_grad()
 def run_episodes(cfg, executor, *, episodes: int, seed: int, workers: int, desc: str, keep_frames: bool = False,
                  actions_out: list | None = None):
-    """``episodes`` episodes of ``executor`` on ``workers`` parallel envs seeded from ``seed``.
+    """``episodes`` episodes of ``executor``, one per fixed layout, in ``workers`` processes.
 
-    Rounds of ``workers`` episodes; round ``r`` seeds its envs with ``seed + r * workers`` so the
-    same ``seed`` gives the same layouts for every policy. Deterministic exploration mode.
-    Every record names its ``layout`` (the episode's index: the same index is the same layout for
-    every policy) and ``env_seed`` (the seed its env was given before the reset: the layout can be
-    rebuilt from it, see :func:`replay_episode`). ``actions_out``, when given, receives each
-    episode's executed actions ``[length, A]``, in the order of the records.
-    Returns ``(records, frames)``; ``frames`` holds the head-camera images of the first episode
-    (pixel mode and ``keep_frames`` only).
+    Layout ``k``'s env seed is :func:`episode_layouts` ``(seed, episodes, workers)[k]``, so the same
+    ``seed`` gives the same layouts for every policy. Each episode runs alone in one env (no batch
+    lockstep: an episode that ends early frees its process), in a pool of ``workers`` spawned processes
+    (one torch thread each; the executor is pickled to them) or, for ``workers=1``, here.
+    Deterministic exploration mode; sampled noise is seeded per layout. Every record names its
+    ``layout`` and ``env_seed`` (the layout can be rebuilt from it, see :func:`replay_episode`).
+    ``actions_out``, when given, receives each episode's executed actions ``[length, A]``, in the
+    order of the records. Returns ``(records, frames)``; ``frames`` holds the head-camera images of
+    the first episode (pixel mode and ``keep_frames`` only).
     """
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    import pickle
+    import uuid
 
-    workers = min(workers, episodes)
-    env = make_batched_env(cfg, workers, seed)
-    records, frames = [], None
+    workers = max(1, min(int(workers), episodes))
+    env_kw = env_kwargs(cfg)
+    seeds = episode_layouts(seed, episodes, workers)
+    cam = cfg.env.cameras[0] if (keep_frames and cfg.env.pixels) else None
+    max_steps = int(cfg.task.max_steps)
     bar = progress_bar(episodes, desc)
+    results = [None] * episodes
     try:
-        r = 0
-        while len(records) < episodes:
-            env.set_seed(seed + r * workers)
-            with set_exploration_type(ExplorationType.DETERMINISTIC):
-                ro = env.rollout(int(cfg.task.max_steps), executor, break_when_any_done=False,
-                                 break_when_all_done=True)
-            recs = episode_records(ro)[: episodes - len(records)]
-            for i, (rec, env_seed) in enumerate(zip(recs, worker_seeds(seed + r * workers, workers))):
-                rec.update(layout=len(records) + i, env_seed=env_seed)
-                if actions_out is not None:
-                    actions_out.append(ro["action"][i, : rec["length"]].clone())
-            if keep_frames and frames is None and cfg.env.pixels:
-                cam = cfg.env.cameras[0]
-                frames = ro["next", "observation", "image", cam][0, : recs[0]["length"]].clone()
-            records += recs
-            bar.update(len(recs))
-            r += 1
+        if workers == 1:
+            for k, s in enumerate(seeds):
+                results[k] = _one_episode(env_kw, executor, max_steps, k, s, cam if k == 0 else None,
+                                          int(cfg.torch_threads))
+                bar.update(1)
+        else:
+            import concurrent.futures as cf
+
+            blob = (uuid.uuid4().hex, pickle.dumps(executor))
+            pool = _eval_pool(workers)
+            futures = {pool.submit(_one_episode, env_kw, blob, max_steps, k, s, cam if k == 0 else None): k
+                       for k, s in enumerate(seeds)}
+            try:
+                for fut in cf.as_completed(futures):
+                    results[futures[fut]] = fut.result()
+                    bar.update(1)
+            except BaseException:
+                for fut in futures:
+                    fut.cancel()
+                raise
     finally:
         bar.close()
-        env.close()
         restore_threads(cfg)
-    return records, frames
+    records = [r[0] for r in results]
+    if actions_out is not None:
+        actions_out.extend(r[1] for r in results)
+    return records, results[0][2] if results else None
 
 
 def restore_threads(cfg) -> None:

@@ -250,6 +250,17 @@ def test_make_executor_builds_the_configured_kind_and_steering_forces_receding()
     assert isinstance(ex, RecedingHorizonExecutor) and ex.execute_steps == cfg.executor.execute_steps
 
 
+class MidChunk(torch.nn.Module):
+    """The middle of the action box for every chunk step, whatever the noise."""
+
+    def __init__(self, mid):
+        super().__init__()
+        self.register_buffer("mid", mid)
+
+    def forward(self, noise):
+        return self.mid.expand(noise.shape) + 0 * noise
+
+
 def test_run_episodes_gives_the_process_its_configured_threads_back(tmp_path, monkeypatch):
     """TorchRL's ParallelEnv raises the main process's threads when it closes; training after an
     evaluation must still run with ``torch_threads``."""
@@ -261,9 +272,8 @@ def test_run_episodes_gives_the_process_its_configured_threads_back(tmp_path, mo
     monkeypatch.setattr(torchrl, "_THREAD_POOL_INIT", 4)  # as on a machine with 4 cores
     cfg = validate(load_config(tiny(tmp_path, "task.max_steps=3", "torch_threads=1")))
     facts = env_facts(cfg)
-    mid = 0.5 * (facts["low"] + facts["high"])
-    policy = TensorDictModule(lambda n: mid.expand(n.shape) + 0 * n, in_keys=["noise"],
-                              out_keys=[("vla_action", "chunk")])
+    policy = TensorDictModule(MidChunk(0.5 * (facts["low"] + facts["high"])), in_keys=["noise"],
+                              out_keys=[("vla_action", "chunk")])  # a module: the executor is pickled to the processes
     torch.set_num_threads(1)
     try:
         records, _ = run_episodes(cfg, make_executor(cfg, policy, facts), episodes=2, seed=0, workers=2, desc="t")

@@ -243,3 +243,38 @@ def test_the_report_says_not_run_for_missing_optional_inputs(tmp_path):
         assert what in text, what
     oracle = next(line for line in text.splitlines() if line.startswith("| BC on oracle-filtered"))
     assert "not run" in oracle
+
+
+class NoisyMid(torch.nn.Module):
+    """The middle of the action box plus a little of the chunk's noise (picklable: the pool gets it)."""
+
+    def __init__(self, mid):
+        super().__init__()
+        self.register_buffer("mid", mid)
+
+    def forward(self, noise):
+        return self.mid + 0.05 * noise
+
+
+def test_episodes_in_the_process_pool_are_the_episodes_run_here_on_the_same_layouts(tmp_path):
+    from tensordict.nn import TensorDictModule
+
+    from recipes.shoelace.rollouts import (_one_episode, env_facts, env_kwargs, episode_layouts, make_executor,
+                                           run_episodes, worker_seeds)
+
+    cfg = validate(load_config(["task.max_steps=15", "torch_threads=1"]))
+    facts = env_facts(cfg)
+    policy = TensorDictModule(NoisyMid(0.5 * (facts["low"] + facts["high"])), in_keys=["noise"],
+                              out_keys=[("vla_action", "chunk")])
+    executor = make_executor(cfg, policy, facts)
+    # the layouts every earlier evaluation used: round r of a 2-env batch seeded with seed + 2 r
+    seeds = episode_layouts(1000, 3, 2)
+    assert seeds == [*worker_seeds(1000, 2), worker_seeds(1002, 2)[0]]
+    actions = []
+    records, _ = run_episodes(cfg, executor, episodes=3, seed=1000, workers=2, desc="pool", actions_out=actions)
+    assert [r["layout"] for r in records] == [0, 1, 2] and [r["env_seed"] for r in records] == seeds
+    for k, s in enumerate(seeds):  # the same episode run in this process: same record, same actions
+        rec, act, _ = _one_episode(env_kwargs(cfg), executor, 15, k, s, None)
+        assert rec == records[k]
+        torch.testing.assert_close(act, actions[k], rtol=0, atol=0)
+    assert not torch.equal(actions[0], actions[1])  # the layouts (and their noise) differ
