@@ -187,11 +187,17 @@ def finished_episodes(batch) -> list[dict]:
     return out
 
 
-def make_collector(cfg, agent, *, workers: int, seed: int, steps_per_env: int, policy=None):
-    """A TorchRL ``Collector`` of ``policy`` (default: the agent's executor) over ``workers`` simulators."""
+def make_collector(cfg, agent, *, workers: int, seed: int, steps_per_env: int, policy=None, env=None):
+    """A TorchRL ``Collector`` of ``policy`` (default: the agent's executor) over ``workers`` simulators:
+    a new batched env, or ``env`` (a batched env of ``workers`` made by ``make_batched_env``) seeded again
+    with ``seed`` (reused across collectors: a spawn costs seconds; shut the collector down with
+    ``close_env=False`` to keep it)."""
     from torchrl.collectors import Collector
 
-    env = make_batched_env(cfg, workers, seed)
+    if env is None:
+        env = make_batched_env(cfg, workers, seed)
+    else:
+        env.set_seed(seed)
     return Collector(env, agent.executor if policy is None else policy, frames_per_batch=workers * steps_per_env,
                      total_frames=-1)
 

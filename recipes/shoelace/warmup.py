@@ -30,7 +30,7 @@ from pathlib import Path
 
 import torch
 
-from recipes.shoelace.rollouts import restore_threads
+from recipes.shoelace.rollouts import make_batched_env, restore_threads
 from recipes.shoelace.rundir import load_batches, require_done, run_dir, stage_dir, stage_main
 from recipes.shoelace.steering_setup import build_agent, collect_episodes, for_replay, make_collector, make_replay
 from recipes.shoelace.training import make_logger, train_loop
@@ -133,28 +133,36 @@ def run(cfg) -> dict:
     saved = load_batches(rollouts)  # resume: batches already collected
     sources = warmup_sources(cfg, agent.start)
     start_key = [agent.start[0], int(agent.start[1])]
-    for source, quota in zip(sources, quotas(int(w.episodes), len(sources))):
-        key = [source[0], int(source[1])]
-        have = sum(len(b["episodes"]) for b in saved if b.get("source", start_key) == key)
-        if have >= quota:
-            continue
-        executor = source_executor(cfg, agent, source, sigma)
-        collector = make_collector(cfg, agent, workers=int(w.workers), seed=int(cfg.seed) * 7 + 40_000 + len(saved),
-                                   steps_per_env=int(cfg.steer.steps_per_batch), policy=executor)
+    env = None  # one batched env for every source's collector
+    try:
+        for source, quota in zip(sources, quotas(int(w.episodes), len(sources))):
+            key = [source[0], int(source[1])]
+            have = sum(len(b["episodes"]) for b in saved if b.get("source", start_key) == key)
+            if have >= quota:
+                continue
+            executor = source_executor(cfg, agent, source, sigma)
+            seed_k = int(cfg.seed) * 7 + 40_000 + len(saved)
+            if env is None:
+                env = make_batched_env(cfg, int(w.workers), seed_k)
+            collector = make_collector(cfg, agent, workers=int(w.workers), seed=seed_k,
+                                       steps_per_env=int(cfg.steer.steps_per_batch), policy=executor, env=env)
 
-        def keep(batch, recs, key=key):
-            item = {"data": for_replay(batch, keep_text=agent.policy_model.reads_instruction).cpu(), "episodes": recs,
-                    "source": key}
-            save_atomic(item, rollouts / f"batch_{len(saved):05d}.pt")
-            saved.append(item)
+            def keep(batch, recs, key=key):
+                item = {"data": for_replay(batch, keep_text=agent.policy_model.reads_instruction).cpu(),
+                        "episodes": recs, "source": key}
+                save_atomic(item, rollouts / f"batch_{len(saved):05d}.pt")
+                saved.append(item)
 
-        try:
-            with set_exploration_type(ExplorationType.RANDOM):
-                collect_episodes(collector, agent, quota - have, f"warmup rollouts ({key[0]} seed {key[1]})",
-                                 on_batch=keep)
-        finally:
-            collector.shutdown()
-            restore_threads(cfg)
+            try:
+                with set_exploration_type(ExplorationType.RANDOM):
+                    collect_episodes(collector, agent, quota - have, f"warmup rollouts ({key[0]} seed {key[1]})",
+                                     on_batch=keep)
+            finally:
+                collector.shutdown(close_env=False)
+    finally:
+        if env is not None:
+            env.close()
+        restore_threads(cfg)
     records = [r for b in saved for r in b["episodes"]]
     per_source = {}
     for b in saved:
