@@ -13,6 +13,7 @@ defaults:
 run:
   name: ${preset_name}  # run directory name: outputs go to <root>/<name>/<stage>/
   root: runs            # parent folder of all run directories (relative to the working dir)
+  upstream: null        # a run directory whose finished stages before the first of `stages` are copied in (sweep jobs share one run's demos, critic and filter; docs/sweeps.md)
 preset_name: quick      # set by the preset; names the default run directory
 device: cpu             # torch device for training and inference (cpu, cuda, cuda:0, ...)
 seed: 0                 # global seed (torch, demo seeds, evaluation seeds derive from it)
@@ -111,3 +112,13 @@ steer:
   off_policy_capacity: 100000 # transitions in the off-policy ring
   eval_every: 0         # rounds between periodic evaluations (0: only the final one)
   eval_episodes: 4      # episodes of each periodic evaluation
+
+# Hydra's own settings, read only by `--multirun` (and Hydra's other flags); a plain run composes without them.
+hydra:
+  job:
+    chdir: false        # jobs run in the launching folder: run.root and run.upstream mean the same paths
+  sweep:
+    dir: ${run.root}/sweeps/${run.name}  # a sweep's folder: job k's run directory is <dir>/<k> (the same command resumes it)
+    subdir: ${hydra.job.num}
+  run:
+    dir: ${run.root}/${run.name}  # `--run`: Hydra's .hydra/ record goes into the run directory

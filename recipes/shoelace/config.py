@@ -128,6 +128,7 @@ def _check_fields(schema, node, prefix: str = "") -> None:
 class RunSchema:
     name: str = "quick"
     root: str = "runs"
+    upstream: Optional[str] = None
 
 
 @dataclass
@@ -354,6 +355,11 @@ def _device(cfg) -> None:
 def _run(cfg) -> None:
     _rule(bool(cfg.run.name) and "/" not in cfg.run.name, "run.name", "must be a non-empty folder name", cfg.run.name)
     _rule(bool(cfg.run.root), "run.root", "must be a path", cfg.run.root)
+    up = cfg.run.upstream
+    if up is not None:
+        _rule(Path(up).is_dir(), "run.upstream", "names no run directory", up)
+        _rule(Path(up).resolve() != (Path(cfg.run.root) / cfg.run.name).resolve(), "run.upstream",
+              "is this run's own directory", up)
 
 
 def _stages(cfg) -> None:

@@ -10,14 +10,25 @@ report. A stage whose outputs exist (its ``done.json``) is skipped; ``force=true
 ``force=[stage, ...]`` redoes those, and every stage after a redone one is redone too (its inputs
 changed). An interrupted stage resumes from its checkpoints. The config is validated before any
 work starts. Prints one line per stage and the total wall time.
+
+Seeds and ablations run as a Hydra multirun through a launcher (docs/sweeps.md), one run directory
+per job, ``<run.root>/sweeps/<run.name>/<k>``; ``run.upstream`` lets the jobs start from one run's
+finished stages, and ``python -m recipes.shoelace.collate`` tabulates the finished jobs::
+
+    python -m recipes.shoelace.pipeline --multirun hydra/launcher=joblib run.upstream=runs/quick \
+        stages=[train_policy,evaluate] 'train_policy.seeds=[0],[1],[2]'
+
+A command line without Hydra flags (``-m``/``--multirun``, ``--cfg``, ...) composes the config
+directly, as above; with them it goes through Hydra's own command line.
 """
 from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 
-from recipes.shoelace.config import load_config, validate
-from recipes.shoelace.rundir import run_stage, StagePaused
+from recipes.shoelace.config import CONF_DIR, load_config, validate
+from recipes.shoelace.rundir import adopt_upstream, run_stage, StagePaused
 
 
 def stage_functions() -> dict:
@@ -32,6 +43,7 @@ def stage_functions() -> dict:
 def run_pipeline(cfg) -> dict:
     fns = stage_functions()
     t0 = time.perf_counter()
+    adopt_upstream(cfg, cfg.stages[0])
     infos = {}
     redo = False
     for stage in cfg.stages:
@@ -50,8 +62,53 @@ def run_pipeline(cfg) -> dict:
     return {"wall_s": wall, "stages": infos}
 
 
+def hydra_job(cfg) -> dict:
+    """One job of a Hydra multirun (or of ``--run``): the pipeline in the job's own run directory.
+
+    A multirun job's run directory is Hydra's job folder, ``<hydra.sweep.dir>/<hydra.sweep.subdir>`` (its
+    ``.hydra/`` holds the job's config and overrides); the stages record the single-run command that
+    redoes or resumes this job alone."""
+    import multiprocessing as mp
+
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    if mp.get_start_method(allow_none=True) not in (None, "fork", "spawn", "forkserver"):
+        # a launcher worker (joblib's loky) made its own start method the default, and the stages' spawned
+        # workers inherit that name and cannot resolve it ("cannot find context for 'loky'", hydra issue #964)
+        mp.set_start_method("spawn", force=True)
+    hc = HydraConfig.get()
+    overrides = list(hc.overrides.task)
+    if hc.mode == RunMode.MULTIRUN:
+        job = Path(str(hc.sweep.dir)) / str(hc.sweep.subdir)
+        cfg.run.root, cfg.run.name = str(job.parent), job.name
+        overrides += [f"run.root={job.parent}", f"run.name={job.name}"]
+    argv = sys.argv
+    sys.argv = [__file__, *overrides]  # what done.json records as the command
+    try:
+        return run_pipeline(validate(cfg))
+    finally:
+        sys.argv = argv
+
+
+def hydra_main(argv: list[str]):
+    """Hydra's command line (``--multirun``, ``hydra/launcher=...``, ``--cfg job``, ...) over :func:`hydra_job`."""
+    import hydra
+
+    app = hydra.main(config_path=CONF_DIR, config_name="config", version_base=None)(hydra_job)
+    saved = sys.argv
+    sys.argv = [saved[0], *argv]  # hydra.main reads the command line from sys.argv
+    try:
+        return app()
+    finally:
+        sys.argv = saved
+
+
 def main(argv=None):
-    cfg = validate(load_config(list(sys.argv[1:] if argv is None else argv)))
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if any(a.startswith("-") for a in argv):  # a Hydra flag: a multirun, or Hydra's --cfg/--help/--info
+        return hydra_main(argv)
+    cfg = validate(load_config(argv))
     return run_pipeline(cfg)
 
 

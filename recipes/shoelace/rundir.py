@@ -49,7 +49,7 @@ class StagePaused(Exception):
 
 
 def run_dir(cfg) -> Path:
-    return Path(cfg.run.root) / cfg.run.name
+    return Path(str(cfg.run.root)) / str(cfg.run.name)  # str: `run.name=0` composes to an int
 
 
 def stage_dir(cfg, stage: str) -> Path:
@@ -129,6 +129,47 @@ def load_batches(folder: Path) -> list:
     return [torch.load(p, weights_only=False) for p in sorted(folder.glob("batch_*.pt"))]
 
 
+def adopt_upstream(cfg, first: str) -> list[str]:
+    """Copy ``run.upstream``'s finished stages before ``first`` into this run directory (``run.upstream`` set).
+
+    The stages that feed ``first`` and are not done here yet are copied whole (not linked: this run stays
+    self-contained, and a later redo in the upstream run cannot change its inputs). Each must be done there
+    with this run's values of its config sections: a sweep job may vary only what ``first`` and later stages
+    read (e.g. ``train_policy.seeds``, not ``seed``, which the demos depend on). Returns the stages copied.
+    """
+    up = cfg.run.get("upstream")
+    if up is None:
+        return []
+    import shutil
+
+    up = Path(up)
+    copied = []
+    for stage in STAGES[: STAGES.index(first)]:
+        if read_done(cfg, stage) is not None:  # done here already (a resumed job)
+            continue
+        done = up / stage / "done.json"
+        if not done.is_file():
+            raise FileNotFoundError(f"run.upstream={up}: stage '{stage}' has not finished there ({done} is missing); "
+                                    f"'{first}' needs it.")
+        info = json.loads(done.read_text())
+        diff = config_mismatch(cfg, stage, info)
+        if diff:
+            raise ConfigError(f"run.upstream={up}: stage '{stage}' there was made with a different config "
+                              f"({'; '.join(diff[:6])}); a run that reuses it may change only what '{first}' and "
+                              f"later stages read.")
+        dest = run_dir(cfg) / stage
+        tmp = run_dir(cfg) / f".{stage}.upstream-tmp"
+        for d in (tmp, dest):  # a half-made copy, or an unfinished stage of this run (not done: no outputs)
+            if d.exists():
+                shutil.rmtree(d)
+        shutil.copytree(up / stage, tmp)
+        tmp.rename(dest)  # whole or not at all: done.json arrives with the rest
+        copied.append(stage)
+    if copied:
+        print(f"[upstream] copied {', '.join(copied)} from {up}", flush=True)
+    return copied
+
+
 def run_stage(cfg, stage: str, fn: Callable[[DictConfig], dict], *, skip_done: bool = False,
               force: bool = False) -> dict:
     """Run ``fn(cfg) -> summary`` for ``stage`` and mark it done (atomically, after its outputs).
@@ -191,6 +232,7 @@ def package_versions() -> dict:
 def stage_main(stage: str, fn: Callable[[DictConfig], dict], argv=None) -> dict:
     """``python -m recipes.shoelace.<stage> [key=value ...]``: compose, validate, run one stage."""
     cfg = validate(load_config(list(sys.argv[1:] if argv is None else argv)))
+    adopt_upstream(cfg, stage)
     try:
         return run_stage(cfg, stage, fn)
     except StagePaused as paused:
