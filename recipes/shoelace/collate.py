@@ -6,8 +6,9 @@ A sweep folder holds one run directory per job (a Hydra multirun of the pipeline
 job is *finished* when its ``evaluate`` stage is done. For each finished job this reads
 ``evaluate/results.json`` and the per-(variant, seed, noise) evaluation files it names, the job's
 overrides (``.hydra/overrides.yaml``; for a run made without Hydra, the command its
-``evaluate/done.json`` records) and its config (``evaluate/done.json``'s fingerprint: every config
-section the evaluation depends on). It writes ``collate.md`` and ``collate.json`` (atomically) into
+``evaluate/done.json`` records) and its config (the fingerprint in the ``done.json`` of its last
+finished stage: every config section that stage depends on); where the job steered, also
+``steer/final.json`` (the steered policy's evaluation: a ``steered`` column at ε = 0). It writes ``collate.md`` and ``collate.json`` (atomically) into
 the sweep folder, or ``--out``:
 
 * per job: its overrides (the swept ones as table columns) and, per variant and evaluation pass, the
@@ -26,8 +27,8 @@ the sweep folder, or ``--out``:
      "unfinished": [{"job": name, "dir": path, "done": [stage, ...]}]}
 
 Refused, naming the folder or the job: a sweep with no finished job; jobs whose configs differ in a
-key that no swept override explains (a job made by another command, or before a config change). A
-swept key ``k`` explains the fingerprint keys ``k`` and ``k.*``; a swept config group (``preset``,
+key that no swept override explains (a job made by another command, or before a config change;
+compared on the keys both jobs' fingerprints hold). A swept key ``k`` explains the fingerprint keys ``k`` and ``k.*``; a swept config group (``preset``,
 ``model``, ...) may set any key, so it explains all of them.
 """
 from __future__ import annotations
@@ -48,6 +49,8 @@ METRICS = ("success", "threaded")
 #: overrides that name a job's folder, not what it computes
 _IDENTITY = {"run.root", "run.name"}
 NOISE_NAMES = {"zero": "ε = 0", "sample": "sampled ε"}
+#: the column of the steered policy (``steer/final.json``, ε = 0: its predicted noise), where a job ran steer
+STEERED = "steered"
 
 
 class CollateError(ValueError):
@@ -114,23 +117,31 @@ def _records(job: Path, results: dict, variant: str, noise: str) -> list[list[di
     return out
 
 
+def _outcomes(recs: list[list[dict]]) -> dict:
+    """``[seeds, layouts]`` arrays of every metric, and the layouts (their env seeds, in layout order)."""
+    layouts = tuple(r.get("env_seed", r.get("layout")) for r in sorted(recs[0], key=lambda r: int(r.get("layout", 0))))
+    return {"layouts": layouts, **{m: stats.success_matrix(recs, key=m) for m in METRICS}}
+
+
 def read_job(job: Path, sweep: Path) -> dict:
     """One finished job: its overrides, config fingerprint and per-(noise, variant) outcome arrays."""
     results = json.loads((job / "evaluate" / "results.json").read_text())
-    done = json.loads((job / "evaluate" / "done.json").read_text())
+    last = [s for s in STAGES if (job / s / "done.json").is_file()][-1]  # its fingerprint holds the earlier ones
+    done = json.loads((job / last / "done.json").read_text())
     overrides = _overrides(job)
     passes = {}
     for noise in results["noise"]:
         for variant in results["policies"]:
             recs = _records(job, results, variant, noise)
-            layouts = tuple(r.get("env_seed", r.get("layout")) for r in
-                            sorted(recs[0], key=lambda r: int(r.get("layout", 0))))
-            passes.setdefault(noise, {})[variant] = {
-                "layouts": layouts, **{m: stats.success_matrix(recs, key=m) for m in METRICS}}
+            passes.setdefault(noise, {})[variant] = _outcomes(recs)
+    final = job / "steer" / "final.json"
+    if (job / "steer" / "done.json").is_file() and final.is_file():  # the steered policy's own evaluation (ε = 0)
+        passes.setdefault("zero", {})[STEERED] = _outcomes([json.loads(final.read_text())["episodes"]])
     return {"job": str(job.relative_to(sweep)) or ".", "dir": str(job), "overrides": overrides,
             "items": _override_items(overrides), "config": _flat(done.get("config", {})),
             "seeds": list(results["seeds"]), "episodes": int(results["episodes"]), "noise": list(results["noise"]),
-            "variants": list(results["policies"]), "passes": passes}
+            "variants": list(results["policies"]) + ([STEERED] if STEERED in passes.get("zero", {}) else []),
+            "passes": passes}
 
 
 # ----------------------------------------------------------------------------- checking and pooling
@@ -150,7 +161,7 @@ def check_configs(jobs: list[dict], swept: list[str], sweep: Path) -> None:
         return  # a config group may set any key
     ref = jobs[0]
     for job in jobs[1:]:
-        keys = sorted(set(ref["config"]) | set(job["config"]))
+        keys = sorted(set(ref["config"]) & set(job["config"]))  # a stage one job did not run has nothing to compare
         bad = [k for k in keys if ref["config"].get(k) != job["config"].get(k)
                and not any(k == s or k.startswith(s + ".") for s in swept)]
         if bad:
@@ -228,7 +239,8 @@ def markdown(c: dict) -> str:
             for v in c["variants"]:
                 r = j["rates"].get(n, {}).get(v)
                 cells.append(f"{_pct(r['success'])} / {_pct(r['threaded'])}" if r else "—")
-            L.append(f"| {j['job']} | " + "".join(f"`{j['swept'][k]}` | " for k in c["swept"]) + " | ".join(cells) + " |")
+            swept = "".join("(default) | " if j["swept"][k] is None else f"`{j['swept'][k]}` | " for k in c["swept"])
+            L.append(f"| {j['job']} | " + swept + " | ".join(cells) + " |")
         pad = " | " * len(c["swept"])
         aggs = [c["aggregate"][n].get(v) for v in c["variants"]]
         k = max((a["jobs"] for a in aggs if a), default=0)

@@ -171,6 +171,26 @@ def test_collation_tabulates_every_job_and_pools_them_with_a_bootstrap_interval(
     assert "**mean over 3 jobs**" in md and "Not finished, left out: `3`" in md
 
 
+def test_collation_adds_the_steered_policy_where_a_job_steered_and_checks_its_settings(tmp_path):
+    sweep, flags = _sweep(tmp_path)
+    for k, sigma in ((0, 0.5), (2, 0.25)):
+        steer = sweep / str(k) / "steer"
+        steer.mkdir()
+        (steer / "final.json").write_text(json.dumps({"episodes": _episodes([(1, 1), (k == 0, 1), (0, 1), (0, 0)])}))
+        config = {"filter": {"delta": 0.05}, "train_policy": {"seeds": [k], "steps": 20}, "steer": {"sigma_init": sigma}}
+        (steer / "done.json").write_text(json.dumps({"stage": "steer", "config": config}))
+    with pytest.raises(collate.CollateError, match=r"steer\.sigma_init: 0\.5 in job 0, 0\.25 in job 2"):
+        collate.collate(sweep, n_boot=200)
+    ov = sweep / "2" / ".hydra" / "overrides.yaml"
+    ov.write_text(ov.read_text() + "- steer.sigma_init=0.25\n")  # job 2 changed σ on purpose
+    c = collate.collate(sweep, n_boot=200)
+    assert c["variants"] == ["all", "filtered", "steered"] and c["swept"] == ["steer.sigma_init", "train_policy.seeds"]
+    assert [j["rates"]["zero"].get("steered", {}).get("success") for j in c["jobs"]] == [0.5, None, 0.25]
+    assert c["aggregate"]["zero"]["steered"]["jobs"] == 2
+    assert c["aggregate"]["zero"]["steered"]["success"]["mean"] == pytest.approx(0.375)
+    assert "| 1 | (default) | `[1]` | 25 / 50 | 50 / 100 | — |" in collate.markdown(c)
+
+
 def test_collation_of_runs_made_without_hydra_reads_their_commands_and_other_layouts(tmp_path):
     sweep = tmp_path / "runs"
     for k, seed0 in ((0, 1000), (1, 2000)):  # evaluate.seed swept: other layouts per job
