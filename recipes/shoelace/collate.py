@@ -42,6 +42,7 @@ import numpy as np
 
 from recipes.shoelace import stats
 from recipes.shoelace.config import CONF_DIR, STAGES
+from recipes.shoelace.rundir import flat_keys
 from torchrl_grrl.io import write_json_atomic, write_text_atomic
 
 #: the per-episode flags tabulated: the task's success and its first hard step
@@ -91,16 +92,6 @@ def _override_items(overrides: list[str]) -> dict:
     return {k: v for k, v in out.items() if k not in _IDENTITY}
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def _records(job: Path, results: dict, variant: str, noise: str) -> list[list[dict]]:
     """Per training seed, the episode records of ``variant``'s ``noise`` pass."""
     seeds = results["policies"][variant]["seeds"]
@@ -138,7 +129,7 @@ def read_job(job: Path, sweep: Path) -> dict:
     if (job / "steer" / "done.json").is_file() and final.is_file():  # the steered policy's own evaluation (ε = 0)
         passes.setdefault("zero", {})[STEERED] = _outcomes([json.loads(final.read_text())["episodes"]])
     return {"job": str(job.relative_to(sweep)) or ".", "dir": str(job), "overrides": overrides,
-            "items": _override_items(overrides), "config": _flat(done.get("config", {})),
+            "items": _override_items(overrides), "config": flat_keys(done.get("config", {})),
             "seeds": list(results["seeds"]), "episodes": int(results["episodes"]), "noise": list(results["noise"]),
             "variants": list(results["policies"]) + ([STEERED] if STEERED in passes.get("zero", {}) else []),
             "passes": passes}

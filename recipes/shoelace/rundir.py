@@ -103,18 +103,19 @@ def fingerprint(cfg, stage: str) -> dict:
     return out
 
 
-def _flat(d, prefix=""):
+def flat_keys(d: dict, prefix: str = "") -> dict:
+    """A nested config dict as ``{"section.field": value}`` (how fingerprints are compared)."""
     out = {}
     for k, v in d.items():
         if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
+            out.update(flat_keys(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
     return out
 
 
 def config_mismatch(cfg, stage: str, info: dict) -> list[str]:
-    old, new = _flat(info.get("config", {})), _flat(fingerprint(cfg, stage))
+    old, new = flat_keys(info.get("config", {})), flat_keys(fingerprint(cfg, stage))
     return [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
 
 
