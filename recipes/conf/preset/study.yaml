@@ -12,10 +12,10 @@
 #   part 3: python -m recipes.shoelace.pipeline preset=study stages=[evaluate,warmup,steer,report]
 #           (the rest of the sampled-ε passes, warm-up, steering, its final evaluation, the report and its videos)
 # evaluate.time_limit_min changes how much one invocation does, not what it produces (not in the fingerprint).
-# Evaluation budget, from the quick run's stage times (~2.5 s per episode with 2 workers on the idle machine;
-# measure again when the task changes): 4 variants x 3 seeds x 100 layouts x 2 passes = 2400 episodes ~ 100 min,
-# the steered final evaluation 100 episodes ~ 4 min, the report's 10 videos ~ 3 min. Training 12 BC policies
-# (8000 steps each, ~5 ms a step) ~ 10-15 min.
+# Budget measured 2026-12-17 (docs/calibration-2026-12.md): evaluation in the process pool 2.5-3.5 min per policy
+# and 100 layouts on the idle machine (4.5-5 min at load ~3), so 4 variants x 3 seeds x 2 passes ~ 75 min idle;
+# part 1 took 21.9 min at load ~3 (train_progress 277 s, filter 73 s, 12 BC trainings 1243 s; the 700-step demos
+# ~450 s when collected). Not yet measured: warm-up (48 episodes), steering, the steered evaluation and videos.
 preset_name: study      # names the run directory (runs/study)
 
 collect_demos:          # slot (envs / progress helpers): demos for the study; quick's 150 until set
