@@ -16,6 +16,8 @@ Reads the stages' outputs and writes into ``<run>/report/``:
     {"rows": {"all"|"filtered"|"oracle_filtered"|"filtered_mirror"|"steered":
                  {"success": p, "ci95": [lo, hi], "episodes": n, "seeds": k}},
      "paired_p": {"filtered_vs_all": p, "filtered_mirror_vs_filtered": p, "steered_vs_filtered_mirror": p},
+     "paired_p_seed_level": {the same keys: the exact permutation test of the per-seed rates;
+                             null with one seed on each side},
      "filter": {"auroc_failed_attempt": {"distributional": a, "scalar": a, "regression": a},
                 "f1_failed_attempt": {...}, "progress_mae_heldout": e}}
 
@@ -34,6 +36,8 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
+
+import numpy as np
 
 from recipes.shoelace import stats
 from recipes.shoelace.config import STAGES
@@ -208,6 +212,18 @@ def paired(rows: dict, row: str, ref: str, noise: str = "zero") -> dict | None:
     return stats.paired_test(a["matrix"], b["matrix"])
 
 
+def _n_seeds(rows: dict, row: str, noise: str) -> int:
+    return np.atleast_2d(rows[row]["passes"][noise]["matrix"]).shape[0]
+
+
+def _seed_p(rows: dict, row: str, ref: str, noise: str) -> str:
+    """The seed-level p of ``row`` against ``ref`` (a table cell); one seed on either side: none to permute."""
+    if _n_seeds(rows, row, noise) + _n_seeds(rows, ref, noise) < 3:
+        return "n/a (one seed each)"
+    t = stats.seed_permutation_test(rows[ref]["passes"][noise]["matrix"], rows[row]["passes"][noise]["matrix"])
+    return f"{_p(t['p'])} (min {_p(t['min_p'])})"
+
+
 def build_summary(cfg, rows: dict, headline: str, fq: dict | None, check: dict | None) -> dict:
     """``summary.json`` (issue 19, item 8): the headline pass; ``null`` for whatever the run did not produce."""
     out_rows = {}
@@ -216,10 +232,14 @@ def build_summary(cfg, rows: dict, headline: str, fq: dict | None, check: dict |
         out_rows[name] = ({"success": ps["rate"], "ci95": ps["ci95"], "episodes": ps["layouts"],
                            "seeds": len(ps["records"])} if ps else
                           {"success": None, "ci95": None, "episodes": None, "seeds": None})
-    paired_p = {}
+    paired_p, seed_p = {}, {}
     for key, row, ref in PAIRED:
-        t = paired(rows, row, ref, "zero" if "steered" in (row, ref) else headline)
+        x = "zero" if "steered" in (row, ref) else headline
+        t = paired(rows, row, ref, x)
         paired_p[key] = None if t is None else t["p"]
+        # the training-seed-level test (the layout-paired one holds the policies fixed)
+        seed_p[key] = None if t is None or _n_seeds(rows, row, x) + _n_seeds(rows, ref, x) < 3 else \
+            stats.seed_permutation_test(rows[ref]["passes"][x]["matrix"], rows[row]["passes"][x]["matrix"])["p"]
     fa = (fq or {}).get("models_failed_attempt") or {}
     def defined(x):  # an AUROC without positive (or negative) labels is undefined (NaN): null, not a number
         return None if x is None or x != x else x
@@ -227,7 +247,7 @@ def build_summary(cfg, rows: dict, headline: str, fq: dict | None, check: dict |
     filt = {"auroc_failed_attempt": {m: defined(fa.get(m, {}).get("auroc")) for m in FILTER_MODELS},
             "f1_failed_attempt": {m: defined(fa.get(m, {}).get("f1")) for m in FILTER_MODELS},
             "progress_mae_heldout": (check or {}).get("mae_heldout")}
-    return {"rows": out_rows, "paired_p": paired_p, "filter": filt}
+    return {"rows": out_rows, "paired_p": paired_p, "paired_p_seed_level": seed_p, "filter": filt}
 
 
 # ----------------------------------------------------------------------------- videos
@@ -361,15 +381,20 @@ def build_report(cfg) -> tuple[str, dict, dict]:
     L.append("Per layout, success averaged over a row's seeds; the difference of the two rows averaged over the "
              "layouts; two-sided sign-flip permutation test on the per-layout differences (exact enumeration up "
              f"to {stats.EXACT_MAX} non-zero differences, else 100,000 Monte Carlo sign draws; with one seed per "
-             "row this is the exact McNemar test). Significant: p < 0.05.\n")
-    L.append("| comparison | pass | success (%) | difference (points) | layouts that differ | p | verdict |")
-    L.append("|---|---|---|---|---|---|---|")
+             "row this is the exact McNemar test). Significant: p < 0.05. This test holds each row's trained "
+             "policies fixed: it says whether *these* policies differ over layouts, not whether retraining with "
+             "other seeds would reproduce the difference. The seed-level p counts that: an exact permutation test "
+             "of the rows' per-seed rates (every split of the pooled seed rates; with 3 + 3 seeds no data can give "
+             "p below 0.1, so it can refute but never confirm at 95%).\n")
+    L.append("| comparison | pass | success (%) | difference (points) | layouts that differ | p | verdict | "
+             "seed-level p |")
+    L.append("|---|---|---|---|---|---|---|---|")
     for key, row, ref in (*PAIRED[:2], *ORACLE_PAIRED, PAIRED[2]):
         passes = ["zero"] if "steered" in (row, ref) else evaluation["noise"]
         for x in passes:
             t = paired(rows, row, ref, x)
             if t is None:
-                L.append(f"| {ROW_NAMES[row]} vs {ROW_NAMES[ref]} | {NOISE_NAMES[x]} | not run | | | | |")
+                L.append(f"| {ROW_NAMES[row]} vs {ROW_NAMES[ref]} | {NOISE_NAMES[x]} | not run | | | | | |")
                 continue
             a, b = rows[ref]["passes"][x]["rate"], rows[row]["passes"][x]["rate"]
             if t["p"] < 0.05:
@@ -379,7 +404,7 @@ def build_report(cfg) -> tuple[str, dict, dict]:
                                                            " (lower)" if t["diff"] < 0 else "")
             L.append(f"| {ROW_NAMES[row]} vs {ROW_NAMES[ref]} | {NOISE_NAMES[x]} | {_pct(a)} -> {_pct(b)} | "
                      f"{100 * t['diff']:+.1f} | {t['nonzero']} of {t['layouts']} | {_p(t['p'])} ({t['method']}) | "
-                     f"{verdict} |")
+                     f"{verdict} | {_seed_p(rows, row, ref, x)} |")
     L.append("")
     if "steered" in rows:
         variant, seed = steer_start(cfg)

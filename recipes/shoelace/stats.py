@@ -15,7 +15,11 @@ same layouts, so column ``j`` means the same layout in every row). Plain numpy; 
   as likely to have the other sign). Exact enumeration over the layouts with ``d_j != 0`` when there
   are at most :data:`EXACT_MAX` of them, else Monte Carlo with the ``(1 + hits) / (1 + draws)``
   estimate. With one seed per row and 0/1 outcomes the exact test is the exact McNemar test (binomial
-  on the discordant layouts).
+  on the discordant layouts). It holds each row's trained policies fixed: it asks whether *these*
+  policies differ on the layout distribution, not whether another training seed would.
+* :func:`seed_permutation_test`: the training-seed-level counterpart -- the per-seed rates of the two
+  rows pooled, every split into groups of the two rows' sizes enumerated (two-sided, exact). It
+  counts the seed-to-seed spread; with 3 + 3 seeds its smallest possible p is 2 / C(6, 3) = 0.1.
 """
 from __future__ import annotations
 
@@ -109,6 +113,35 @@ def paired_test(a: np.ndarray, b: np.ndarray, *, n_perm: int = 100_000, seed: in
         method, draws = "monte_carlo", n_perm
     return {"p": float(min(1.0, p)), "diff": float(d.mean()), "layouts": n, "nonzero": int(nz.size),
             "method": method, "draws": int(draws)}
+
+
+def seed_permutation_test(a: np.ndarray, b: np.ndarray) -> dict:
+    """Exact two-sided permutation test of the mean per-seed rate of row ``b`` against row ``a``.
+
+    Args:
+        a, b: ``[seeds, layouts]`` outcome arrays (any seed counts; the rates are per seed, so the
+            layouts only need to be the same for the rates to be comparable).
+
+    Returns ``{"p", "diff" (mean of b's seed rates - mean of a's), "seeds": [k_a, k_b], "splits"
+    (the number of splits enumerated), "min_p" (the smallest p any data could give)}``.
+    """
+    ra = np.atleast_2d(np.asarray(a, dtype=float)).mean(axis=1)
+    rb = np.atleast_2d(np.asarray(b, dtype=float)).mean(axis=1)
+    ka, kb = ra.size, rb.size
+    pooled = np.concatenate([ra, rb])
+    observed = abs(rb.mean() - ra.mean())
+    tol = 1e-9 * max(1.0, observed)
+    hits = total = 0
+    for idx in itertools.combinations(range(ka + kb), kb):
+        mask = np.zeros(ka + kb, dtype=bool)
+        mask[list(idx)] = True
+        hits += abs(pooled[mask].mean() - pooled[~mask].mean()) >= observed - tol
+        total += 1
+    # a split and its mirror image give the same |statistic|: the observed split and its mirror (when
+    # the sizes are equal) always count, so the smallest p is 2 / total there and 1 / total otherwise
+    min_p = (2 if ka == kb else 1) / total
+    return {"p": float(hits / total), "diff": float(rb.mean() - ra.mean()), "seeds": [int(ka), int(kb)],
+            "splits": int(total), "min_p": float(min_p)}
 
 
 def mcnemar_exact(discordant_b: int, discordant_c: int) -> float:

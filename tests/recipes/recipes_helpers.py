@@ -38,11 +38,12 @@ FILTER_MODELS = ("distributional", "scalar", "regression")
 
 
 def check_summary_schema(summary: dict) -> None:
-    """``summary`` has exactly the schema of issue 19, item 8 (values: numbers, or null where not run)."""
+    """``summary`` has exactly the schema of issue 19, item 8, plus the seed-level tests (values: numbers,
+    or null where not run)."""
     def number_or_none(x, lo=0.0, hi=1.0):
         assert x is None or (isinstance(x, (int, float)) and lo <= x <= hi), x
 
-    assert set(summary) == {"rows", "paired_p", "filter"}
+    assert set(summary) == {"rows", "paired_p", "paired_p_seed_level", "filter"}
     assert set(summary["rows"]) == set(SUMMARY_ROWS)
     for name, r in summary["rows"].items():
         assert set(r) == {"success", "ci95", "episodes", "seeds"}, name
@@ -54,7 +55,8 @@ def check_summary_schema(summary: dict) -> None:
             assert 0.0 <= lo <= r["success"] <= hi <= 1.0
             assert isinstance(r["episodes"], int) and isinstance(r["seeds"], int) and r["seeds"] >= 1
     assert set(summary["paired_p"]) == set(SUMMARY_PAIRED)
-    for p in summary["paired_p"].values():
+    assert set(summary["paired_p_seed_level"]) == set(SUMMARY_PAIRED)
+    for p in (*summary["paired_p"].values(), *summary["paired_p_seed_level"].values()):
         number_or_none(p)
     assert set(summary["filter"]) == {"auroc_failed_attempt", "f1_failed_attempt", "progress_mae_heldout"}
     for k in ("auroc_failed_attempt", "f1_failed_attempt"):

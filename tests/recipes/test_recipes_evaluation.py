@@ -202,6 +202,8 @@ def test_the_report_states_its_own_figures_and_summary_json_follows_the_schema(t
     # filtered vs all on the same layouts: per-layout means a = [.5, 0] * 5, b = [1, .5] * 5 -> d = .5 on
     # every layout: 10 non-zero equal differences, exact p = 2 / 2^10
     assert summary["paired_p"]["filtered_vs_all"] == pytest.approx(2 / 2 ** 10)
+    # at the seed level: rates (0, .5) vs (.5, 1); of the C(4, 2) = 6 splits 4 are as extreme: p = 2/3
+    assert summary["paired_p_seed_level"]["filtered_vs_all"] == pytest.approx(2 / 3)
     m_fm, m_st = stats.success_matrix([_records(ones)] * 2), stats.success_matrix([_records(half)])
     assert summary["paired_p"]["steered_vs_filtered_mirror"] == pytest.approx(stats.paired_test(m_fm, m_st)["p"])
     assert summary["filter"]["auroc_failed_attempt"]["distributional"] == 0.81
@@ -234,6 +236,8 @@ def test_the_report_says_not_run_for_missing_optional_inputs(tmp_path):
         assert summary["rows"][row] == {"success": None, "ci95": None, "episodes": None, "seeds": None}
     assert summary["paired_p"]["steered_vs_filtered_mirror"] is None
     assert summary["paired_p"]["filtered_vs_all"] == 1.0  # identical rows
+    assert summary["paired_p_seed_level"]["filtered_vs_all"] is None  # one seed each: nothing to permute
+    assert "n/a (one seed each)" in (run / "report" / "report.md").read_text()
     assert summary["filter"]["progress_mae_heldout"] is None
     assert all(v is None for v in summary["filter"]["auroc_failed_attempt"].values())
     text = (run / "report" / "report.md").read_text()

@@ -88,3 +88,24 @@ def test_bootstrap_ci_hand_computed_and_both_levels_count():
     one = (np.arange(400) % 5 < 2).astype(float)[None]
     lo, hi = stats.bootstrap_ci(one)
     assert (hi - lo) / 2 == pytest.approx(1.96 * math.sqrt(0.24 / 400), rel=0.15)
+
+
+def test_seed_permutation_test_enumerates_the_splits_of_the_seed_rates():
+    # rates a = (0, 0.1, 0.2), b = (0.5, 0.6, 0.7): the observed split is the most extreme of C(6,3) = 20
+    a = np.array([[0] * 10, [1] + [0] * 9, [1, 1] + [0] * 8], dtype=float)
+    b = np.array([[1] * 5 + [0] * 5, [1] * 6 + [0] * 4, [1] * 7 + [0] * 3], dtype=float)
+    t = stats.seed_permutation_test(a, b)
+    assert t["splits"] == 20 and t["seeds"] == [3, 3]
+    assert t["p"] == pytest.approx(0.1) and t["min_p"] == pytest.approx(0.1)
+    assert t["diff"] == pytest.approx(0.5)
+    # brute force over relabelings of the pooled rates
+    pooled = np.r_[a.mean(1), b.mean(1)]
+    stats_ = [abs(pooled[list(c)].mean() - np.delete(pooled, list(c)).mean())
+              for c in itertools.combinations(range(6), 3)]
+    assert t["p"] == pytest.approx(np.mean(np.array(stats_) >= 0.5 - 1e-12))
+    # identical rows: p = 1; the layout-paired test on the same data is far smaller (it fixes the policies)
+    assert stats.seed_permutation_test(a, a)["p"] == pytest.approx(1.0)
+    assert stats.paired_test(a, b)["p"] < t["p"]
+    # unequal sizes: C(5, 2) = 10 splits, the smallest p is 1 / 10
+    t2 = stats.seed_permutation_test(a[:2], b)
+    assert t2["splits"] == 10 and t2["min_p"] == pytest.approx(0.1)
