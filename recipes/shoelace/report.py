@@ -202,6 +202,21 @@ def load_rows(cfg) -> dict:
     return {"rows": rows, "evaluation": evaluation}
 
 
+def situations_text(rows: dict, n_eval: int, difficulty: float) -> str:
+    """How many distinct episode starts the evaluation layouts are (``situation`` of the records; colour aside)."""
+    keys = {r["situation"] for row in rows.values() for ps in row["passes"].values() for recs in ps["records"]
+            for r in recs if "situation" in r}
+    if not keys:
+        return "Distinct layouts: not recorded by this run's evaluation (records without `situation`)."
+    text = (f"Distinct layouts: the {n_eval} layouts are {len(keys)} distinct episode starts for a state-only "
+            f"policy (the layouts' fields but the shoe colour; `task.difficulty={difficulty}`).")
+    if len(keys) < n_eval / 2:
+        text += (" **Most layouts repeat another one**: a deterministic policy does the same on repeated layouts, "
+                 "so the layout-paired tests below count each start several times and overstate their "
+                 "evidence; raise `task.difficulty` for layouts that differ.")
+    return text
+
+
 def paired(rows: dict, row: str, ref: str, noise: str = "zero") -> dict | None:
     """:func:`stats.paired_test` of ``row`` against ``ref`` on their common pass ``noise`` (``None``: not run)."""
     if row not in rows or ref not in rows or noise not in rows[row]["passes"] or noise not in rows[ref]["passes"]:
@@ -361,6 +376,7 @@ def build_report(cfg) -> tuple[str, dict, dict]:
              f"evaluated on the same layouts with its predicted noise. Success in % over seeds x layouts; "
              f"95% interval: percentile bootstrap resampling the seeds, then the layouts (10,000 draws); "
              f"per-seed rates in seed order.\n")
+    L.append(situations_text(rows, n_eval, cfg.task.difficulty) + "\n")
     head = "| policy | " + " | ".join(f"success, {NOISE_NAMES[x]} [95% CI] | per seed" for x in evaluation["noise"])
     L.append(head + " | paper success |")
     L.append("|---|" + "---|---|" * len(evaluation["noise"]) + "---|")

@@ -5,6 +5,7 @@ the mirror map) come from :mod:`bytemini`.
 """
 from __future__ import annotations
 
+import json
 import math
 from functools import partial
 
@@ -223,6 +224,21 @@ _EVAL_WORKER: dict = {}
 _EVAL_POOLS: dict = {}
 
 
+def situation_key(layout: dict) -> str:
+    """What a state-only policy can tell apart in an episode's ``layout``: its fields but the shoe colour,
+    floats to 0.1 mm / mrad, as one string. Two layouts with the same key start the same episode (at
+    ``difficulty=0`` only the size, the lace end and the eyelet vary: a handful of keys), so a deterministic
+    policy does the same on both and the paired test's layouts are not independent draws."""
+    def rounded(v):
+        if isinstance(v, float):
+            return round(v, 4) + 0.0  # -0.0 (a zero jitter times a negative draw) is 0.0
+        if isinstance(v, (list, tuple)):
+            return [rounded(x) for x in v]
+        return v
+
+    return json.dumps({k: rounded(v) for k, v in sorted(layout.items()) if k != "colour_index"}, sort_keys=True)
+
+
 def _episode_env(env_kw: dict):
     """One env with ``InitTracker`` and the last action in the observation (cached per kwargs)."""
     key = repr(sorted(env_kw.items()))
@@ -260,7 +276,7 @@ def _one_episode(env_kw: dict, executor_blob, max_steps: int, layout: int, env_s
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         ro = env.rollout(int(max_steps), executor, break_when_any_done=True).unsqueeze(0)
     rec = episode_records(ro)[0]
-    rec.update(layout=int(layout), env_seed=int(env_seed))
+    rec.update(layout=int(layout), env_seed=int(env_seed), situation=situation_key(env.base_env.sim.layout))
     frames = ro["next", "observation", "image", keep_frames][0, : rec["length"]].clone() if keep_frames else None
     return rec, ro["action"][0, : rec["length"]].clone(), frames
 

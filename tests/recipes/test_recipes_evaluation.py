@@ -116,8 +116,8 @@ def _write(path, obj):
 
 def _records(successes):
     return [{"layout": j, "env_seed": 100 + j, "picked": True, "threaded": bool(s), "handed_over": bool(s),
-             "pulled_tight": bool(s), "success": bool(s), "length": 50, "finished": True, "failure": "none"}
-            for j, s in enumerate(successes)]
+             "pulled_tight": bool(s), "success": bool(s), "length": 50, "finished": True, "failure": "none",
+             "situation": f"start {j % 3}"} for j, s in enumerate(successes)]
 
 
 def _summary(recs):
@@ -211,6 +211,7 @@ def test_the_report_states_its_own_figures_and_summary_json_follows_the_schema(t
     assert summary["filter"]["progress_mae_heldout"] == 0.042
     text = (run / "report" / "report.md").read_text()
     assert "45.7" in text and "83.3" in text and "sampled ε" in text
+    assert "the 10 layouts are 3 distinct episode starts" in text and "Most layouts repeat" in text
     assert "0.0420" in text and "passed" in text  # the progress check
     assert "loss 3.5 before, 2.25 after (went down)" in text
     assert "| 2 | 1000 | 4 | 100.0 | 75.0 |" in text  # the online curve's rows
@@ -282,3 +283,30 @@ def test_episodes_in_the_process_pool_are_the_episodes_run_here_on_the_same_layo
         assert rec == records[k]
         torch.testing.assert_close(act, actions[k], rtol=0, atol=0)
     assert not torch.equal(actions[0], actions[1])  # the layouts (and their noise) differ
+
+
+def test_the_situation_key_tells_layouts_apart_as_a_state_only_policy_can():
+    from bytemini import make_env
+
+    from recipes.shoelace.rollouts import env_kwargs, situation_key
+
+    def keys(difficulty, n=12):
+        cfg = validate(load_config([f"task.difficulty={difficulty}"]))
+        env = make_env(**env_kwargs(cfg))
+        out = []
+        for s in range(n):
+            env.set_seed(s)
+            env.reset()
+            out.append((situation_key(env.sim.layout), env.sim.layout))
+        env.close()
+        return out
+
+    flat = keys(0.0)
+    # difficulty 0: the key is (size, end, eyelet, ...) and nothing continuous: layouts equal but for
+    # their colour share a key, different sizes or ends do not
+    for (ka, la), (kb, lb) in zip(flat, flat[1:]):
+        same = all(la[f] == lb[f] for f in la if f != "colour_index")
+        assert (ka == kb) == same
+    assert len({k for k, _ in flat}) <= 3 * 2 * 4  # sizes x ends x eyelets at most
+    varied = keys(0.2)
+    assert len({k for k, _ in varied}) == len(varied)  # continuous jitter: every layout its own start
