@@ -18,6 +18,10 @@
 # ~450 s when collected). Not yet measured: warm-up (48 episodes), steering, the steered evaluation and videos.
 preset_name: study      # names the run directory (runs/study)
 
+task:                   # jittered shoe pose and lace (5% crossed ends, ~6% shoes that need moving): at difficulty 0
+  difficulty: 0.2       # the 100 layouts were 6 starts (size x end) and each policy did the same on all of a start;
+                        # the teleoperator's demos still succeed 90% (150 demos, 2026-12-17, docs/calibration-2026-12.md)
+
 collect_demos:          # slot (envs / progress helpers): demos for the study; quick's 150 until set
   num_demos: 150
 
