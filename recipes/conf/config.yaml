@@ -56,6 +56,8 @@ filter:
   delta: 0.05           # δ: a sample is suboptimal when progress drops by more than this within its chunk window
   label_horizon: 10     # ground-truth labels are dilated over this many steps for the quality table
   require_progress_check: true  # refuse to filter when the critic failed train_progress's held-out check (false: filter anyway)
+  model: distributional # whose δ-drops filter BC's data: distributional (the paper's) | scalar (TD3+BC critic) | regression (t/T); all three are scored and reported
+  window: null          # steps over which a drop is measured (null: chunk_len, the paper's chunk)
 
 train_policy:
   variants: [all, filtered, oracle_filtered, filtered_mirror]  # offline rows (any subset, in this order); oracle_filtered: ground-truth failed attempts removed

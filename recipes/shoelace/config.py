@@ -27,6 +27,8 @@ STAGES = ("collect_demos", "train_progress", "filter", "train_policy", "evaluate
 #: the offline rows, in the report's order; ``oracle_filtered`` is BC on the demos with the ground-truth
 #: failed-attempt steps removed (what filtering can give at all), read against ``filtered``
 VARIANTS = ("all", "filtered", "oracle_filtered", "filtered_mirror")
+#: the progress models the filter scores with (train_progress trains all three at equal budget)
+FILTER_MODELS = ("distributional", "scalar", "regression")
 #: flow noise of an evaluation pass: ε = 0 (the prior's mode) or ε ~ N(0, I)
 NOISE_MODES = ("zero", "sample")
 LOGGERS = ("csv", "tensorboard", "wandb")
@@ -230,6 +232,8 @@ class FilterSchema:
     delta: float = num(0.05, 0.0)
     label_horizon: int = num(10, 1)
     require_progress_check: bool = True
+    model: str = choice("distributional", FILTER_MODELS)
+    window: Optional[int] = num(None, 1)
 
 
 @dataclass

@@ -19,6 +19,7 @@ def teleop_rows(ds) -> torch.Tensor:
     return src[ds.data["episode"].clone()]
 
 
-def keep_mask(ds) -> torch.Tensor:
-    """``[N]`` bool: teleop rows the distributional filter keeps (the filtered BC data)."""
-    return teleop_rows(ds) & ~ds.annotation("suboptimal_distributional").clone()
+def keep_mask(ds, model: str = "distributional") -> torch.Tensor:
+    """``[N]`` bool: teleop rows the filter of progress model ``model`` keeps (the filtered BC data;
+    ``filter.model``)."""
+    return teleop_rows(ds) & ~ds.annotation(f"suboptimal_{model}").clone()

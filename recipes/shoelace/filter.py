@@ -17,6 +17,10 @@ Before any scoring the stage reads ``<run>/train_progress/progress_check.json`` 
 critic failed its held-out check (ρ against the discounted Monte-Carlo success), unless
 ``filter.require_progress_check=false``: a filter on a critic that does not measure progress
 removes arbitrary steps.
+
+``filter.model`` picks whose mask the filtered BC rows use (the paper's distributional critic by
+default; the scalar TD3+BC critic or the t/T regression as ablations), ``filter.window`` the number of
+steps a drop is measured over (default: the chunk length).
 """
 from __future__ import annotations
 
@@ -106,43 +110,50 @@ def run(cfg) -> dict:
             reg.load_state_dict(baselines["regression"])
             scorers["regression"] = ProgressScorer(reg.to(device), chunk_size=H, device=device).set_keys(
                 value="progress_regression")
+    if cfg.filter.model not in scorers:
+        raise ValueError(f"filter.model={cfg.filter.model}: train_progress in {run_dir(cfg)} trained no "
+                         f"{cfg.filter.model} progress model (it has {', '.join(scorers)}); choose one of those "
+                         f"or retrain train_progress with baselines.")
+    window = int(cfg.filter.window) if cfg.filter.window is not None else H
     table, table_failed = {}, {}
     for name, scorer in scorers.items():
         scorer(ds, key=f"progress_{name}")
-        filter_dataset(ds, horizon=H, delta=float(cfg.filter.delta), progress_key=f"progress_{name}",
+        filter_dataset(ds, horizon=window, delta=float(cfg.filter.delta), progress_key=f"progress_{name}",
                        mask_key=f"suboptimal_{name}", drop_key=f"drop_{name}")
         for labels, into in ((LABEL_KEY, table), (FAILED_ATTEMPT_KEY, table_failed)):
             into[name] = filter_report(ds, drop_key=f"drop_{name}", mask_key=f"suboptimal_{name}", label_key=labels,
                                        label_horizon=int(cfg.filter.label_horizon))
     ds = TrajectoryDataset(dataset_path(cfg))
     teleop = teleop_rows(ds)
-    kept = keep_mask(ds)
+    kept = keep_mask(ds, cfg.filter.model)
     examples = []
     for j, i in enumerate(example_trajectories(ds)):
         traj, m = ds.trajectory(i), ds.metadata[i]
         names = {"scalar": "scalar TD3+BC", "regression": "regression t/T"}
         others = {names[n]: traj[f"progress_{n}"] for n in scorers if n != "distributional"}
         plot_progress(out / f"progress_{j}.png", traj["progress_distributional"], retry_keyframes=m.retry_keyframes,
-                      labels=traj["suboptimal_label"], flagged=traj["suboptimal_distributional"], others=others,
+                      labels=traj["suboptimal_label"], flagged=traj[f"suboptimal_{cfg.filter.model}"], others=others,
                       title=f"demo {i} ({'success' if m.success else 'failure: ' + m.extra['failure']}): "
                             f"progress, retry keyframes, labelled mistakes")
         examples.append({"trajectory": i, "success": m.success, "retry_keyframes": list(m.retry_keyframes),
                          "progress": {n: traj[f"progress_{n}"].clone() for n in scorers},
                          "labels": traj["suboptimal_label"].clone(),
-                         "flagged": traj["suboptimal_distributional"].clone()})
+                         "flagged": traj[f"suboptimal_{cfg.filter.model}"].clone()})
     save_atomic(examples, out / "progress_examples.pt")
-    write_json_atomic(out / "filter_quality.json", {"delta": float(cfg.filter.delta), "window": H,
+    write_json_atomic(out / "filter_quality.json", {"delta": float(cfg.filter.delta), "window": window,
+                                                    "model": cfg.filter.model,
                                                     "label_horizon": int(cfg.filter.label_horizon),
                                                     "models": table, "models_failed_attempt": table_failed,
                                                     "progress_check": {k: check.get(k) for k in (
                                                         "mae_heldout", "threshold", "passed", "episodes")}})
     kept_frac = float(kept.sum()) / max(int(teleop.sum()), 1)
-    d, f = table["distributional"], table_failed["distributional"]
+    d, f = table[cfg.filter.model], table_failed[cfg.filter.model]
     return {
-        "line": f"kept {kept_frac:.0%} of {int(teleop.sum())} demo steps (δ={cfg.filter.delta}); distributional "
-                f"filter P={d['precision']:.2f} R={d['recall']:.2f} F1={d['f1']:.2f} AUROC={d['auroc']:.2f} "
+        "line": f"kept {kept_frac:.0%} of {int(teleop.sum())} demo steps (δ={cfg.filter.delta}, window {window}); "
+                f"{cfg.filter.model} filter P={d['precision']:.2f} R={d['recall']:.2f} F1={d['f1']:.2f} "
+                f"AUROC={d['auroc']:.2f} "
                 f"(failed attempts: F1={f['f1']:.2f} AUROC={f['auroc']:.2f})",
-        "kept_fraction": kept_frac, "table": table, "table_failed_attempt": table_failed, "examples": len(examples),
+        "kept_fraction": kept_frac, "model": cfg.filter.model, "window": window, "table": table, "table_failed_attempt": table_failed, "examples": len(examples),
     }
 
 

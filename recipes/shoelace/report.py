@@ -508,9 +508,10 @@ def build_report(cfg) -> tuple[str, dict, dict]:
                      f"{check.get('gamma', '?')}): mean absolute error of ρ against the discounted Monte-Carlo "
                      f"success {mae:.4f}, threshold {check.get('threshold', '?')}: "
                      f"{'passed' if check.get('passed') else '**failed**'}{waived}.\n")
-    L.append(f"δ = {cfg.filter.delta}, window H = {cfg.chunk_len}; labels dilated over {cfg.filter.label_horizon} "
-             f"steps; hindsight copies excluded. The distributional filter kept {_pct(filt['kept_fraction'])}% of "
-             f"the demo steps.\n")
+    window = filt.get("window", cfg.chunk_len)
+    L.append(f"δ = {cfg.filter.delta}, drop window {window} steps; labels dilated over {cfg.filter.label_horizon} "
+             f"steps; hindsight copies excluded. The filtered rows use the {filt.get('model', 'distributional')} "
+             f"model's drops (`filter.model`); that filter kept {_pct(filt['kept_fraction'])}% of the demo steps.\n")
     tables = [("models", "against all suboptimal labels"),
               ("models_failed_attempt", "against the failed-attempt labels")]
     for key, what in tables:

@@ -38,7 +38,7 @@ _OWN_SECTIONS = {
 }
 # fields added after runs were made, at the value those runs had: left out of the fingerprint at that
 # value, so that such runs still resume
-_ADDED_AT_DEFAULT = {"data.source": "teleop"}
+_ADDED_AT_DEFAULT = {"data.source": "teleop", "filter.model": "distributional", "filter.window": None}
 # settings that change how fast a stage runs (or how much of it one invocation does), not what it produces
 _NEUTRAL = {"workers", "checkpoint_every", "device", "torch_threads", "time_limit_min"}
 
@@ -99,6 +99,9 @@ def fingerprint(cfg, stage: str) -> dict:
             value = _strip(container[head] if not field else container[head][field])
             if k in _ADDED_AT_DEFAULT and value == _ADDED_AT_DEFAULT[k]:
                 continue
+            if isinstance(value, dict):  # a whole section: its fields added later, at their default, left out
+                value = {f: v for f, v in value.items()
+                         if not (f"{k}.{f}" in _ADDED_AT_DEFAULT and v == _ADDED_AT_DEFAULT[f"{k}.{f}"])}
             out[k] = value
     return out
 

@@ -49,13 +49,14 @@ def oracle_keep_mask(ds) -> torch.Tensor:
     return teleop_rows(ds) & ~failed
 
 
-def variant_keep(ds, variant: str) -> torch.Tensor:
-    """``[N]`` bool: the rows a variant's BC samples chunk starts from."""
+def variant_keep(ds, variant: str, filter_model: str = "distributional") -> torch.Tensor:
+    """``[N]`` bool: the rows a variant's BC samples chunk starts from (``filter_model``: whose δ-drop mask
+    the filtered variants use, ``filter.model``)."""
     if variant == "all":
         return teleop_rows(ds)
     if variant == "oracle_filtered":
         return oracle_keep_mask(ds)
-    return keep_mask(ds)  # filtered, filtered_mirror: the distributional filter's keep mask
+    return keep_mask(ds, filter_model)  # filtered, filtered_mirror: the filter's keep mask
 
 
 def seed_dir(cfg, variant: str, seed: int):
@@ -74,7 +75,7 @@ def make_bc_sampler(cfg, ds, variant: str):
 
     from torchrl_grrl.data import FilteredChunkSampler, MirrorTransform
 
-    keep = variant_keep(ds, variant)
+    keep = variant_keep(ds, variant, cfg.filter.model)
     mirror = None
     if variant == "filtered_mirror":
         mirror = MirrorTransform(robot_symmetry(), p=float(cfg.train_policy.mirror_p))
@@ -100,7 +101,7 @@ def train_variant(cfg, ds, facts, variant: str, logger, seed: int = 0) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     final = out / "policy_model.pt"
     # rows BC samples from (filtered_mirror: both mirror images of each)
-    rows_used = int(variant_keep(ds, variant).sum()) * (2 if variant == "filtered_mirror" else 1)
+    rows_used = int(variant_keep(ds, variant, cfg.filter.model).sum()) * (2 if variant == "filtered_mirror" else 1)
     if final.is_file():  # done before (an interrupted stage's finished seeds): its last logged loss
         ck = torch.load(out / "checkpoint.pt", weights_only=False) if (out / "checkpoint.pt").is_file() else {}
         return {"loss_flow": ck.get("metrics", {}).get("loss_flow"), "rows": rows_used, "seed": int(seed),

@@ -39,6 +39,8 @@ def test_full_preset_composes_validates_and_builds_the_grrl_model():
 @pytest.mark.parametrize("override, field", [
     ("collect_demos.num_demos=0", "collect_demos.num_demos"),
     ("task.difficulty=1.5", "task.difficulty"),
+    ("filter.model=oracle", "filter.model"),
+    ("filter.window=0", "filter.window"),
     ("task.target_eyelets=[0]", "task.target_eyelets"),
     ("task.target_ends=[up]", "task.target_ends"),
     ("teleop.miss_prob=-0.1", "teleop.miss_prob"),
@@ -300,3 +302,16 @@ def test_eyelet_clearance_reaches_the_simulated_scene():
     pitch = float(np.linalg.norm(centres[1] - centres[0]))
     assert 0.8 * 0.036 < pitch < 1.2 * 0.036
     env.close()
+
+
+def test_the_filter_model_and_window_enter_the_fingerprint_only_off_their_defaults(tmp_path):
+    from recipes.shoelace.rundir import fingerprint
+
+    base = validate(load_config(tiny(tmp_path)))
+    assert base.filter.model == "distributional" and base.filter.window is None
+    # runs made before the keys existed had these values: their done stages still match
+    fp = fingerprint(base, "train_policy")["filter"]
+    assert "model" not in fp and "window" not in fp and fp["delta"] == base.filter.delta
+    other = validate(load_config(tiny(tmp_path, "filter.model=regression", "filter.window=40")))
+    fp = fingerprint(other, "train_policy")
+    assert fp["filter"]["model"] == "regression" and fp["filter"]["window"] == 40

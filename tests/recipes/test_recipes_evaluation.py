@@ -21,7 +21,8 @@ def _fake_dataset(with_column: bool):
     flagged = torch.tensor([1, 0, 0, 0, 0, 0, 0, 0], dtype=torch.bool)
     meta = [SimpleNamespace(source="teleop"), SimpleNamespace(source="teleop"), SimpleNamespace(source="hindsight")]
     return SimpleNamespace(data=TensorDict(data, batch_size=[8]), metadata=meta, root="demos",
-                           annotation=lambda key: {"suboptimal_distributional": flagged}[key])
+                           annotation=lambda key: {"suboptimal_distributional": flagged,
+                                                   "suboptimal_regression": flagged.roll(1)}[key])
 
 
 class _DS(SimpleNamespace):
@@ -39,6 +40,9 @@ def test_the_oracle_removes_the_labelled_failed_attempt_steps_as_the_filter_remo
     assert variant_keep(ds, "filtered").tolist() == [0, 1, 1, 1, 1, 1, 0, 0]
     assert variant_keep(ds, "filtered_mirror").tolist() == variant_keep(ds, "filtered").tolist()
     assert variant_keep(ds, "oracle_filtered").tolist() == [1, 0, 1, 1, 1, 0, 0, 0]
+    # filter.model=regression: the filtered variants use the regression model's mask, the others are unchanged
+    assert variant_keep(ds, "filtered", "regression").tolist() == [1, 0, 1, 1, 1, 1, 0, 0]
+    assert variant_keep(ds, "oracle_filtered", "regression").tolist() == variant_keep(ds, "oracle_filtered").tolist()
 
 
 def test_the_oracle_names_the_missing_column():

@@ -40,6 +40,28 @@ def test_first_stages_produce_their_outputs_and_resume(tmp_path):
     assert {"distributional", "scalar"} <= set(table)
     assert all(0.0 <= table[m]["auroc"] <= 1.0 for m in table)
     assert list((tmp_path / "tiny" / "filter").glob("progress_*.png"))
+    # another progress model and drop window (the ablation keys): its drops over 5 steps, its mask filters
+    from torchrl_grrl.data.progress import window_max_drop
+
+    c = validate(load_config(tiny(tmp_path, "collect_demos.num_demos=2", "collect_demos.workers=1",
+                                  "collect_demos.checkpoint_every=1", "task.max_steps=60",
+                                  "filter.model=scalar", "filter.window=5", "filter.delta=0.0")))
+    summary = run_stage(c, "filter", filter_stage.run, force=True)["summary"]
+    q = json.loads((tmp_path / "tiny" / "filter" / "filter_quality.json").read_text())
+    assert q["model"] == "scalar" and q["window"] == 5 and summary["model"] == "scalar"
+    ds = TrajectoryDataset(demos.dataset_path(c))
+    episode = ds.data["episode"].clone()
+    expected = window_max_drop(ds.annotation("progress_scalar").clone(), episode, 5)
+    torch.testing.assert_close(ds.annotation("drop_scalar").clone(), expected)
+    keep = demos.keep_mask(ds, "scalar")
+    assert torch.equal(keep, demos.teleop_rows(ds) & ~(expected > 0.0))
+    assert summary["kept_fraction"] == pytest.approx(float(keep.sum()) / float(demos.teleop_rows(ds).sum()))
+    # a train_progress without baselines (train_progress.baseline_steps=0 saves none): a clear error, no scoring
+    torch.save({}, tmp_path / "tiny" / "train_progress" / "baselines.pt")
+    d = validate(load_config(tiny(tmp_path, "collect_demos.num_demos=2", "collect_demos.workers=1",
+                                  "collect_demos.checkpoint_every=1", "task.max_steps=60", "filter.model=regression")))
+    with pytest.raises(ValueError, match="filter.model=regression.*no regression progress model"):
+        filter_stage.run(d)
     # BC trainings in worker processes give the weights the sequential stage gives
     from recipes.shoelace import train_policy
 
