@@ -31,6 +31,12 @@ collect_demos:
   checkpoint_every: 4   # episodes appended to the dataset per atomic write (resume granularity)
   max_steps: 700        # the operator's time budget per demo (steps; null: task.max_steps, the policies' limit): at 500, 13% of the demos timed out mid-retry and the progress check missed (docs/calibration-2026-12.md)
 
+collector:              # where the rollout stages (collect_demos, evaluate, warmup, steer) run their simulators: docs/ray.md
+  backend: local        # local (processes on this machine) | ray (tasks and TorchRL's RayCollector on a Ray cluster; same episodes)
+  ray_address: auto     # backend=ray: auto (RAY_ADDRESS, else the cluster `ray start` made on this machine) | local (start one here) | <head>:6379
+  ray_num_cpus_per_worker: 1  # CPUs Ray reserves per remote worker: an episode task (collect_demos, evaluate) or a collector actor (warmup, steer)
+  ray_connect_timeout_s: 10   # an address that does not answer within this many seconds is an error, not a hang
+
 data:
   source: teleop        # where collect_demos gets the demos: teleop (the scripted operator records them) | lerobot:<path> (import a LeRobot v3 dataset from disk with the recipe's keys, docs/lerobot.md)
 

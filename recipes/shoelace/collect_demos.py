@@ -13,7 +13,7 @@ from another run): it must carry the keys the later stages read, with this env's
 
 The scripted operator plans on privileged simulator facts and drives the env step by step, so it
 cannot be a TorchRL collector policy; ``collect_demos.workers`` processes each run a simulator and an
-operator. Episodes are appended in groups of ``checkpoint_every`` (atomic appends): an interrupted
+operator (``collector.backend=ray``: each demo is one Ray task, the same call; docs/ray.md). Episodes are appended in groups of ``checkpoint_every`` (atomic appends): an interrupted
 run resumes after the last group written.
 """
 from __future__ import annotations
@@ -46,6 +46,36 @@ def _episode(seed: int):
     td, meta = collect_episode(_WORKER["env"], seed=seed, noise=_WORKER["noise"])
     return seed, td, {k: meta[k] for k in ("success", "retry_keyframes", "instruction", "failure",
                                            "stage_reached", "num_steps")}
+
+
+def _demo_episode(kwargs, noise, seed: int):
+    """:func:`_episode` in a process that may not have been initialised for these kwargs (a Ray worker:
+    its env is made on its first demo and kept for the next ones, as a pool process keeps its own)."""
+    key = repr(sorted(kwargs.items()))
+    if _WORKER.get("key") != key:
+        if "env" in _WORKER:
+            _WORKER["env"].close()
+        _init_worker(kwargs, noise)
+        _WORKER["key"] = key
+    _WORKER["noise"] = noise
+    return _episode(seed)
+
+
+def _episodes(cfg, seeds: list[int], workers: int):
+    """``(seed, td, meta)`` of every operator episode, in order of completion: ``workers`` spawned
+    processes, or one Ray task per episode (``collector.backend=ray``)."""
+    from recipes.shoelace.ray_backend import map_tasks, use_ray
+
+    kwargs, noise = demo_env_kwargs(cfg), teleop_noise(cfg)
+    if use_ray(cfg):
+        calls = [(kwargs, noise, s) for s in seeds]
+        for _, result in map_tasks(cfg, _demo_episode, calls, what=f"collect_demos ({len(seeds)} demos)"):
+            yield result
+        return
+    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                initargs=(kwargs, noise)) as pool:
+        for fut in cf.as_completed([pool.submit(_episode, s) for s in seeds]):
+            yield fut.result()
 
 
 def to_dataset_record(td, meta):
@@ -194,29 +224,25 @@ def run(cfg) -> dict:
     workers = min(int(cfg.collect_demos.workers), max(len(seeds), 1))
     pending: dict[int, tuple] = {}
     if seeds:
-        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                    initargs=(demo_env_kwargs(cfg), teleop_noise(cfg))) as pool:
-            futures = [pool.submit(_episode, s) for s in seeds]
-            buffered = []
-            next_seed = 0  # write in seed order so a resume continues where the dataset stops
-            for fut in cf.as_completed(futures):
-                seed, td, meta = fut.result()
-                meta["seed"] = seed
-                pending[seed] = to_dataset_record(td, meta)
-                bar.update(1)
-                ready = []
-                while next_seed < len(seeds) and seeds[next_seed] in pending:
-                    ready.append(pending.pop(seeds[next_seed]))
-                    next_seed += 1
-                buffered.extend(ready)
-                while len(buffered) >= group or (buffered and next_seed == len(seeds)):
-                    part, buffered = buffered[:group], buffered[group:]
-                    trajs, metas = zip(*part)
-                    if ds is None:
-                        ds = TrajectoryDataset.create(root, list(trajs), list(metas), env_spec=spec,
-                                                      env_id="ByteMini-v2/ShoeLacing", capacity=2 * n * demo_max_steps(cfg))
-                    else:
-                        ds.append(list(trajs), list(metas))
+        buffered = []
+        next_seed = 0  # write in seed order so a resume continues where the dataset stops
+        for seed, td, meta in _episodes(cfg, seeds, workers):
+            meta["seed"] = seed
+            pending[seed] = to_dataset_record(td, meta)
+            bar.update(1)
+            ready = []
+            while next_seed < len(seeds) and seeds[next_seed] in pending:
+                ready.append(pending.pop(seeds[next_seed]))
+                next_seed += 1
+            buffered.extend(ready)
+            while len(buffered) >= group or (buffered and next_seed == len(seeds)):
+                part, buffered = buffered[:group], buffered[group:]
+                trajs, metas = zip(*part)
+                if ds is None:
+                    ds = TrajectoryDataset.create(root, list(trajs), list(metas), env_spec=spec,
+                                                  env_id="ByteMini-v2/ShoeLacing", capacity=2 * n * demo_max_steps(cfg))
+                else:
+                    ds.append(list(trajs), list(metas))
     bar.close()
     ds = TrajectoryDataset(root, env_spec=spec)
     add_hindsight_failures(ds)

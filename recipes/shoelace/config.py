@@ -33,6 +33,8 @@ LOGGERS = ("csv", "tensorboard", "wandb")
 #: ``CategoricalTD3BCLoss``'s choices (kept here so that validating a config imports no torch)
 BOOTSTRAPS = ("actor", "data")
 TARGET_ENSEMBLES = ("min", "mean")
+#: where the rollout stages (collect_demos, evaluate, warmup, steer) run their simulators
+COLLECTOR_BACKENDS = ("local", "ray")
 
 
 class ConfigError(ValueError):
@@ -201,6 +203,14 @@ class CollectDemosSchema:
 
 
 @dataclass
+class CollectorSchema:
+    backend: str = choice("local", COLLECTOR_BACKENDS)
+    ray_address: str = "auto"  # auto | local | <host>:<port> | ray://<host>:<port> (checked by _collector)
+    ray_num_cpus_per_worker: float = num(1.0, 0.0, lo_open=True)
+    ray_connect_timeout_s: float = num(10.0, 0.0, lo_open=True)
+
+
+@dataclass
 class DataSchema:
     source: str = "teleop"  # teleop | lerobot:<path> (checked by _data)
 
@@ -322,6 +332,7 @@ class ConfigSchema:
     task: TaskSchema = field(default_factory=TaskSchema)
     teleop: TeleopSchema = field(default_factory=TeleopSchema)
     collect_demos: CollectDemosSchema = field(default_factory=CollectDemosSchema)
+    collector: CollectorSchema = field(default_factory=CollectorSchema)
     data: DataSchema = field(default_factory=DataSchema)
     train_progress: TrainProgressSchema = field(default_factory=TrainProgressSchema)
     filter: FilterSchema = field(default_factory=FilterSchema)
@@ -463,9 +474,39 @@ def _data(cfg) -> None:
               f"names no LeRobot dataset (no {path / 'meta' / 'info.json'})", source)
 
 
+#: ``collector.ray_address`` values that are not a ``<host>:<port>``: an existing cluster found the way
+#: ``ray.init(address="auto")`` finds it (``RAY_ADDRESS``, else the last ``ray start`` on this machine), or
+#: a new single-machine cluster started by the driver
+RAY_ADDRESS_WORDS = ("auto", "local")
+
+
+def ray_host_port(address: str) -> tuple[str, int] | None:
+    """``(host, port)`` of a ``collector.ray_address`` that names one (``host:port`` or
+    ``ray://host:port``), ``None`` for ``auto`` / ``local``; raises :class:`ConfigError` for anything else."""
+    if address in RAY_ADDRESS_WORDS:
+        return None
+    rest = address[len("ray://"):] if address.startswith("ray://") else address
+    host, sep, port = rest.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536 or "/" in host:
+        _fail("collector.ray_address", f"must be one of {list(RAY_ADDRESS_WORDS)}, <host>:<port> or "
+              "ray://<host>:<port> (e.g. 10.0.0.1:6379, the head node's `ray start --head` address)", address)
+    return host.strip("[]"), int(port)
+
+
+def _collector(cfg) -> None:
+    c = cfg.collector
+    ray_host_port(str(c.ray_address))  # the form is checked whatever the backend (a typo is a typo)
+    if c.backend == "ray":
+        import importlib.util
+
+        _rule(importlib.util.find_spec("ray") is not None, "collector.backend",
+              "is 'ray', which needs the 'ray' package, not installed here (pip install 'torchrl-grrl[ray]')",
+              c.backend)
+
+
 #: checks that tie fields together, run after the schema's (types, ranges, choices)
 RULES: tuple[Callable[[DictConfig], None], ...] = (
-    _run, _device, _stages, _logger, _env, _scene, _teleop, _model, _executor, _steer, _data,
+    _run, _device, _stages, _logger, _env, _scene, _teleop, _model, _executor, _steer, _data, _collector,
 )
 
 

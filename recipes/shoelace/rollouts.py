@@ -104,6 +104,18 @@ def make_batched_env(cfg, workers: int, seed: int):
     return env
 
 
+def make_seeded_env(env_kw: dict, seed: int):
+    """One simulator with :func:`make_batched_env`'s transforms, seeded with ``seed``: what a remote
+    collector worker of ``collector.backend=ray`` steps (one torch thread)."""
+    from bytemini import make_env
+    from torchrl.envs import Compose, InitTracker, TransformedEnv
+
+    torch.set_num_threads(1)
+    env = TransformedEnv(make_env(**env_kw), Compose(InitTracker(), last_action_transform()))
+    env.set_seed(int(seed))
+    return env
+
+
 def env_facts(cfg) -> dict:
     """Sizes, bounds and instruction vocabulary of the configured env (one throw-away instance)."""
     from bytemini import make_env
@@ -315,7 +327,8 @@ def run_episodes(cfg, executor, *, episodes: int, seed: int, workers: int, desc:
     Layout ``k``'s env seed is :func:`episode_layouts` ``(seed, episodes, workers)[k]``, so the same
     ``seed`` gives the same layouts for every policy. Each episode runs alone in one env (no batch
     lockstep: an episode that ends early frees its process), in a pool of ``workers`` spawned processes
-    (one torch thread each; the executor is pickled to them) or, for ``workers=1``, here.
+    (one torch thread each; the executor is pickled to them) or, for ``workers=1``, here; with
+    ``collector.backend=ray`` each is one Ray task (the same call; the layouts still follow ``workers``).
     Deterministic exploration mode; sampled noise is seeded per layout. Every record names its
     ``layout`` and ``env_seed`` (the layout can be rebuilt from it, see :func:`replay_episode`).
     ``actions_out``, when given, receives each episode's executed actions ``[length, A]``, in the
@@ -333,7 +346,15 @@ def run_episodes(cfg, executor, *, episodes: int, seed: int, workers: int, desc:
     bar = progress_bar(episodes, desc)
     results = [None] * episodes
     try:
-        if workers == 1:
+        from recipes.shoelace.ray_backend import map_tasks, use_ray
+
+        if use_ray(cfg):  # the same calls as the pool's below, one Ray task each (docs/ray.md)
+            blob = (uuid.uuid4().hex, pickle.dumps(executor))
+            calls = [(env_kw, blob, max_steps, k, s, cam if k == 0 else None) for k, s in enumerate(seeds)]
+            for k, result in map_tasks(cfg, _one_episode, calls, what=f"{desc} ({episodes} episodes)"):
+                results[k] = result
+                bar.update(1)
+        elif workers == 1:
             for k, s in enumerate(seeds):
                 results[k] = _one_episode(env_kw, executor, max_steps, k, s, cam if k == 0 else None,
                                           int(cfg.torch_threads))

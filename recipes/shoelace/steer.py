@@ -33,8 +33,8 @@ import torch
 
 from recipes.shoelace.rollouts import evaluate_policy, restore_threads
 from recipes.shoelace.rundir import load_batches, load_if_exists, require_done, run_dir, stage_dir, stage_main
-from recipes.shoelace.steering_setup import (build_agent, collect_episodes, for_replay, make_collector, make_replay,
-                                             start_success)
+from recipes.shoelace.steering_setup import (build_agent, close_collector, collect_episodes, for_replay, make_collector,
+                                             make_replay, start_success)
 from recipes.shoelace.training import log_scalars, make_logger
 from torchrl_grrl.io import save_atomic, savefig_atomic, write_json_atomic
 
@@ -160,12 +160,12 @@ def run(cfg) -> dict:
     if state["rounds_done"] < int(s.rounds) and remaining > 0:
         collector = make_collector(cfg, agent, workers=int(s.workers),
                                    seed=int(cfg.seed) * 7 + 80_000 + state["batches"],
-                                   steps_per_env=int(s.steps_per_batch))
+                                   steps_per_env=int(s.steps_per_batch), what="steer")
         try:
             with set_exploration_type(ExplorationType.RANDOM):
                 collect_episodes(collector, agent, remaining, "steer (online episodes)", on_batch=on_batch)
         finally:
-            collector.shutdown()
+            close_collector(collector)
             restore_threads(cfg)
     # rounds still due when collection stopped (the last episodes of a round)
     while state["rounds_done"] < int(s.rounds):

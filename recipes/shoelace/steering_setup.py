@@ -187,19 +187,36 @@ def finished_episodes(batch) -> list[dict]:
     return out
 
 
-def make_collector(cfg, agent, *, workers: int, seed: int, steps_per_env: int, policy=None, env=None):
+def make_collector(cfg, agent, *, workers: int, seed: int, steps_per_env: int, policy=None, env=None,
+                   what: str = "the collector"):
     """A TorchRL ``Collector`` of ``policy`` (default: the agent's executor) over ``workers`` simulators:
     a new batched env, or ``env`` (a batched env of ``workers`` made by ``make_batched_env``) seeded again
-    with ``seed`` (reused across collectors: a spawn costs seconds; shut the collector down with
-    ``close_env=False`` to keep it)."""
+    with ``seed`` (reused across collectors: a spawn costs seconds; :func:`close_collector` with
+    ``keep_env=True`` keeps it). With ``collector.backend=ray``: TorchRL's Ray collector, ``workers``
+    remote workers each over one simulator, the policy's weights pushed to them before every batch
+    (:func:`recipes.shoelace.ray_backend.make_ray_collector`; ``env`` unused)."""
     from torchrl.collectors import Collector
 
+    from recipes.shoelace.ray_backend import make_ray_collector, use_ray
+
+    policy = agent.executor if policy is None else policy
+    if use_ray(cfg):
+        return make_ray_collector(cfg, policy, workers=workers, seed=seed, steps_per_env=steps_per_env, what=what)
     if env is None:
         env = make_batched_env(cfg, workers, seed)
     else:
         env.set_seed(seed)
-    return Collector(env, agent.executor if policy is None else policy, frames_per_batch=workers * steps_per_env,
-                     total_frames=-1)
+    return Collector(env, policy, frames_per_batch=workers * steps_per_env, total_frames=-1)
+
+
+def close_collector(collector, *, keep_env: bool = False) -> None:
+    """Shut ``collector`` down (``keep_env``: a local collector leaves its batched env open for the next)."""
+    from torchrl.collectors.distributed import RayCollector
+
+    if isinstance(collector, RayCollector):
+        collector.shutdown()  # its remote workers (the Ray runtime stays up for the next stage)
+    else:
+        collector.shutdown(close_env=not keep_env)
 
 
 def collect_episodes(collector, agent, episodes: int, desc: str, on_batch=None) -> list[dict]:

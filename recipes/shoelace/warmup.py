@@ -30,9 +30,11 @@ from pathlib import Path
 
 import torch
 
+from recipes.shoelace.ray_backend import use_ray
 from recipes.shoelace.rollouts import make_batched_env, restore_threads
 from recipes.shoelace.rundir import load_batches, require_done, run_dir, stage_dir, stage_main
-from recipes.shoelace.steering_setup import build_agent, collect_episodes, for_replay, make_collector, make_replay
+from recipes.shoelace.steering_setup import (build_agent, close_collector, collect_episodes, for_replay, make_collector,
+                                             make_replay)
 from recipes.shoelace.training import make_logger, train_loop
 from torchrl_grrl.io import save_atomic, write_json_atomic
 
@@ -142,10 +144,11 @@ def run(cfg) -> dict:
                 continue
             executor = source_executor(cfg, agent, source, sigma)
             seed_k = int(cfg.seed) * 7 + 40_000 + len(saved)
-            if env is None:
+            if env is None and not use_ray(cfg):
                 env = make_batched_env(cfg, int(w.workers), seed_k)
             collector = make_collector(cfg, agent, workers=int(w.workers), seed=seed_k,
-                                       steps_per_env=int(cfg.steer.steps_per_batch), policy=executor, env=env)
+                                       steps_per_env=int(cfg.steer.steps_per_batch), policy=executor, env=env,
+                                       what="warmup")
 
             def keep(batch, recs, key=key):
                 item = {"data": for_replay(batch, keep_text=agent.policy_model.reads_instruction).cpu(),
@@ -158,7 +161,7 @@ def run(cfg) -> dict:
                     collect_episodes(collector, agent, quota - have, f"warmup rollouts ({key[0]} seed {key[1]})",
                                      on_batch=keep)
             finally:
-                collector.shutdown(close_env=False)
+                close_collector(collector, keep_env=True)
     finally:
         if env is not None:
             env.close()

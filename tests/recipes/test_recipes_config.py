@@ -73,6 +73,12 @@ def test_full_preset_composes_validates_and_builds_the_grrl_model():
     ("env=pixels", "model.kind"),  # the MLP model cannot read cameras
     ("train_progress.lr=abc", "train_progress.lr"),
     ("device=nonsense", "device"),
+    ("collector.backend=dask", "collector.backend"),
+    ("collector.ray_address=headnode", "collector.ray_address"),  # no port
+    ("collector.ray_address=10.0.0.1:99999", "collector.ray_address"),
+    ("collector.ray_address=http://10.0.0.1:6379", "collector.ray_address"),
+    ("collector.ray_num_cpus_per_worker=0", "collector.ray_num_cpus_per_worker"),
+    ("collector.ray_connect_timeout_s=-1", "collector.ray_connect_timeout_s"),
 ])
 def test_bad_values_fail_before_any_work_naming_the_field(override, field):
     with pytest.raises(ConfigError, match=f"'{field}'"):

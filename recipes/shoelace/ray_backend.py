@@ -1,0 +1,197 @@
+"""``collector.backend=ray``: the rollout stages' simulators on a Ray cluster (docs/ray.md).
+
+What runs where:
+
+* ``collect_demos`` and ``evaluate``: every episode is one Ray task, the same function and arguments
+  the local process pool runs (:func:`recipes.shoelace.collect_demos._demo_episode`,
+  :func:`recipes.shoelace.rollouts._one_episode`), so the episodes are the local ones; Ray schedules
+  the tasks on the cluster's CPUs (``collector.ray_num_cpus_per_worker`` each) and the driver
+  gathers them (:func:`map_tasks`).
+* ``warmup`` and ``steer``: TorchRL's ``Collector(backend="ray")`` (``RayCollector``), one remote
+  collector actor per worker, each over one simulator; the policy's weights reach them through
+  TorchRL's weight-sync scheme (``RayWeightSyncScheme``) before every batch, i.e. after every update
+  round (:func:`recipes.shoelace.steering_setup.make_collector`).
+
+The driver writes every dataset and checkpoint (atomically, as with the local backend): the run
+directory stays the single source of truth, workers need no shared file system.
+
+:func:`connect` joins (or starts) the cluster once per process and fails fast: an address that does
+not answer within ``collector.ray_connect_timeout_s`` and a cluster with fewer CPUs than a stage asks
+for are errors naming them, before any work starts. A Ray runtime already initialised in the
+driver (``ray.init(...)`` by the caller, as the tests do) is used as it is.
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+import socket
+import sys
+import time
+from functools import partial
+from typing import Any, Callable, Iterable, Iterator
+
+from recipes.shoelace.config import ray_host_port
+
+
+class RayBackendError(RuntimeError):
+    """The Ray cluster cannot run a stage: unreachable, not installed, or short of resources."""
+
+
+def use_ray(cfg) -> bool:
+    """Whether ``cfg`` runs its rollouts on Ray (``collector.backend=ray``)."""
+    collector = cfg.get("collector")
+    return collector is not None and str(collector.backend) == "ray"
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError as err:
+        raise RayBackendError("collector.backend=ray needs the 'ray' package, which is not installed "
+                              "(pip install 'torchrl-grrl[ray]').") from err
+    return ray
+
+
+def _probe(address: str, timeout: float) -> None:
+    """A TCP connection to ``address``'s host and port within ``timeout`` seconds, or an error naming it.
+
+    ``ray.init`` retries an address that does not answer for a long time (and then may report an
+    unrelated authentication error): a quick probe of the port first says what is wrong."""
+    host, port = ray_host_port(address)
+    t0 = time.monotonic()
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            return
+    except OSError as err:
+        raise RayBackendError(
+            f"collector.ray_address={address}: nothing answers at {host}:{port} "
+            f"({type(err).__name__}: {err}; waited {time.monotonic() - t0:.1f} s of "
+            f"collector.ray_connect_timeout_s={timeout:g}). Start the head node there "
+            f"(`ray start --head --port={port}`) or point collector.ray_address at a running one.") from None
+
+
+@contextlib.contextmanager
+def _gcs_wait(timeout: float):
+    """Ray's own retry budget for reaching a cluster's GCS, bounded by ``timeout`` seconds for one
+    ``ray.init``: about ``RAY_gcs_server_port_wait_time_s`` attempts of ``RAY_gcs_rpc_server_connect_timeout_s``
+    plus a one-second pause each (Ray's defaults retry for about 20 s; values the user set are kept)."""
+    import os
+
+    want = {"RAY_gcs_server_port_wait_time_s": str(max(1, math.ceil(timeout / 2))),
+            "RAY_gcs_rpc_server_connect_timeout_s": "1"}
+    set_here = [k for k in want if k not in os.environ]
+    os.environ.update({k: want[k] for k in set_here})
+    try:
+        yield
+    finally:
+        for k in set_here:
+            os.environ.pop(k, None)
+
+
+def connect(cfg, *, cpus: float, what: str):
+    """The ``ray`` module, connected to the cluster ``collector.ray_address`` names, with at least
+    ``cpus`` CPUs in total (``what``: the stage and workers that ask for them, for the error message).
+
+    ``auto``: the cluster ``RAY_ADDRESS`` or the last ``ray start`` on this machine names (an error
+    when there is none); ``local``: a new single-machine cluster started here; ``<host>:<port>``
+    (or ``ray://<host>:<port>``, Ray Client): that head node, probed first."""
+    ray = _import_ray()
+    address = str(cfg.collector.ray_address)
+    timeout = float(cfg.collector.ray_connect_timeout_s)
+    if not ray.is_initialized():
+        if ray_host_port(address) is not None:
+            _probe(address, timeout)
+        kwargs: dict[str, Any] = {"address": address}
+        if address == "local":
+            kwargs["include_dashboard"] = False  # a throw-away cluster: no web server on the driver's cores
+        t0 = time.monotonic()
+        try:
+            with _gcs_wait(timeout):
+                ray.init(**kwargs)
+        except (ConnectionError, RuntimeError, ValueError) as err:
+            raise RayBackendError(
+                f"collector.ray_address={address}: could not join a Ray cluster in "
+                f"{time.monotonic() - t0:.1f} s ({type(err).__name__}: {str(err).splitlines()[0]}). Is a Ray head "
+                f"node (`ray start --head`) running there, of this Ray version, and is its token in "
+                f"~/.ray/auth_token (`ray get-auth-token` on the head)?") from err
+    have = float(ray.cluster_resources().get("CPU", 0.0))
+    if have < cpus:
+        nodes = sum(1 for n in ray.nodes() if n.get("Alive"))
+        raise RayBackendError(
+            f"collector.backend=ray: {what} asks for {cpus:g} CPUs, the Ray cluster "
+            f"({'this process' if address == 'local' else address}) has {have:g} CPUs on {nodes} node(s). "
+            f"Add nodes (`ray start --address=<head>:6379` on each), lower the stage's workers or "
+            f"collector.ray_num_cpus_per_worker.")
+    return ray
+
+
+def worker_cpus(cfg) -> float:
+    """CPUs Ray reserves for each remote worker (an episode task or a collector actor)."""
+    return float(cfg.collector.ray_num_cpus_per_worker)
+
+
+def map_tasks(cfg, fn: Callable, calls: Iterable[tuple], *, what: str) -> Iterator[tuple[int, Any]]:
+    """``(index, fn(*args))`` for every ``args`` of ``calls``, each one Ray task, in order of completion.
+
+    The arguments every call shares (the same object, e.g. the pickled executor or the env kwargs) are
+    put in Ray's object store once. Ray runs as many tasks at once as the cluster's CPUs hold
+    (``collector.ray_num_cpus_per_worker`` each); the rest wait in Ray's queue. An error in one task
+    cancels the others and is raised here."""
+    calls = list(calls)
+    ray = connect(cfg, cpus=worker_cpus(cfg), what=f"{what} (one episode task of "
+                  f"collector.ray_num_cpus_per_worker={worker_cpus(cfg):g} CPUs)")
+    remote = ray.remote(num_cpus=worker_cpus(cfg), max_retries=0)(fn)
+    shared: dict[int, Any] = {}
+    counts: dict[int, int] = {}
+    for args in calls:
+        for a in args:
+            if not isinstance(a, (int, float, str, type(None))):
+                counts[id(a)] = counts.get(id(a), 0) + 1
+    refs = {}
+    for i, args in enumerate(calls):
+        resolved = []
+        for a in args:
+            if counts.get(id(a), 0) > 1:
+                if id(a) not in shared:
+                    shared[id(a)] = ray.put(a)
+                a = shared[id(a)]
+            resolved.append(a)
+        refs[remote.remote(*resolved)] = i
+    pending = list(refs)
+    try:
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            yield refs[ready[0]], ray.get(ready[0])
+    finally:
+        for ref in pending:  # an error or an abandoned generator: stop what has not run
+            ray.cancel(ref, force=False)
+
+
+def make_ray_collector(cfg, policy, *, workers: int, seed: int, steps_per_env: int, what: str):
+    """TorchRL's ``Collector(backend="ray")`` of ``policy``: ``workers`` remote collector actors, each over
+    one simulator, batches ``[workers, steps_per_env]`` as the local batched env's.
+
+    Worker ``i``'s simulator is seeded with the seed ``env.set_seed(seed)`` gives worker ``i`` of the local
+    batched env (:func:`recipes.shoelace.rollouts.worker_seeds`). The collector is synchronous (every
+    worker contributes to every batch, as in the local lock-step) and pushes the driver's policy weights
+    (parameters and buffers, the exploration scale included) to every worker before each batch
+    (``update_after_each_batch``, TorchRL's ``RayWeightSyncScheme``): whatever the driver updated while it
+    held the last batch -- an update round of ``steer`` -- is what the workers roll out next."""
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import ExplorationType
+    from torchrl.weight_update import RayWeightSyncScheme
+
+    from recipes.shoelace.rollouts import env_kwargs, make_seeded_env, worker_seeds
+
+    c = worker_cpus(cfg)
+    connect(cfg, cpus=workers * c, what=f"{what} ({workers} collector workers x "
+            f"collector.ray_num_cpus_per_worker={c:g})")
+    env_kw = env_kwargs(cfg)
+    makers = [partial(make_seeded_env, env_kw, s) for s in worker_seeds(seed, workers)]
+    # total_frames: RayCollector (TorchRL 0.15) compares it literally, so -1 ("endless") would yield nothing
+    collector = Collector(makers, policy, backend="ray", sync=True, frames_per_batch=workers * steps_per_env,
+                          total_frames=sys.maxsize, exploration_type=ExplorationType.RANDOM,
+                          backend_options={"remote_configs": {"num_cpus": c}, "update_after_each_batch": True,
+                                           "weight_sync_schemes": {"policy": RayWeightSyncScheme()}})
+    collector.update_policy_weights_(policy)  # connects the scheme's senders and receivers before collection
+    return collector
