@@ -23,7 +23,7 @@ trap 'rm -rf "$tmp"' EXIT
 # from a copy of the work tree, so that the build leaves nothing in it
 mkdir "$tmp/src"
 (cd "$root" && git ls-files -co --exclude-standard -z | tar --null -T - -cf - | tar -xf - -C "$tmp/src")
-"$tmp/venv/bin/python" -m pip install -q "$tmp/src[test]" "$@" >&2
+"$tmp/venv/bin/python" -m pip install -q "$tmp/src[test,ray]" "$@" >&2
 {
     echo "# The exact stack of the recipes, tests, CI and README commands (CPython $("$tmp/venv/bin/python" -c 'import sys; print("%d.%d" % sys.version_info[:2])'), $(uname -s) $(uname -m))."
     echo "# Installed as constraints by scripts/with_venv.sh; pyproject.toml keeps the ranges a library user needs."

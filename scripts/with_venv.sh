@@ -36,7 +36,7 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     "$venv/bin/python" -m pip install -q --upgrade pip >&2
     # torch first, pinned: an open range would pull a multi-GB CUDA build.
     "$venv/bin/python" -m pip install -q "$torch_spec" >&2
-    "$venv/bin/python" -m pip install -q "${constraints[@]}" -e "$root[test]" >&2
+    "$venv/bin/python" -m pip install -q "${constraints[@]}" -e "$root[test,ray]" >&2
     echo "$want" > "$stamp"
 fi
 export MUJOCO_GL="${MUJOCO_GL:-egl}"

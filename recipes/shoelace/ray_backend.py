@@ -167,7 +167,8 @@ def map_tasks(cfg, fn: Callable, calls: Iterable[tuple], *, what: str) -> Iterat
             ray.cancel(ref, force=False)
 
 
-def make_ray_collector(cfg, policy, *, workers: int, seed: int, steps_per_env: int, what: str):
+def make_ray_collector(cfg, policy, *, workers: int, seed: int, steps_per_env: int, what: str,
+                       tasks_alongside: int = 0):
     """TorchRL's ``Collector(backend="ray")`` of ``policy``: ``workers`` remote collector actors, each over
     one simulator, batches ``[workers, steps_per_env]`` as the local batched env's.
 
@@ -176,7 +177,11 @@ def make_ray_collector(cfg, policy, *, workers: int, seed: int, steps_per_env: i
     worker contributes to every batch, as in the local lock-step) and pushes the driver's policy weights
     (parameters and buffers, the exploration scale included) to every worker before each batch
     (``update_after_each_batch``, TorchRL's ``RayWeightSyncScheme``): whatever the driver updated while it
-    held the last batch -- an update round of ``steer`` -- is what the workers roll out next."""
+    held the last batch -- an update round of ``steer`` -- is what the workers roll out next.
+
+    The actors hold their CPUs while the collector lives: ``tasks_alongside`` episode tasks that must run
+    meanwhile (``steer``'s periodic evaluation) are counted in the CPUs the cluster must have, else
+    they would wait for CPUs the collector never frees."""
     from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType
     from torchrl.weight_update import RayWeightSyncScheme
@@ -184,8 +189,9 @@ def make_ray_collector(cfg, policy, *, workers: int, seed: int, steps_per_env: i
     from recipes.shoelace.rollouts import env_kwargs, make_seeded_env, worker_seeds
 
     c = worker_cpus(cfg)
-    connect(cfg, cpus=workers * c, what=f"{what} ({workers} collector workers x "
-            f"collector.ray_num_cpus_per_worker={c:g})")
+    alongside = f" + {tasks_alongside} evaluation task(s) while it collects" if tasks_alongside else ""
+    connect(cfg, cpus=(workers + tasks_alongside) * c, what=f"{what} ({workers} collector workers{alongside}, "
+            f"x collector.ray_num_cpus_per_worker={c:g})")
     env_kw = env_kwargs(cfg)
     makers = [partial(make_seeded_env, env_kw, s) for s in worker_seeds(seed, workers)]
     # total_frames: RayCollector (TorchRL 0.15) compares it literally, so -1 ("endless") would yield nothing

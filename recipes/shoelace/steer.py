@@ -160,7 +160,8 @@ def run(cfg) -> dict:
     if state["rounds_done"] < int(s.rounds) and remaining > 0:
         collector = make_collector(cfg, agent, workers=int(s.workers),
                                    seed=int(cfg.seed) * 7 + 80_000 + state["batches"],
-                                   steps_per_env=int(s.steps_per_batch), what="steer")
+                                   steps_per_env=int(s.steps_per_batch), what="steer",
+                                   tasks_alongside=1 if int(s.eval_every) else 0)  # periodic evaluations
         try:
             with set_exploration_type(ExplorationType.RANDOM):
                 collect_episodes(collector, agent, remaining, "steer (online episodes)", on_batch=on_batch)

@@ -188,20 +188,22 @@ def finished_episodes(batch) -> list[dict]:
 
 
 def make_collector(cfg, agent, *, workers: int, seed: int, steps_per_env: int, policy=None, env=None,
-                   what: str = "the collector"):
+                   what: str = "the collector", tasks_alongside: int = 0):
     """A TorchRL ``Collector`` of ``policy`` (default: the agent's executor) over ``workers`` simulators:
     a new batched env, or ``env`` (a batched env of ``workers`` made by ``make_batched_env``) seeded again
     with ``seed`` (reused across collectors: a spawn costs seconds; :func:`close_collector` with
     ``keep_env=True`` keeps it). With ``collector.backend=ray``: TorchRL's Ray collector, ``workers``
     remote workers each over one simulator, the policy's weights pushed to them before every batch
-    (:func:`recipes.shoelace.ray_backend.make_ray_collector`; ``env`` unused)."""
+    (:func:`recipes.shoelace.ray_backend.make_ray_collector`; ``env`` unused; ``tasks_alongside``: the
+    episode tasks that run while it collects, counted in the CPUs asked of the cluster)."""
     from torchrl.collectors import Collector
 
     from recipes.shoelace.ray_backend import make_ray_collector, use_ray
 
     policy = agent.executor if policy is None else policy
     if use_ray(cfg):
-        return make_ray_collector(cfg, policy, workers=workers, seed=seed, steps_per_env=steps_per_env, what=what)
+        return make_ray_collector(cfg, policy, workers=workers, seed=seed, steps_per_env=steps_per_env, what=what,
+                                  tasks_alongside=tasks_alongside)
     if env is None:
         env = make_batched_env(cfg, workers, seed)
     else:

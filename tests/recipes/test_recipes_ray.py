@@ -62,9 +62,12 @@ def test_a_cluster_without_the_cpus_asked_for_fails_before_any_work(cluster, tmp
     ran = []
     with pytest.raises(RayBackendError, match=r"evaluate .* asks for 3 CPUs, .* has 2 CPUs on 1 node"):
         next(map_tasks(cfg, ran.append, [(1,)], what="evaluate"))
-    cfg = validate(load_config(["collector.backend=ray", "steer.workers=3"]))
-    with pytest.raises(RayBackendError, match=r"steer \(3 collector workers x .*=1\) asks for 3 CPUs, .* has 2 CPUs"):
+    cfg = validate(load_config(["collector.backend=ray"]))
+    with pytest.raises(RayBackendError, match=r"steer \(3 collector workers, x .*=1\) asks for 3 CPUs, .* has 2 CPUs"):
         make_ray_collector(cfg, None, workers=3, seed=0, steps_per_env=5, what="steer")
+    # the collector's actors hold their CPUs: a periodic evaluation beside them needs one more
+    with pytest.raises(RayBackendError, match=r"2 collector workers \+ 1 evaluation task.* asks for 3 CPUs"):
+        make_ray_collector(cfg, None, workers=2, seed=0, steps_per_env=5, what="steer", tasks_alongside=1)
     assert not ran
 
 
@@ -173,7 +176,9 @@ def test_the_tiny_pipeline_runs_over_ray_with_the_local_evaluation_outcomes(clus
     from recipes.shoelace.config import STAGES
 
     extra = ["evaluate.workers=2", "collect_demos.workers=2"]
-    remote = validate(load_config(tiny(tmp_path / "ray", "collector.backend=ray", *extra)))
+    # half a CPU per worker: steer's two collector actors and its periodic evaluation's tasks fit in two CPUs
+    remote = validate(load_config(tiny(tmp_path / "ray", "collector.backend=ray", "collector.ray_num_cpus_per_worker=0.5",
+                                       *extra)))
     pipeline.run_pipeline(remote)
     run = tmp_path / "ray" / "tiny"
     for stage in STAGES:
