@@ -64,7 +64,7 @@ def main(argv=None):
     facts = env_facts(cfgs["local"])
     executor = make_executor(cfgs["local"], policy(facts), facts)
     t0 = time.perf_counter()
-    ray.init(num_cpus=args.workers, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=args.workers, include_dashboard=False, log_to_driver=False)
     ray_init_s = time.perf_counter() - t0
 
     eval_s, outputs = {}, {}

@@ -27,8 +27,8 @@ import sys
 import time
 from pathlib import Path
 
-from recipes.shoelace.config import CONF_DIR, load_config, validate
-from recipes.shoelace.rundir import adopt_upstream, run_stage, StagePaused
+from recipes.shoelace.config import CONF_DIR, forced_stages, load_config, validate
+from recipes.shoelace.rundir import adopt_upstream, read_done, run_stage, StagePaused
 
 
 def stage_functions() -> dict:
@@ -44,6 +44,11 @@ def run_pipeline(cfg) -> dict:
     fns = stage_functions()
     t0 = time.perf_counter()
     adopt_upstream(cfg, cfg.stages[0])
+    from recipes.shoelace.ray_backend import preflight
+
+    # the stages that will run: from the first one not done (or forced) on, as the loop below redoes
+    todo = [read_done(cfg, s) is None or s in forced_stages(cfg) for s in cfg.stages]
+    preflight(cfg, list(cfg.stages)[todo.index(True):] if any(todo) else [])
     infos = {}
     redo = False
     for stage in cfg.stages:

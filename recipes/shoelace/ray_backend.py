@@ -125,6 +125,35 @@ def connect(cfg, *, cpus: float, what: str):
     return ray
 
 
+def stage_cpus(cfg, stage: str) -> tuple[float, str] | None:
+    """``(CPUs, what asks for them)`` a rollout stage needs of the cluster at once; ``None`` for the others.
+
+    An episode task (collect_demos, evaluate) must fit; warmup's and steer's collector actors hold their
+    CPUs while they collect, steer's periodic evaluation (``steer.eval_every``) runs one task beside them."""
+    c = worker_cpus(cfg)
+    if stage in ("collect_demos", "evaluate"):
+        return c, f"{stage} (one episode task of collector.ray_num_cpus_per_worker={c:g} CPUs)"
+    if stage == "warmup":
+        w = int(cfg.warmup.workers)
+        return w * c, f"warmup ({w} collector workers, x collector.ray_num_cpus_per_worker={c:g})"
+    if stage == "steer":
+        w, tasks = int(cfg.steer.workers), 1 if int(cfg.steer.eval_every) else 0
+        alongside = f" + {tasks} evaluation task(s) while it collects" if tasks else ""
+        return (w + tasks) * c, f"steer ({w} collector workers{alongside}, x collector.ray_num_cpus_per_worker={c:g})"
+    return None
+
+
+def preflight(cfg, stages) -> None:
+    """Join the cluster and check it has the CPUs every one of ``stages`` asks for, before the first runs
+    (a short cluster fails now, not after the offline stages' hours)."""
+    if not use_ray(cfg):
+        return
+    asks = [a for a in (stage_cpus(cfg, s) for s in stages) if a is not None]
+    if asks:
+        cpus, what = max(asks, key=lambda a: a[0])
+        connect(cfg, cpus=cpus, what=what)
+
+
 def worker_cpus(cfg) -> float:
     """CPUs Ray reserves for each remote worker (an episode task or a collector actor)."""
     return float(cfg.collector.ray_num_cpus_per_worker)
@@ -167,6 +196,18 @@ def map_tasks(cfg, fn: Callable, calls: Iterable[tuple], *, what: str) -> Iterat
             ray.cancel(ref, force=False)
 
 
+def _remote_collector_class():
+    """TorchRL's ``Collector`` with a one-line ``repr``: Ray names an actor's log lines by its repr, and
+    the collector's (env, policy and its modules) is a hundred lines, printed to the driver per actor."""
+    from torchrl.collectors import Collector
+
+    class RemoteCollector(Collector):
+        def __repr__(self) -> str:
+            return f"Collector(worker={getattr(self, 'worker_idx', '?')})"
+
+    return RemoteCollector  # pickled by value (cloudpickle) into the actors
+
+
 def make_ray_collector(cfg, policy, *, workers: int, seed: int, steps_per_env: int, what: str,
                        tasks_alongside: int = 0):
     """TorchRL's ``Collector(backend="ray")`` of ``policy``: ``workers`` remote collector actors, each over
@@ -193,11 +234,13 @@ def make_ray_collector(cfg, policy, *, workers: int, seed: int, steps_per_env: i
     connect(cfg, cpus=(workers + tasks_alongside) * c, what=f"{what} ({workers} collector workers{alongside}, "
             f"x collector.ray_num_cpus_per_worker={c:g})")
     env_kw = env_kwargs(cfg)
+    RemoteCollector = _remote_collector_class()
     makers = [partial(make_seeded_env, env_kw, s) for s in worker_seeds(seed, workers)]
     # total_frames: RayCollector (TorchRL 0.15) compares it literally, so -1 ("endless") would yield nothing
     collector = Collector(makers, policy, backend="ray", sync=True, frames_per_batch=workers * steps_per_env,
                           total_frames=sys.maxsize, exploration_type=ExplorationType.RANDOM,
                           backend_options={"remote_configs": {"num_cpus": c}, "update_after_each_batch": True,
+                                           "collector_class": RemoteCollector,
                                            "weight_sync_schemes": {"policy": RayWeightSyncScheme()}})
     collector.update_policy_weights_(policy)  # connects the scheme's senders and receivers before collection
     return collector

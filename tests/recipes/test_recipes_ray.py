@@ -18,7 +18,7 @@ from recipes_helpers import tiny  # noqa: E402
 def _cluster():
     started = not ray.is_initialized()
     if started:  # the local cluster the stages find initialised and use as it is (two CPUs, as CI has)
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)  # not a `ray start` one
     yield
     if started:
         ray.shutdown()
@@ -69,6 +69,13 @@ def test_a_cluster_without_the_cpus_asked_for_fails_before_any_work(cluster, tmp
     with pytest.raises(RayBackendError, match=r"2 collector workers \+ 1 evaluation task.* asks for 3 CPUs"):
         make_ray_collector(cfg, None, workers=2, seed=0, steps_per_env=5, what="steer", tasks_alongside=1)
     assert not ran
+    # the pipeline checks every stage it will run before the first: nothing is written
+    from recipes.shoelace import pipeline
+
+    cfg = validate(load_config(tiny(tmp_path, "collector.backend=ray", "collector.ray_num_cpus_per_worker=0.75")))
+    with pytest.raises(RayBackendError, match=r"steer \(2 collector workers \+ 1 evaluation task.* asks for 2.25 CPUs"):
+        pipeline.run_pipeline(cfg)
+    assert not list(tmp_path.iterdir())
 
 
 def noisy_mid(facts):
