@@ -205,7 +205,7 @@ class CollectDemosSchema:
 @dataclass
 class CollectorSchema:
     backend: str = choice("local", COLLECTOR_BACKENDS)
-    ray_address: str = "auto"  # auto | local | <host>:<port> | ray://<host>:<port> (checked by _collector)
+    ray_address: str = "auto"  # auto | local | <host>:<port> (checked by _collector)
     ray_num_cpus_per_worker: float = num(1.0, 0.0, lo_open=True)
     ray_connect_timeout_s: float = num(10.0, 0.0, lo_open=True)
 
@@ -481,15 +481,14 @@ RAY_ADDRESS_WORDS = ("auto", "local")
 
 
 def ray_host_port(address: str) -> tuple[str, int] | None:
-    """``(host, port)`` of a ``collector.ray_address`` that names one (``host:port`` or
-    ``ray://host:port``), ``None`` for ``auto`` / ``local``; raises :class:`ConfigError` for anything else."""
+    """``(host, port)`` of a ``collector.ray_address`` that names one (``host:port``, the head node's GCS),
+    ``None`` for ``auto`` / ``local``; raises :class:`ConfigError` for anything else."""
     if address in RAY_ADDRESS_WORDS:
         return None
-    rest = address[len("ray://"):] if address.startswith("ray://") else address
-    host, sep, port = rest.rpartition(":")
+    host, sep, port = address.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536 or "/" in host:
-        _fail("collector.ray_address", f"must be one of {list(RAY_ADDRESS_WORDS)}, <host>:<port> or "
-              "ray://<host>:<port> (e.g. 10.0.0.1:6379, the head node's `ray start --head` address)", address)
+        _fail("collector.ray_address", f"must be one of {list(RAY_ADDRESS_WORDS)} or <host>:<port> "
+              "(e.g. 10.0.0.1:6379, the head node's `ray start --head` address)", address)
     return host.strip("[]"), int(port)
 
 

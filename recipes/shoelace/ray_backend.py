@@ -93,8 +93,8 @@ def connect(cfg, *, cpus: float, what: str):
     ``cpus`` CPUs in total (``what``: the stage and workers that ask for them, for the error message).
 
     ``auto``: the cluster ``RAY_ADDRESS`` or the last ``ray start`` on this machine names (an error
-    when there is none); ``local``: a new single-machine cluster started here; ``<host>:<port>``
-    (or ``ray://<host>:<port>``, Ray Client): that head node, probed first."""
+    when there is none); ``local``: a new single-machine cluster started here; ``<host>:<port>``: that
+    head node, probed first."""
     ray = _import_ray()
     address = str(cfg.collector.ray_address)
     timeout = float(cfg.collector.ray_connect_timeout_s)

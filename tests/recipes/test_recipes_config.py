@@ -77,6 +77,7 @@ def test_full_preset_composes_validates_and_builds_the_grrl_model():
     ("collector.ray_address=headnode", "collector.ray_address"),  # no port
     ("collector.ray_address=10.0.0.1:99999", "collector.ray_address"),
     ("collector.ray_address=http://10.0.0.1:6379", "collector.ray_address"),
+    ("collector.ray_address=ray://10.0.0.1:10001", "collector.ray_address"),  # Ray Client: not supported
     ("collector.ray_num_cpus_per_worker=0", "collector.ray_num_cpus_per_worker"),
     ("collector.ray_connect_timeout_s=-1", "collector.ray_connect_timeout_s"),
 ])

@@ -143,7 +143,6 @@ def constant_action(state_dim, action):
     return layer
 
 
-@pytest.mark.slow
 def test_the_ray_collector_rolls_out_the_weights_the_driver_holds_after_an_update(cluster):
     """Two remote collector workers (TorchRL's RayCollector), the policy changed on the driver between
     batches: the next batch is collected with the new weights (the steer rounds' weight sync)."""
