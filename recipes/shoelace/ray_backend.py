@@ -52,8 +52,27 @@ def _import_ray():
     return ray
 
 
-def _probe(address: str, timeout: float) -> None:
-    """A TCP connection to ``address``'s host and port within ``timeout`` seconds, or an error naming it.
+def _resolve_auto(address: str) -> str:
+    """The ``host:port`` that ``ray.init(address="auto")`` would join: ``RAY_ADDRESS``, else the cluster
+    the last ``ray start`` on this machine recorded (Ray's own lookup), so that it is probed first -- a
+    recorded head that has since died would otherwise be retried for minutes."""
+    from ray._private import services
+
+    try:
+        found = services.canonicalize_bootstrap_address("auto")
+    except ConnectionError:
+        found = None
+    if found is None:
+        raise RayBackendError(
+            "collector.ray_address=auto: no Ray cluster to join (RAY_ADDRESS is not set and no `ray start` "
+            "ran on this machine). Start one (`ray start --head`), name its address "
+            "(collector.ray_address=<head>:6379) or start one in this process (collector.ray_address=local).")
+    return found
+
+
+def _probe(address: str, timeout: float, *, named: str) -> None:
+    """A TCP connection to ``address``'s host and port within ``timeout`` seconds, or an error naming it
+    (``named``: the address as configured; ``auto`` resolves to another).
 
     ``ray.init`` retries an address that does not answer for a long time (and then may report an
     unrelated authentication error): a quick probe of the port first says what is wrong."""
@@ -63,8 +82,10 @@ def _probe(address: str, timeout: float) -> None:
         with socket.create_connection((host, port), timeout=timeout):
             return
     except OSError as err:
+        via = f" (found by auto: RAY_ADDRESS or the last `ray start` here; `ray stop` forgets a dead one)" \
+            if named != address else ""
         raise RayBackendError(
-            f"collector.ray_address={address}: nothing answers at {host}:{port} "
+            f"collector.ray_address={named}: nothing answers at {host}:{port}{via} "
             f"({type(err).__name__}: {err}; waited {time.monotonic() - t0:.1f} s of "
             f"collector.ray_connect_timeout_s={timeout:g}). Start the head node there "
             f"(`ray start --head --port={port}`) or point collector.ray_address at a running one.") from None
@@ -99,9 +120,10 @@ def connect(cfg, *, cpus: float, what: str):
     address = str(cfg.collector.ray_address)
     timeout = float(cfg.collector.ray_connect_timeout_s)
     if not ray.is_initialized():
-        if ray_host_port(address) is not None:
-            _probe(address, timeout)
-        kwargs: dict[str, Any] = {"address": address}
+        target = _resolve_auto(address) if address == "auto" else address
+        if target != "local":
+            _probe(target, timeout, named=address)
+        kwargs: dict[str, Any] = {"address": target}
         if address == "local":
             kwargs["include_dashboard"] = False  # a throw-away cluster: no web server on the driver's cores
         t0 = time.monotonic()
@@ -118,8 +140,8 @@ def connect(cfg, *, cpus: float, what: str):
     if have < cpus:
         nodes = sum(1 for n in ray.nodes() if n.get("Alive"))
         raise RayBackendError(
-            f"collector.backend=ray: {what} asks for {cpus:g} CPUs, the Ray cluster "
-            f"({'this process' if address == 'local' else address}) has {have:g} CPUs on {nodes} node(s). "
+            f"collector.backend=ray: {what} asks for {cpus:g} CPUs, the Ray cluster at "
+            f"{ray.get_runtime_context().gcs_address} has {have:g} CPUs on {nodes} node(s) (`ray status`). "
             f"Add nodes (`ray start --address=<head>:6379` on each), lower the stage's workers or "
             f"collector.ray_num_cpus_per_worker.")
     return ray
@@ -134,13 +156,17 @@ def stage_cpus(cfg, stage: str) -> tuple[float, str] | None:
     if stage in ("collect_demos", "evaluate"):
         return c, f"{stage} (one episode task of collector.ray_num_cpus_per_worker={c:g} CPUs)"
     if stage == "warmup":
-        w = int(cfg.warmup.workers)
-        return w * c, f"warmup ({w} collector workers, x collector.ray_num_cpus_per_worker={c:g})"
+        return _collector_ask(cfg, "warmup", int(cfg.warmup.workers), 0)
     if stage == "steer":
-        w, tasks = int(cfg.steer.workers), 1 if int(cfg.steer.eval_every) else 0
-        alongside = f" + {tasks} evaluation task(s) while it collects" if tasks else ""
-        return (w + tasks) * c, f"steer ({w} collector workers{alongside}, x collector.ray_num_cpus_per_worker={c:g})"
+        return _collector_ask(cfg, "steer", int(cfg.steer.workers), 1 if int(cfg.steer.eval_every) else 0)
     return None
+
+
+def _collector_ask(cfg, what: str, workers: int, tasks_alongside: int) -> tuple[float, str]:
+    c = worker_cpus(cfg)
+    alongside = f" + {tasks_alongside} evaluation task(s) while it collects" if tasks_alongside else ""
+    return ((workers + tasks_alongside) * c,
+            f"{what} ({workers} collector workers{alongside}, x collector.ray_num_cpus_per_worker={c:g})")
 
 
 def preflight(cfg, stages) -> None:
@@ -230,9 +256,8 @@ def make_ray_collector(cfg, policy, *, workers: int, seed: int, steps_per_env: i
     from recipes.shoelace.rollouts import env_kwargs, make_seeded_env, worker_seeds
 
     c = worker_cpus(cfg)
-    alongside = f" + {tasks_alongside} evaluation task(s) while it collects" if tasks_alongside else ""
-    connect(cfg, cpus=(workers + tasks_alongside) * c, what=f"{what} ({workers} collector workers{alongside}, "
-            f"x collector.ray_num_cpus_per_worker={c:g})")
+    cpus, asks = _collector_ask(cfg, what, workers, tasks_alongside)
+    connect(cfg, cpus=cpus, what=asks)
     env_kw = env_kwargs(cfg)
     RemoteCollector = _remote_collector_class()
     makers = [partial(make_seeded_env, env_kw, s) for s in worker_seeds(seed, workers)]

@@ -55,12 +55,28 @@ def test_an_unreachable_address_is_an_error_naming_it_within_seconds(address, ti
     assert not ray.is_initialized()
 
 
+def test_auto_probes_the_address_it_finds(monkeypatch):
+    """``auto`` takes ``RAY_ADDRESS`` (or the last ``ray start`` here): a dead one is named at once, not
+    retried for minutes."""
+    from recipes.shoelace.ray_backend import RayBackendError, connect
+
+    if ray.is_initialized():
+        pytest.skip("a Ray runtime is already up in this process")
+    port = _free_port()
+    monkeypatch.setenv("RAY_ADDRESS", f"127.0.0.1:{port}")
+    cfg = validate(load_config(["collector.backend=ray", "collector.ray_address=auto"]))
+    t0 = time.monotonic()
+    with pytest.raises(RayBackendError, match=rf"collector.ray_address=auto: nothing answers at \S+:{port} \(found by auto"):
+        connect(cfg, cpus=1, what="evaluate")
+    assert time.monotonic() - t0 < 5 and not ray.is_initialized()
+
+
 def test_a_cluster_without_the_cpus_asked_for_fails_before_any_work(cluster, tmp_path):
     from recipes.shoelace.ray_backend import RayBackendError, map_tasks, make_ray_collector
 
     cfg = validate(load_config(["collector.backend=ray", "collector.ray_num_cpus_per_worker=3"]))
     ran = []
-    with pytest.raises(RayBackendError, match=r"evaluate .* asks for 3 CPUs, .* has 2 CPUs on 1 node"):
+    with pytest.raises(RayBackendError, match=r"evaluate .* asks for 3 CPUs, the Ray cluster at .* has 2 CPUs on 1 node"):
         next(map_tasks(cfg, ran.append, [(1,)], what="evaluate"))
     cfg = validate(load_config(["collector.backend=ray"]))
     with pytest.raises(RayBackendError, match=r"steer \(3 collector workers, x .*=1\) asks for 3 CPUs, .* has 2 CPUs"):
