@@ -234,6 +234,9 @@ def stage_main(stage: str, fn: Callable[[DictConfig], dict], argv=None) -> dict:
     """``python -m recipes.shoelace.<stage> [key=value ...]``: compose, validate, run one stage."""
     cfg = validate(load_config(list(sys.argv[1:] if argv is None else argv)))
     adopt_upstream(cfg, stage)
+    from recipes.shoelace.ray_backend import preflight
+
+    preflight(cfg, [stage])  # collector.backend=ray: the cluster reached and big enough, before anything goes
     try:
         return run_stage(cfg, stage, fn)
     except StagePaused as paused:
