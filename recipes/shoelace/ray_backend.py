@@ -195,7 +195,9 @@ def map_tasks(cfg, fn: Callable, calls: Iterable[tuple], *, what: str) -> Iterat
     calls = list(calls)
     ray = connect(cfg, cpus=worker_cpus(cfg), what=f"{what} (one episode task of "
                   f"collector.ray_num_cpus_per_worker={worker_cpus(cfg):g} CPUs)")
-    remote = ray.remote(num_cpus=worker_cpus(cfg), max_retries=0)(fn)
+    # Ray's default retries: a task whose worker or node died runs again elsewhere (an episode is a function
+    # of its arguments, so the rerun is the same episode); an exception in the episode is not retried
+    remote = ray.remote(num_cpus=worker_cpus(cfg))(fn)
     shared: dict[int, Any] = {}
     counts: dict[int, int] = {}
     for args in calls:

@@ -94,6 +94,17 @@ def test_a_cluster_without_the_cpus_asked_for_fails_before_any_work(cluster, tmp
     assert not list(tmp_path.iterdir())
 
 
+def test_episode_tasks_return_by_index_and_an_error_in_one_reaches_the_driver(cluster):
+    from recipes.shoelace.ray_backend import map_tasks
+
+    cfg = validate(load_config(["collector.backend=ray"]))
+    shared = {"a": [1, 2]}  # one object in every call: put in the object store once
+    got = dict(map_tasks(cfg, json.dumps, [(shared,), ([3],), (shared,)], what="test"))
+    assert got == {0: '{"a": [1, 2]}', 1: "[3]", 2: '{"a": [1, 2]}'}
+    with pytest.raises(json.JSONDecodeError):  # Ray re-raises the task's own exception type
+        dict(map_tasks(cfg, json.loads, [("1",), ("{",)], what="test"))
+
+
 def noisy_mid(facts):
     """The middle of the action box plus a little of the chunk's noise (the evaluation pool test's policy,
     from torch modules alone: Ray's workers import what they unpickle, and this test file is not on their path)."""
