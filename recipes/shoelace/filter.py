@@ -153,7 +153,8 @@ def run(cfg) -> dict:
                 f"{cfg.filter.model} filter P={d['precision']:.2f} R={d['recall']:.2f} F1={d['f1']:.2f} "
                 f"AUROC={d['auroc']:.2f} "
                 f"(failed attempts: F1={f['f1']:.2f} AUROC={f['auroc']:.2f})",
-        "kept_fraction": kept_frac, "model": cfg.filter.model, "window": window, "table": table, "table_failed_attempt": table_failed, "examples": len(examples),
+        "kept_fraction": kept_frac, "model": cfg.filter.model, "window": window, "table": table,
+        "table_failed_attempt": table_failed, "examples": len(examples),
     }
 
 

@@ -227,16 +227,21 @@ def paired(rows: dict, row: str, ref: str, noise: str = "zero") -> dict | None:
     return stats.paired_test(a["matrix"], b["matrix"])
 
 
-def _n_seeds(rows: dict, row: str, noise: str) -> int:
-    return np.atleast_2d(rows[row]["passes"][noise]["matrix"]).shape[0]
+def seed_level(rows: dict, row: str, ref: str, noise: str) -> dict | None:
+    """:func:`stats.seed_permutation_test` of ``row`` against ``ref`` on pass ``noise``; ``None`` when either
+    was not run or there is one seed on each side (nothing to permute)."""
+    if paired(rows, row, ref, noise) is None:
+        return None
+    a, b = (np.atleast_2d(rows[r]["passes"][noise]["matrix"]) for r in (ref, row))
+    if a.shape[0] + b.shape[0] < 3:
+        return None
+    return stats.seed_permutation_test(a, b)
 
 
 def _seed_p(rows: dict, row: str, ref: str, noise: str) -> str:
-    """The seed-level p of ``row`` against ``ref`` (a table cell); one seed on either side: none to permute."""
-    if _n_seeds(rows, row, noise) + _n_seeds(rows, ref, noise) < 3:
-        return "n/a (one seed each)"
-    t = stats.seed_permutation_test(rows[ref]["passes"][noise]["matrix"], rows[row]["passes"][noise]["matrix"])
-    return f"{_p(t['p'])} (min {_p(t['min_p'])})"
+    """The seed-level p as a table cell."""
+    t = seed_level(rows, row, ref, noise)
+    return "n/a (one seed each)" if t is None else f"{_p(t['p'])} (min {_p(t['min_p'])})"
 
 
 def build_summary(cfg, rows: dict, headline: str, fq: dict | None, check: dict | None) -> dict:
@@ -253,8 +258,8 @@ def build_summary(cfg, rows: dict, headline: str, fq: dict | None, check: dict |
         t = paired(rows, row, ref, x)
         paired_p[key] = None if t is None else t["p"]
         # the training-seed-level test (the layout-paired one holds the policies fixed)
-        seed_p[key] = None if t is None or _n_seeds(rows, row, x) + _n_seeds(rows, ref, x) < 3 else \
-            stats.seed_permutation_test(rows[ref]["passes"][x]["matrix"], rows[row]["passes"][x]["matrix"])["p"]
+        ts = seed_level(rows, row, ref, x)
+        seed_p[key] = None if ts is None else ts["p"]
     fa = (fq or {}).get("models_failed_attempt") or {}
     def defined(x):  # an AUROC without positive (or negative) labels is undefined (NaN): null, not a number
         return None if x is None or x != x else x

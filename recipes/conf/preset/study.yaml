@@ -14,9 +14,10 @@
 # evaluate.time_limit_min changes how much one invocation does, not what it produces (not in the fingerprint).
 # Budget measured 2026-12-17/18 at difficulty 0.2 (docs/reports/study/README.md; load 2-3 throughout): part 1
 # 29.5 min (collect_demos 352 s, train_progress 193 s, filter 45 s, 12 BC trainings 911 s); evaluation in the
-# process pool ~4.1 min per policy and 100 layouts at load ~3 (2.5-3 min idle; most episodes run to the 500-step
-# limit), 24 evaluations 89.5 min; warm-up (48 episodes) 294 s, steering with its final evaluation 413 s, the
-# report with its videos 41 s. In all 126 min of stage time: the three parts above fit 90 min each.
+# process pool ~4.1 min per policy and 100 layouts at load ~3 (~2.5 min near idle, the last sampled passes;
+# most episodes run to the 500-step limit), 24 evaluations 89.5 min; warm-up (48 episodes) 294 s, steering with
+# its final evaluation 413 s, the report with its videos 41 s. In all 126 min of stage time: the three parts
+# above fit 90 min each.
 preset_name: study      # names the run directory (runs/study)
 
 task:                   # jittered shoe pose and lace (5% crossed ends, ~6% shoes that need moving): at difficulty 0
