@@ -1,5 +1,6 @@
 """The evaluation protocol's pieces: the oracle row's keep mask, the layout seeds and episode replays (videos),
 and the report's summary.json and 'not run' rows on a synthetic run directory."""
+import itertools
 import json
 from types import SimpleNamespace
 
@@ -308,9 +309,12 @@ def test_the_situation_key_tells_layouts_apart_as_a_state_only_policy_can():
     flat = keys(0.0)
     # difficulty 0: the key is (size, end, eyelet, ...) and nothing continuous: layouts equal but for
     # their colour share a key, different sizes or ends do not
-    for (ka, la), (kb, lb) in zip(flat, flat[1:]):
+    shared = 0
+    for (ka, la), (kb, lb) in itertools.combinations(flat, 2):
         same = all(la[f] == lb[f] for f in la if f != "colour_index")
         assert (ka == kb) == same
-    assert len({k for k, _ in flat}) <= 3 * 2 * 4  # sizes x ends x eyelets at most
+        shared += same
+    assert shared > 0  # 12 layouts over sizes x ends x eyelets: some repeat (the case the key exists for)
+    assert len({k for k, _ in flat}) <= 3 * 2 * 4
     varied = keys(0.2)
     assert len({k for k, _ in varied}) == len(varied)  # continuous jitter: every layout its own start
