@@ -4,7 +4,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from .task import ACTION_STATE_PAIRS, EGOCENTRIC_POINTS, FAILURE_CODES, STAGE_NAMES, ShoeLacingSim, TaskConfig  # noqa: E402
+from .task import ACTION_STATE_PAIRS, EGOCENTRIC_POINTS, FAILURE_CODES, GOAL_POINTS, STAGE_NAMES, ShoeLacingSim, TaskConfig  # noqa: E402
 from .dm_task import make_dm_env  # noqa: E402
 from .torchrl_env import CAMERAS, ShoeLacingEnv, make_env, register_gymnasium  # noqa: E402
 
@@ -15,6 +15,7 @@ __all__ = [
     "EGOCENTRIC_POINTS",
     "CAMERAS",
     "FAILURE_CODES",
+    "GOAL_POINTS",
     "STAGE_NAMES",
     "ShoeLacingEnv",
     "ShoeLacingSim",

@@ -102,6 +102,7 @@ __all__ = [
     "ShoeLacingSim",
     "ACTION_STATE_PAIRS",
     "EGOCENTRIC_POINTS",
+    "GOAL_POINTS",
     "make_dm_env",
     "STAGE_NAMES",
     "FAILURE_CODES",
@@ -127,6 +128,16 @@ ACTION_STATE_PAIRS = tuple(
 EGOCENTRIC_POINTS = (
     tuple(tuple(6 + 21 * a + 14 + i for i in range(3)) for a in range(2)),
     tuple(tuple(3 * k + i for i in range(3)) for k in range(22 + 10)),
+)
+# where the target one-hots start in the privileged vector of the default scene: keypoints, eyelet
+# centres, shoe origin (3 each), shoe rotation vector (3), grasps (4), end counts (2 x 10)
+_ONEHOTS = 3 * (22 + 10 + 1) + 3 + 4 + 2 * 10
+#: ``((weights, candidates), ...)`` for goal features (``MLPChunkModel(goal_points=...)``): the instructed
+#: end's tip (the end one-hot over the first and the last lace keypoint) and the instructed eyelet's centre
+#: (the ring one-hot over the 10 eyelet centres), privileged indices of the default scene
+GOAL_POINTS = (
+    ((_ONEHOTS, _ONEHOTS + 1), (tuple(range(3)), tuple(3 * 21 + i for i in range(3)))),
+    (tuple(_ONEHOTS + 2 + r for r in range(10)), tuple(tuple(3 * (22 + r) + i for i in range(3)) for r in range(10))),
 )
 
 

@@ -18,7 +18,7 @@ def build_model(cfg, *, state_dim: int, privileged_dim: int, action_dim: int, ca
     """The model named by ``cfg.model.kind`` (``mlp`` or ``grrl``), sized from the env."""
     m = cfg.model
     if model_class(cfg) is MLPChunkModel:
-        from bytemini import ACTION_STATE_PAIRS, EGOCENTRIC_POINTS  # the robot's (action, state) pose pairs
+        from bytemini import ACTION_STATE_PAIRS, EGOCENTRIC_POINTS, GOAL_POINTS  # the robot's index facts
 
         return MLPChunkModel(state_dim=state_dim, privileged_dim=privileged_dim, action_dim=action_dim,
                              chunk_len=cfg.chunk_len, hidden=tuple(m.hidden), num_atoms=cfg.num_atoms,
@@ -28,7 +28,8 @@ def build_model(cfg, *, state_dim: int, privileged_dim: int, action_dim: int, ca
                              critic_init_value=m.get("critic_init_value"),
                              command_features=m.get("command_features", True),
                              egocentric=EGOCENTRIC_POINTS if m.get("egocentric", False) else ((), ()),
-                             egocentric_readers=m.get("egocentric_readers", "all"))
+                             egocentric_readers=m.get("egocentric_readers", "all"),
+                             goal_points=GOAL_POINTS if m.get("goal_features", False) else ())
     config = GRRLConfig(state_dim=state_dim, action_dim=action_dim, chunk_len=cfg.chunk_len,
                         cameras=tuple(cameras), image_size=tuple(image_size), d_model=m.d_model,
                         num_heads=m.num_heads, backbone_layers=m.backbone_layers, mlp_ratio=m.mlp_ratio,

@@ -279,3 +279,31 @@ def test_egocentric_points_index_the_pinches_keypoints_and_eyelets():
     for idx, w in zip(points, world):
         np.testing.assert_allclose(pr[list(idx)], (w - p0) @ Rb, atol=1e-6)
     env.close()
+
+
+def test_goal_points_select_the_instructed_tip_and_eyelet():
+    """``bytemini.GOAL_POINTS``: the weights are the target one-hots, so the chosen points are the instructed
+    end's tip and the instructed eyelet's centre (base frame), for either end."""
+    import numpy as np
+
+    from bytemini import GOAL_POINTS, TaskConfig, make_env
+
+    env = make_env(config=TaskConfig(target_ends=("left", "right")))
+    seen = set()
+    for seed in range(12):
+        env.set_seed(seed)
+        td = env.reset()
+        sim = env.sim
+        pr = td["observation", "privileged"].numpy().astype(np.float64)
+        p0, Rb = sim.base_pose()
+        info = sim.privileged_info()
+        tip = info["keypoints"][0 if sim.target_end == 0 else -1]
+        want = [(tip - p0) @ Rb, (info["ring_centres"][sim.target_ring] - p0) @ Rb]
+        for (weights, candidates), w in zip(GOAL_POINTS, want):
+            onehot = pr[list(weights)]
+            assert sorted(onehot.tolist()) == [0.0] * (len(weights) - 1) + [1.0]
+            chosen = (onehot[:, None] * pr[np.array(candidates)]).sum(0)
+            np.testing.assert_allclose(chosen, w, atol=1e-5)
+        seen.add(sim.target_end)
+    assert seen == {0, 1}  # both ends were instructed
+    env.close()

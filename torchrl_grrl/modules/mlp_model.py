@@ -59,10 +59,19 @@ class _Obs(nn.Module):
     failure of behaviour cloning with action history), and stalls wherever the demos hold still."""
 
     def __init__(self, norm: Normalizer, offset: RelativeActions, command_features: bool = True,
-                 egocentric=((), ()), read_egocentric: bool = True):
+                 egocentric=((), ()), read_egocentric: bool = True, goal_points=()):
         super().__init__()
         self.norm, self.offset, self.command_features = norm, offset, command_features
         anchors, points = egocentric
+        # goal points: a point chosen among candidates by weights in the privileged vector (a one-hot:
+        # e.g. the instructed eyelet among all of them); an MLP selects by a one-hot only coarsely, and
+        # a precise approach needs the chosen point's offset from the grippers and the other chosen points
+        weights = [list(w) for w, _ in goal_points] or [[]]  # [[]]: shape [1, 0], then [0, 0] below
+        candidates = [[list(t) for t in c] for _, c in goal_points] or [[]]
+        self.register_buffer("goal_weights", torch.as_tensor(weights, dtype=torch.long)[: len(goal_points)],
+                             persistent=False)
+        self.register_buffer("goal_candidates", torch.as_tensor(candidates, dtype=torch.long)
+                             .reshape(max(len(goal_points), 1), -1, 3)[: len(goal_points)], persistent=False)
         # index triplets: anchors in the state (e.g. the grippers' positions), points in the privileged
         # vector (e.g. object keypoints); their differences are what a precise reach needs, and an MLP
         # computes differences of its inputs only coarsely. Buffers (not persistent: the model's kwargs
@@ -71,10 +80,11 @@ class _Obs(nn.Module):
         self.register_buffer("points", torch.as_tensor(points, dtype=torch.long).reshape(-1, 3), persistent=False)
         # a reader without the egocentric block (e.g. the critics when only the policy reads it) shares
         # the one normaliser, fitted on the full vector, and keeps every other column of it
-        self.read_egocentric = bool(read_egocentric) or not (len(anchors) and len(points))
+        block = egocentric_width(len(anchors), len(points), len(goal_points))
+        self.read_egocentric = bool(read_egocentric) or not block
         columns = torch.arange(norm.size)
         if not self.read_egocentric:  # the block sits after [state, privileged], before the command features
-            ego = 3 * len(anchors) * len(points)
+            ego = block
             start = norm.size - ego - (offset.select.shape[1] if command_features else 0)
             columns = torch.cat([columns[:start], columns[start + ego:]])
         self.register_buffer("columns", columns, persistent=False)
@@ -89,6 +99,13 @@ class _Obs(nn.Module):
         if egocentric and self.anchors.numel() and self.points.numel():
             pts, anc = privileged[..., self.points], state[..., self.anchors]  # [..., P, 3], [..., A, 3]
             parts.append((pts.unsqueeze(-3) - anc.unsqueeze(-2)).flatten(-3))
+        if egocentric and self.goal_weights.shape[0]:
+            w = privileged[..., self.goal_weights]  # [..., G, K]
+            goal = (w.unsqueeze(-1) * privileged[..., self.goal_candidates]).sum(-2)  # [..., G, 3]
+            anc = state[..., self.anchors]  # [..., A, 3]
+            parts.append((goal.unsqueeze(-2) - anc.unsqueeze(-3)).flatten(-3))  # every goal minus every anchor
+            i, j = torch.triu_indices(goal.shape[-2], goal.shape[-2], 1, device=goal.device)
+            parts.append((goal[..., i, :] - goal[..., j, :]).flatten(-2))  # every pair of goals
         if self.command_features:
             command = last_action - self.offset.measured(state)
             parts.append(torch.where(torch.isnan(command), torch.zeros_like(command), command))
@@ -99,6 +116,11 @@ class _Obs(nn.Module):
             return self.norm(self.features(state, privileged, last_action))
         mean, std = self.norm.mean[self.columns], self.norm.std[self.columns]
         return (self.features(state, privileged, last_action, egocentric=False) - mean) / std
+
+
+def egocentric_width(anchors: int, points: int, goals: int) -> int:
+    """Width of the egocentric block: every point and goal minus every anchor, every pair of goals."""
+    return 3 * (anchors * points + goals * anchors + goals * (goals - 1) // 2)
 
 
 class _Flow(nn.Module):
@@ -206,6 +228,11 @@ class MLPChunkModel(nn.Module):
             read every point (a triplet of privileged indices, e.g. a keypoint's position) minus every
             anchor (a triplet of state indices, e.g. a gripper's position), supplied by the robot;
             empty (default): none.
+        goal_points (sequence of (weights, candidates)): each a point chosen among ``candidates``
+            (privileged index triplets) by ``weights`` (as many privileged indices, e.g. a one-hot of
+            the instructed target), supplied by the robot: the networks also read every chosen point
+            minus every egocentric anchor and the difference of every pair of chosen points (read by
+            the same networks as the egocentric features); empty (default): none.
         egocentric_readers (str): which networks read those features: ``"all"`` (default) or
             ``"policy"`` (the flow policy and the noise predictor, the networks that act; the critics,
             the TD3+BC actor, the noise critic and the progress baselines read the rest of the vector,
@@ -229,7 +256,8 @@ class MLPChunkModel(nn.Module):
                  hidden=(256, 256), num_atoms: int = 51, num_critics: int = 2, flow_steps: int = 10,
                  noise_bound: float | None = None, actor_scale: float = 3.0, relative_pairs=(),
                  relative_to: str = "command", critic_init_value: float | None = None,
-                 command_features: bool = True, egocentric=((), ()), egocentric_readers: str = "all"):
+                 command_features: bool = True, egocentric=((), ()), egocentric_readers: str = "all",
+                 goal_points=()):
         super().__init__()
         if egocentric_readers not in EGOCENTRIC_READERS:
             raise ValueError(f"egocentric_readers must be one of {EGOCENTRIC_READERS}, got {egocentric_readers!r}.")
@@ -241,17 +269,24 @@ class MLPChunkModel(nn.Module):
                            command_features=bool(command_features),
                            egocentric=[[list(map(int, t)) for t in egocentric[0]],
                                        [list(map(int, t)) for t in egocentric[1]]],
-                           egocentric_readers=egocentric_readers)
+                           egocentric_readers=egocentric_readers,
+                           goal_points=[[list(map(int, w)), [list(map(int, t)) for t in c]] for w, c in goal_points])
+        for w, c in self.kwargs["goal_points"]:
+            if len(w) != len(c) or not len(w):
+                raise ValueError(f"goal_points: each entry needs as many weight indices as candidate points "
+                                 f"(and at least one), got {len(w)} weights and {len(c)} candidates.")
         obs_dim = self.obs_dim
         H, A = chunk_len, action_dim
         self.chunk_len, self.action_dim, self.num_atoms = H, A, num_atoms
         self.obs_normalizer = Normalizer(obs_dim)
         self.action_normalizer = Normalizer(action_dim)
         self.offset = RelativeActions(state_dim, A, relative_pairs, relative_to)
-        obs = _Obs(self.obs_normalizer, self.offset, command_features, self.kwargs["egocentric"])
+        goals = self.kwargs["goal_points"]
+        obs = _Obs(self.obs_normalizer, self.offset, command_features, self.kwargs["egocentric"], goal_points=goals)
         # the value side (critics, TD3+BC actor, noise critic, progress baselines) reads its own view
         value_obs = obs if egocentric_readers == "all" else _Obs(
-            self.obs_normalizer, self.offset, command_features, self.kwargs["egocentric"], read_egocentric=False)
+            self.obs_normalizer, self.offset, command_features, self.kwargs["egocentric"], read_egocentric=False,
+            goal_points=goals)
         value_dim = value_obs.size
         self.chunk_norm = _ChunkNorm(self.offset, self.action_normalizer)
         # flow in normalised units; clip at ±6 std (never binding on real data)
@@ -279,7 +314,8 @@ class MLPChunkModel(nn.Module):
         k = self.kwargs
         command = k["action_dim"] if k.get("command_features", True) else 0
         anchors, points = k.get("egocentric", ((), ()))
-        return k["state_dim"] + k["privileged_dim"] + command + 3 * len(anchors) * len(points)
+        ego = egocentric_width(len(anchors), len(points), len(k.get("goal_points", ())))
+        return k["state_dim"] + k["privileged_dim"] + command + ego
 
     # -- data-dependent state -------------------------------------------------------
     def fit_normalizers(self, *, state: Tensor, privileged: Tensor, last_action: Tensor, action: Tensor,
