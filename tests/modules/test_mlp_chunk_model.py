@@ -177,24 +177,27 @@ def test_egocentric_features_are_points_minus_anchors_and_survive_vmap_and_reloa
 def test_goal_points_are_the_one_hot_chosen_points_minus_the_anchors_and_each_other(tmp_path):
     torch.manual_seed(0)
     # privileged: 2 candidate points (0-5), a one-hot over them (6, 7), 2 more points (8-13), a one-hot (14, 15)
+    # whose third entry (16) weighs a third candidate (17-19) that the data never chooses: selections may differ
+    # in size
     anchors, points = [(0, 1, 2), (2, 3, 4)], [(0, 1, 2)]
-    goals = [((6, 7), ((0, 1, 2), (3, 4, 5))), ((14, 15), ((8, 9, 10), (11, 12, 13)))]
-    kw = dict(state_dim=5, privileged_dim=16, action_dim=3, chunk_len=4, hidden=(16,), relative_pairs=[(0, 2)],
+    goals = [((6, 7), ((0, 1, 2), (3, 4, 5))), ((14, 15, 16), ((8, 9, 10), (11, 12, 13), (17, 18, 19)))]
+    kw = dict(state_dim=5, privileged_dim=20, action_dim=3, chunk_len=4, hidden=(16,), relative_pairs=[(0, 2)],
               relative_to="measured", command_features=False, egocentric=(anchors, points))
     model = MLPChunkModel(**kw, goal_points=goals, egocentric_readers="policy")
-    data = _data(60, privileged_dim=16)
+    data = _data(60, privileged_dim=20)
+    data["observation", "privileged"][:, 16] = 0.0
     pick = torch.randint(0, 2, (60, 2))
     data["observation", "privileged"][:, 6:8] = torch.nn.functional.one_hot(pick[:, 0], 2).float()
     data["observation", "privileged"][:, 14:16] = torch.nn.functional.one_hot(pick[:, 1], 2).float()
     model.fit_normalizers_to_rows(data)
-    assert model.obs_dim == model.obs_normalizer.size == 5 + 16 + 3 * (2 * 1 + 2 * 2 + 1)
+    assert model.obs_dim == model.obs_normalizer.size == 5 + 20 + 3 * (2 * 1 + 2 * 2 + 1)
     st, pr, la = (data["observation", k] for k in ("state", "privileged", "last_action"))
     feats = model.flow.obs.features(st, pr, la)
     rows = torch.arange(60)
     tip = pr[:, 0:6].reshape(60, 2, 3)[rows, pick[:, 0]]  # the chosen point of each selection
     ring = pr[:, 8:14].reshape(60, 2, 3)[rows, pick[:, 1]]
     expected = torch.cat([tip - st[:, 0:3], tip - st[:, 2:5], ring - st[:, 0:3], ring - st[:, 2:5], tip - ring], 1)
-    torch.testing.assert_close(feats[:, 5 + 16 + 6:], expected)
+    torch.testing.assert_close(feats[:, 5 + 20 + 6:], expected)
     # the policy reads them (move the unchosen candidate: nothing; the chosen one: the chunk changes)
     td = data[:8].select("observation").set("noise", torch.randn(8, 4, 3))
     out = model.policy()(td.clone())[CHUNK]
@@ -202,7 +205,7 @@ def test_goal_points_are_the_one_hot_chosen_points_minus_the_anchors_and_each_ot
     moved["observation", "privileged"][:, 8:14] += 0.5
     assert not torch.allclose(model.policy()(moved)[CHUNK], out)
     # the value side leaves the whole egocentric block out, goals included
-    assert model.value_obs.size == 5 + 16
+    assert model.value_obs.size == 5 + 20
     # a checkpoint rebuilds the same features
     again = load_checkpoint(model.save(tmp_path / "m.pt"))
     torch.testing.assert_close(again.policy()(td.clone())[CHUNK], out)

@@ -66,12 +66,15 @@ class _Obs(nn.Module):
         # goal points: a point chosen among candidates by weights in the privileged vector (a one-hot:
         # e.g. the instructed eyelet among all of them); an MLP selects by a one-hot only coarsely, and
         # a precise approach needs the chosen point's offset from the grippers and the other chosen points
-        weights = [list(w) for w, _ in goal_points] or [[]]  # [[]]: shape [1, 0], then [0, 0] below
-        candidates = [[list(t) for t in c] for _, c in goal_points] or [[]]
-        self.register_buffer("goal_weights", torch.as_tensor(weights, dtype=torch.long)[: len(goal_points)],
+        # flattened over the selections (they may have different candidate counts): index k of the flat
+        # lists belongs to selection seg[k], and a [G, K] 0/1 matrix sums each selection's weighted candidates
+        weights = [int(i) for w, _ in goal_points for i in w]
+        candidates = [list(map(int, t)) for _, c in goal_points for t in c]
+        seg = torch.tensor([g for g, (w, _) in enumerate(goal_points) for _ in w], dtype=torch.long)
+        self.register_buffer("goal_weights", torch.as_tensor(weights, dtype=torch.long), persistent=False)
+        self.register_buffer("goal_candidates", torch.as_tensor(candidates, dtype=torch.long).reshape(-1, 3),
                              persistent=False)
-        self.register_buffer("goal_candidates", torch.as_tensor(candidates, dtype=torch.long)
-                             .reshape(max(len(goal_points), 1), -1, 3)[: len(goal_points)], persistent=False)
+        self.register_buffer("goal_sum", (seg == torch.arange(len(goal_points))[:, None]).float(), persistent=False)
         # index triplets: anchors in the state (e.g. the grippers' positions), points in the privileged
         # vector (e.g. object keypoints); their differences are what a precise reach needs, and an MLP
         # computes differences of its inputs only coarsely. Buffers (not persistent: the model's kwargs
@@ -99,9 +102,9 @@ class _Obs(nn.Module):
         if egocentric and self.anchors.numel() and self.points.numel():
             pts, anc = privileged[..., self.points], state[..., self.anchors]  # [..., P, 3], [..., A, 3]
             parts.append((pts.unsqueeze(-3) - anc.unsqueeze(-2)).flatten(-3))
-        if egocentric and self.goal_weights.shape[0]:
-            w = privileged[..., self.goal_weights]  # [..., G, K]
-            goal = (w.unsqueeze(-1) * privileged[..., self.goal_candidates]).sum(-2)  # [..., G, 3]
+        if egocentric and self.goal_sum.shape[0]:
+            weighted = privileged[..., self.goal_weights].unsqueeze(-1) * privileged[..., self.goal_candidates]
+            goal = torch.matmul(self.goal_sum.to(weighted.dtype), weighted)  # [..., G, 3]
             anc = state[..., self.anchors]  # [..., A, 3]
             parts.append((goal.unsqueeze(-2) - anc.unsqueeze(-3)).flatten(-3))  # every goal minus every anchor
             i, j = torch.triu_indices(goal.shape[-2], goal.shape[-2], 1, device=goal.device)
