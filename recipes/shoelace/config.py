@@ -178,7 +178,7 @@ class MLPModelSchema:
     command_features: bool = False
     egocentric: bool = True
     egocentric_readers: str = choice("policy", ("all", "policy"))
-    goal_features: bool = False
+    goal_features: bool = True
     critic_init_value: Optional[float] = num(0.0, 0.0, 1.0)
 
 
