@@ -157,6 +157,11 @@ class TeleopNoise:
             operator's path, labelled with the operator's command, which
             steers back to it). 0: off (what is executed is what is recorded).
         dart_corr (float): per-step AR(1) correlation of that offset.
+        lineup_error (float): std (m) of the error, in the eyelet's plane, of the
+            operator's first line-up outside the eyelet (recorded: a coarse
+            approach), which its closed-loop corrections on the observed tip
+            then cancel before the push -- demos that show how a line-up a
+            centimetre off is corrected. 0: the operator lines up exactly.
     """
 
     hesitation_prob: float = 0.25
@@ -170,8 +175,11 @@ class TeleopNoise:
     jitter_label: float = 0.003
     dart_std: float = 0.0
     dart_corr: float = 0.95
+    lineup_error: float = 0.0
 
     def __post_init__(self):
+        if not self.lineup_error >= 0:
+            raise ValueError(f"TeleopNoise: lineup_error must be >= 0 (m), got {self.lineup_error!r}.")
         if not self.dart_std >= 0:
             raise ValueError(f"TeleopNoise: dart_std must be >= 0 (m), got {self.dart_std!r}.")
         if not 0 <= self.dart_corr < 1:
@@ -248,6 +256,7 @@ class ScriptedTeleoperator:
         # the execution perturbation draws from its own stream: the operator's choices (misses,
         # pauses, speeds) for a seed are the same with and without it
         self._dart_rng = np.random.default_rng([self.seed, 1])
+        self._lineup_rng = np.random.default_rng([self.seed, 2])  # likewise the coarse line-up's error
 
     # -- plumbing --------------------------------------------------------------
     def run(self, env: ShoeLacingEnv, *, seed: int | None = None, options: dict | None = None) -> tuple[TensorDict, dict]:
@@ -706,7 +715,11 @@ class ScriptedTeleoperator:
 
     def _push_through(self, arm: int, e: int, T: int, pre, yaw: float, c, n) -> None:
         """Line up just outside the eyelet and push the end through (with retries)."""
-        self._move({arm: (pre, yaw, 0.0)}, 0.6)
+        # a coarse first line-up (off by ~lineup_error in the eyelet's plane); the corrections below cancel it
+        side = np.cross(n, [0.0, 0.0, 1.0])
+        side /= np.linalg.norm(side)
+        e1, e2 = self._lineup_rng.normal(0.0, 1.0, 2) * self.noise.lineup_error
+        self._move({arm: (pre + e1 * side + e2 * np.cross(side, n), yaw, 0.0)}, 0.6)
         label = Label.OPTIMAL
         for attempt in range(self.max_attempts):
             # close the loop on the observed tip: cancel its offset from the axis

@@ -165,6 +165,7 @@ class TeleopSchema:
     fail_prob: float = num(0.02, 0.0, 1.0)
     dart_std: float = num(0.003, 0.0, 0.05)
     dart_corr: float = num(0.95, 0.0, 1.0, hi_open=True)
+    lineup_error: float = num(0.0, 0.0, 0.05)
 
 
 @dataclass

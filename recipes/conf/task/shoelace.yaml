@@ -23,3 +23,4 @@ teleop:
   fail_prob: 0.02       # chance of an unrecoverable fumble per episode
   dart_std: 0.003       # std (m) of a slow offset on the executed pinch targets, not recorded (DART): demos that show corrections
   dart_corr: 0.95       # its per-step AR(1) correlation
+  lineup_error: 0.0     # std (m) of the operator's coarse first line-up outside the eyelet (recorded; its closed-loop corrections cancel it)
