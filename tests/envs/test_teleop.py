@@ -304,7 +304,31 @@ def test_dart_perturbs_what_is_executed_not_what_is_recorded():
             torch.testing.assert_close(td["next", "observation", "state"][:-1], td["observation", "state"][1:])
 
 
-@pytest.mark.parametrize("kw", [dict(dart_std=-0.001), dict(dart_corr=1.0), dict(dart_corr=-0.1)])
+def test_a_coarse_line_up_is_recorded_and_corrected_before_the_push():
+    """``lineup_error``: the operator's first line-up outside the eyelet is off (in the recorded commands, by
+    about the std), its closed-loop corrections take the offset out, and the episode still succeeds; before
+    the line-up both episodes are the same step for step (the error draws from its own stream)."""
+    import dataclasses
+
+    runs = {}
+    for err in (0.0, 0.01):
+        td, meta = collect_episode(ShoeLacingEnv(), seed=3, noise=dataclasses.replace(TeleopNoise.clean(),
+                                                                                      lineup_error=err))
+        assert meta["success"], err
+        runs[err] = td["action"]
+    a, b = runs[0.0], runs[0.01]
+    n = min(len(a), len(b))
+    pos = [7 * k + i for k in range(2) for i in range(3)]
+    gap = (a[:n, pos] - b[:n, pos]).reshape(n, 2, 3).norm(dim=-1).max(-1).values  # [n] metres, worse arm
+    first = int(torch.nonzero(gap > 1e-6)[0])
+    assert first > 50 and torch.equal(a[:first], b[:first])  # the same operator up to the line-up
+    assert gap.max() > 0.004  # the coarse line-up is centimetre-sized
+    # the corrections cancel it: within 60 steps of the first difference the two commands agree again to ~1 mm
+    assert gap[first + 40 : first + 60].min() < 0.0015
+
+
+@pytest.mark.parametrize("kw", [dict(dart_std=-0.001), dict(dart_corr=1.0), dict(dart_corr=-0.1),
+                                dict(lineup_error=-0.001)])
 def test_dart_knobs_are_checked(kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
         TeleopNoise(**kw)
