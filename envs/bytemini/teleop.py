@@ -162,6 +162,18 @@ class TeleopNoise:
             approach), which its closed-loop corrections on the observed tip
             then cancel before the push -- demos that show how a line-up a
             centimetre off is corrected. 0: the operator lines up exactly.
+        lineup_servo (bool): how the operator closes the loop on the observed tip
+            at the eyelet. False: three corrections, each after a 5-step wait to
+            look (the command stands still while it looks). True: it servos
+            every step (the command moves by ``servo_gain`` of the tip's offset
+            from the eyelet's axis until the offset stays under ``servo_tol``),
+            and keeps servoing sideways during the push until the tip reaches
+            the ring's plane: each recorded command is then a function of what
+            the robot observes at that step, with no waits whose length the
+            observation cannot tell.
+        servo_gain (float): fraction of the observed sideways offset the command
+            moves per step when servoing (the arm lags a few steps: small).
+        servo_tol (float): offset (m) under which the servoed line-up is done.
     """
 
     hesitation_prob: float = 0.25
@@ -176,8 +188,15 @@ class TeleopNoise:
     dart_std: float = 0.0
     dart_corr: float = 0.95
     lineup_error: float = 0.0
+    lineup_servo: bool = False
+    servo_gain: float = 0.15
+    servo_tol: float = 0.0015
 
     def __post_init__(self):
+        if not 0 < self.servo_gain <= 1:
+            raise ValueError(f"TeleopNoise: servo_gain must be in (0, 1], got {self.servo_gain!r}.")
+        if not self.servo_tol > 0:
+            raise ValueError(f"TeleopNoise: servo_tol must be > 0 (m), got {self.servo_tol!r}.")
         if not self.lineup_error >= 0:
             raise ValueError(f"TeleopNoise: lineup_error must be >= 0 (m), got {self.lineup_error!r}.")
         if not self.dart_std >= 0:
@@ -721,15 +740,16 @@ class ScriptedTeleoperator:
         e1, e2 = self._lineup_rng.normal(0.0, 1.0, 2) * self.noise.lineup_error
         self._move({arm: (pre + e1 * side + e2 * np.cross(side, n), yaw, 0.0)}, 0.6)
         label = Label.OPTIMAL
+        servo = self.noise.lineup_servo
         for attempt in range(self.max_attempts):
             # close the loop on the observed tip: cancel its offset from the axis
-            for _ in range(3):
-                self._wait(5, label)
-                tip = self._end_points(e)[0]
-                d = tip - c
-                lateral = d - n * (d @ n)
-                h = self.hands[arm]
-                self._move({arm: (h.pos - 0.8 * lateral, yaw, 0.0)}, 0.25, label, hesitate=False)
+            if servo:
+                self._servo_lineup(arm, e, c, n, label)
+            else:
+                for _ in range(3):
+                    self._wait(5, label)
+                    h = self.hands[arm]
+                    self._move({arm: (h.pos - 0.8 * self._tip_lateral(e, c, n), yaw, 0.0)}, 0.25, label, hesitate=False)
             miss = self.noise.miss_prob > 0 and self.rng.uniform() < self.noise.miss_prob
             aim = np.zeros(3)
             start = self.hands[arm].pos.copy()
@@ -745,7 +765,10 @@ class ScriptedTeleoperator:
                 self._move({arm: (start + aim, yaw, 0.0)}, 0.3, Label.MISSED_INSERTION, hesitate=False)
             # the tip ends tip_past beyond the plane: short of the opposite row
             push = start + n * (0.015 + self.tip_past) + aim
-            self._move({arm: (push, yaw, 0.0)}, 1.0, Label.MISSED_INSERTION if miss else label)
+            if servo and not miss:
+                self._servo_push(arm, e, c, n, push, label)
+            else:
+                self._move({arm: (push, yaw, 0.0)}, 1.0, Label.MISSED_INSERTION if miss else label)
             self._wait(4, Label.MISSED_INSERTION if miss else label)
             if self._info()["end_counts"][e, T] == 1:
                 # through, but the tip may have stopped short of where the
@@ -771,6 +794,39 @@ class ScriptedTeleoperator:
             self._maybe_regrasp(arm, e)
             label = Label.RETRY_ATTEMPT
         self._give_up()
+
+    def _tip_lateral(self, e: int, c, n) -> np.ndarray:
+        """The observed tip of end ``e``'s offset from the axis through ``c`` along ``n`` (world, m)."""
+        d = self._end_points(e)[0] - c
+        return d - n * (d @ n)
+
+    def _servo_lineup(self, arm: int, e: int, c, n, label: Label, max_steps: int = 30) -> None:
+        """Servo the pinch every step until the tip's sideways offset has stayed under ``servo_tol`` for 3
+        steps (or ``max_steps``): the command moves by ``servo_gain`` of the offset it observes."""
+        k, tol, calm = self.noise.servo_gain, self.noise.servo_tol, 0
+        for _ in range(max_steps):
+            lateral = self._tip_lateral(e, c, n)
+            calm = calm + 1 if np.linalg.norm(lateral) < tol else 0
+            if calm >= 3:
+                return
+            self.hands[arm].pos = self.hands[arm].pos - k * lateral
+            self._emit(label)
+
+    def _servo_push(self, arm: int, e: int, c, n, push, label: Label) -> None:
+        """The push along the axis (the same smooth profile as a move) with the servo still cancelling the
+        tip's sideways offset each step until the tip reaches the ring's plane (past it the ring guides it)."""
+        speed = self.rng.uniform(*self.noise.speed_range)
+        steps = max(int(round(self.tempo * 1.0 / POLICY_DT / speed)), 1)
+        start = self.hands[arm].pos.copy()
+        along = (np.asarray(push) - start) @ n
+        side = np.zeros(3)  # the servo's accumulated sideways correction
+        for i in range(1, steps + 1):
+            s = i / steps
+            s = s * s * (3 - 2 * s)
+            if (self._end_points(e)[0] - c) @ n < 0:
+                side = side - self.noise.servo_gain * self._tip_lateral(e, c, n)
+            self.hands[arm].pos = start + s * along * n + side
+            self._emit(label)
 
     def _tip_past(self, e: int, T: int) -> float:
         """How far (m) the tip of end ``e`` is past ring ``T``'s plane, inward (the shoe may have moved)."""

@@ -166,6 +166,9 @@ class TeleopSchema:
     dart_std: float = num(0.003, 0.0, 0.05)
     dart_corr: float = num(0.95, 0.0, 1.0, hi_open=True)
     lineup_error: float = num(0.0, 0.0, 0.05)
+    lineup_servo: bool = False
+    servo_gain: float = num(0.15, 0.0, 1.0, lo_open=True)
+    servo_tol: float = num(0.0015, 0.0, lo_open=True)
 
 
 @dataclass

@@ -42,7 +42,8 @@ def teleop_noise(cfg):
                        speed_range=tuple(n.speed_range), jitter=n.jitter, miss_prob=n.miss_prob,
                        miss_offset=n.miss_offset, drop_prob=n.drop_prob, fail_prob=n.fail_prob,
                        dart_std=n.dart_std, dart_corr=n.dart_corr,
-                       lineup_error=n.lineup_error)
+                       lineup_error=n.lineup_error, lineup_servo=bool(n.lineup_servo),
+                       servo_gain=n.servo_gain, servo_tol=n.servo_tol)
 
 
 def env_kwargs(cfg) -> dict:

@@ -327,8 +327,38 @@ def test_a_coarse_line_up_is_recorded_and_corrected_before_the_push():
     assert gap[first + 40 : first + 60].min() < 0.0015
 
 
+def test_a_servoing_operator_moves_every_step_of_the_line_up_and_cancels_the_offset():
+    """``lineup_servo``: from the same coarse line-up, the operator servos on the observed tip instead of
+    waiting to look: no recorded command of the inserting arm stands still between the line-up and the
+    push, the offset is cancelled as well (the episode succeeds) and sooner than with the waits."""
+    import dataclasses
+
+    runs = {}
+    for servo in (False, True):
+        td, meta = collect_episode(ShoeLacingEnv(), seed=3, noise=dataclasses.replace(
+            TeleopNoise.clean(), lineup_error=0.01, lineup_servo=servo))
+        assert meta["success"], servo
+        runs[servo] = td["action"]
+    a, b = runs[False], runs[True]
+    n = min(len(a), len(b))
+    pos = [7 * k + i for k in range(2) for i in range(3)]
+    first = int(torch.nonzero((a[:n, pos] - b[:n, pos]).abs().amax(-1) > 1e-6)[0])
+    assert first > 50 and torch.equal(a[:first], b[:first])  # the same operator up to the first servo step
+
+    def still_steps(act, start, steps=12):
+        """Steps in [start, start + steps) where no position command moved by 0.2 mm (a wait: the base-frame
+        commands of a standing arm drift by up to ~0.15 mm as the base settles)."""
+        d = (act[start + 1 : start + steps + 1, pos] - act[start : start + steps, pos]).abs().amax(-1)
+        return int((d < 2e-4).sum())
+
+    assert still_steps(a, first) >= 6  # the first 5-step wait to look, and the one after the first correction
+    assert still_steps(b, first) == 0  # the servo moves the command every step
+    assert len(b) < len(a)  # no waits: the servoing operator is done sooner
+
+
 @pytest.mark.parametrize("kw", [dict(dart_std=-0.001), dict(dart_corr=1.0), dict(dart_corr=-0.1),
-                                dict(lineup_error=-0.001)])
+                                dict(lineup_error=-0.001), dict(servo_gain=0.0), dict(servo_gain=1.5),
+                                dict(servo_tol=0.0)])
 def test_dart_knobs_are_checked(kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
         TeleopNoise(**kw)

@@ -322,3 +322,23 @@ def test_the_filter_model_and_window_enter_the_fingerprint_only_off_their_defaul
     other = validate(load_config(tiny(tmp_path, "filter.model=regression", "filter.window=40")))
     fp = fingerprint(other, "train_policy")
     assert fp["filter"]["model"] == "regression" and fp["filter"]["window"] == 40
+
+
+def test_every_teleop_setting_reaches_the_operator(tmp_path):
+    """Each field of the config's ``teleop`` section is a :class:`TeleopNoise` field and arrives there with its
+    configured value (set here away from every default)."""
+    import dataclasses
+
+    from bytemini.teleop import TeleopNoise
+    from recipes.shoelace.config import TeleopSchema
+    from recipes.shoelace.rollouts import teleop_noise
+
+    over = dict(hesitation_prob=0.11, hesitation_steps=[3, 9], speed_range=[0.9, 1.1], jitter=0.0005,
+                miss_prob=0.2, miss_offset=0.01, drop_prob=0.03, fail_prob=0.04, dart_std=0.002, dart_corr=0.9,
+                lineup_error=0.005, lineup_servo=True, servo_gain=0.3, servo_tol=0.002)
+    assert set(over) == {f.name for f in dataclasses.fields(TeleopSchema)}  # a new field: add it here
+    args = [f"run.root={tmp_path}"] + [f"teleop.{k}={v}".replace(" ", "") for k, v in over.items()]
+    noise = teleop_noise(validate(load_config(args)))
+    for k, v in over.items():
+        got = getattr(noise, k)
+        assert (list(got) if isinstance(got, tuple) else got) == v, k

@@ -24,3 +24,6 @@ teleop:
   dart_std: 0.003       # std (m) of a slow offset on the executed pinch targets, not recorded (DART): demos that show corrections
   dart_corr: 0.95       # its per-step AR(1) correlation
   lineup_error: 0.0     # std (m) of the operator's coarse first line-up outside the eyelet (recorded; its closed-loop corrections cancel it)
+  lineup_servo: false   # at the eyelet the operator servos on the observed tip every step (true) instead of waiting 5 steps to look before each of 3 corrections
+  servo_gain: 0.15      # fraction of the tip's sideways offset the servoing command moves per step
+  servo_tol: 0.0015     # offset (m) under which the servoed line-up is done
