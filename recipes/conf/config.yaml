@@ -74,6 +74,7 @@ train_policy:
   lr_schedule: cosine   # constant | cosine (decay to 0 over `steps`)
   ema_decay: 0.999      # moving average of the weights, saved as the policy (0: the last iterate)
   mirror_p: 0.5         # probability that a sample is mirrored (filtered_mirror)
+  cut_chunks: false     # filtered variants: a kept step's chunk target ends before the next removed step (padded, no loss) instead of running on through it
   checkpoint_every: 500 # steps between checkpoints
   workers: 2            # (variant, seed) trainings run at a time, in their own processes (one torch thread each)
 

@@ -261,6 +261,7 @@ class TrainPolicySchema:
     lr_schedule: str = choice("cosine", ("constant", "cosine"))
     ema_decay: float = num(0.999, 0.0, 1.0, hi_open=True)
     mirror_p: float = num(0.5, 0.0, 1.0)
+    cut_chunks: bool = False
     checkpoint_every: int = num(500, 1)
     workers: int = num(1, 1)
 

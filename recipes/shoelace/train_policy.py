@@ -82,7 +82,8 @@ def make_bc_sampler(cfg, ds, variant: str):
     # only the columns BC reads; in RAM unless there are camera images (then read from the memmap)
     storage = ds.storage(["observation", "action", "episode"], in_memory=not cfg.env.pixels)
     rb = TensorDictReplayBuffer(storage=storage,
-                                sampler=FilteredChunkSampler(chunk_size=int(cfg.chunk_len), mask_key=None, mask=~keep),
+                                sampler=FilteredChunkSampler(chunk_size=int(cfg.chunk_len), mask_key=None, mask=~keep,
+                                                             cut_at_excluded=bool(cfg.train_policy.cut_chunks)),
                                 batch_size=int(cfg.train_policy.batch_size))
     post = dataset_transform(model_class(cfg).reads_instruction, ds, mirror)
 

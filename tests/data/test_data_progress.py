@@ -198,6 +198,36 @@ def test_filter_dataset_streams_and_sampler_honours_mask(tmp_path):
                                batch_size=4).sample()
 
 
+def test_sampler_can_cut_chunks_before_excluded_steps(tmp_path):
+    """``cut_at_excluded``: a kept step's chunk ends before the next excluded step of its episode (padded by
+    repeating its last kept action, masked), checked against a loop over the rows; without it the chunk runs
+    on through excluded steps."""
+    ds = make_dataset(tmp_path / "d", lengths=(30, 12, 25))
+    n = len(ds)
+    excluded = torch.zeros(n, dtype=torch.bool)
+    excluded[[5, 6, 7, 20, 29, 31, 50]] = True  # runs inside episodes, an episode's last row, one at a start
+    ep, actions = ds.data["episode"].clone(), ds.data["action"].clone()
+    torch.manual_seed(0)
+    rb = TensorDictReplayBuffer(storage=ds.storage(), batch_size=4096,
+                                sampler=FilteredChunkSampler(chunk_size=H, mask=excluded, cut_at_excluded=True))
+    s = rb.sample()
+    idx = s["index"]
+    assert not excluded[idx].any() and set(idx.tolist()) == set((~excluded).nonzero().flatten().tolist())
+    for row, t in enumerate(idx.tolist()[:400]):
+        stop = t
+        while stop + 1 < n and ep[stop + 1] == ep[t] and not excluded[stop + 1] and stop + 1 < t + H:
+            stop += 1
+        want = torch.stack([actions[min(t + j, stop)] for j in range(H)])
+        assert torch.equal(s["vla_action", "chunk"][row], want), t
+        assert s["action_is_pad"][row].tolist() == [t + j > stop for j in range(H)], t
+    cut = s["action_is_pad"][idx == 4]  # the step before the run 5-7: only its own action is a target
+    assert cut.numel() and cut[0].tolist() == [False] + [True] * (H - 1)
+    plain = TensorDictReplayBuffer(storage=ds.storage(), batch_size=4096,
+                                   sampler=FilteredChunkSampler(chunk_size=H, mask=excluded)).sample()
+    runs_on = plain["action_is_pad"][plain["index"] == 4]
+    assert runs_on.numel() and not runs_on.any()  # runs on through the excluded steps
+
+
 def test_metrics_against_references():
     g = torch.Generator().manual_seed(0)
     label = torch.rand(300, generator=g) < 0.3

@@ -220,6 +220,26 @@ def test_the_whole_pipeline_end_to_end(tmp_path):
     batch = sample()
     torch.testing.assert_close(batch["vla_action", "chunk"][:, 0], batch["action"])
     cfg.train_policy.mirror_p = mirror_p
+    # train_policy.cut_chunks reaches the sampler: with steps 10-14 of the first demo removed, the chunk of
+    # step 8 stops after two steps and that of step 9 after its own
+    from recipes.shoelace import train_policy as train_module
+
+    ds = TrajectoryDataset(demos.dataset_path(cfg))
+    keep = train_module.variant_keep(ds, "all").clone()
+    assert keep[:15].all() and (ds.data["episode"][:15] == ds.data["episode"][0]).all()
+    keep[10:15] = False
+    variant_keep, train_module.variant_keep = train_module.variant_keep, lambda *a, **k: keep
+    batch_size, cfg.train_policy.batch_size = cfg.train_policy.batch_size, 50 * len(ds)  # every kept row drawn
+    try:
+        for cut in (True, False):
+            cfg.train_policy.cut_chunks = cut
+            batch = make_bc_sampler(cfg, ds, "all")[0]()
+            for t, valid in ((8, 2), (9, 1)):
+                pad = batch["action_is_pad"][batch["index"] == t]
+                assert pad.numel() and (pad.sum(-1) == (cfg.chunk_len - valid if cut else 0)).all(), (cut, t)
+    finally:
+        train_module.variant_keep = variant_keep
+        cfg.train_policy.cut_chunks, cfg.train_policy.batch_size = False, batch_size
     # everything is done: a second pipeline run skips every stage
     again = pipeline.run_pipeline(cfg)
     assert all(info.get("skipped") for info in again["stages"].values())

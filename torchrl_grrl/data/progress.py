@@ -428,6 +428,12 @@ class FilteredChunkSampler(Sampler):
         mask_key (NestedKey or None): storage column, ``True`` = excluded.
             ``None``: every step is kept. Defaults to ``"suboptimal"``.
         mask (Tensor, optional): an explicit ``[N]`` mask instead of ``mask_key``.
+        cut_at_excluded (bool): also end a kept step's chunk before the first
+            excluded step after it (padded and masked as at an episode end), so
+            that a kept start never teaches the actions of excluded steps (e.g.
+            the aimed-off move that follows a line-up in a failed attempt).
+            ``False``: chunks run on through excluded steps to the episode end.
+            Defaults to ``False``.
         episode_key (NestedKey): storage column of episode ids. Defaults to ``"episode"``.
         action_key, chunk_key, pad_key (NestedKey): defaults to ``"action"``,
             ``("vla_action", "chunk")``, ``"action_is_pad"``.
@@ -455,6 +461,7 @@ class FilteredChunkSampler(Sampler):
         chunk_size: int,
         mask_key: NestedKey | None = SUBOPTIMAL_KEY,
         mask: torch.Tensor | None = None,
+        cut_at_excluded: bool = False,
         episode_key: NestedKey = EPISODE_KEY,
         action_key: NestedKey = ACTION_KEY,
         chunk_key: NestedKey = ACTION_CHUNK_KEY,
@@ -465,6 +472,7 @@ class FilteredChunkSampler(Sampler):
         self.chunk_size = int(chunk_size)
         self.mask_key = None if mask_key is None else unravel_key(mask_key)
         self.mask = None if mask is None else torch.as_tensor(mask, dtype=torch.bool)
+        self.cut_at_excluded = bool(cut_at_excluded)
         self.episode_key = unravel_key(episode_key)
         self.action_key = unravel_key(action_key)
         self.chunk_key = unravel_key(chunk_key)
@@ -505,6 +513,11 @@ class FilteredChunkSampler(Sampler):
         last = change.nonzero().flatten()
         run = torch.cumsum(torch.cat([torch.zeros(1, dtype=torch.long), change[:-1].long()]), 0)
         end = last[run]
+        if self.cut_at_excluded and excluded.any():
+            # the first excluded row at or after each row (n: none); a kept row's chunk stops just before it
+            at = torch.where(excluded, torch.arange(n), torch.full((n,), n))
+            first_excluded = torch.flip(torch.cummin(torch.flip(at, [0]), 0).values, [0])
+            end = torch.minimum(end, first_excluded - 1)
         self._cache = {"len": n, "storage": storage, "valid": valid, "end": end}
         return valid, end
 
@@ -539,4 +552,5 @@ class FilteredChunkSampler(Sampler):
         return
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(chunk_size={self.chunk_size}, mask_key={self.mask_key!r})"
+        return (f"{type(self).__name__}(chunk_size={self.chunk_size}, mask_key={self.mask_key!r}, "
+                f"cut_at_excluded={self.cut_at_excluded})")
