@@ -362,9 +362,10 @@ def build_report(cfg) -> tuple[str, dict, dict]:
     L.append(f"# GR-RL on ByteMini-v2 shoe lacing: `{cfg.preset_name}` run `{cfg.run.name}`\n")
     total = sum(d["wall_s"] for d in done.values() if d)
     commands = []
-    for d in done.values():
-        if d and d.get("command") and d["command"] not in commands:
-            commands.append(d["command"])
+    for d in done.values():  # every invocation of a stage that paused, then the one that finished it
+        for c in [i["command"] for i in (d or {}).get("invocations", [])] or [(d or {}).get("command")]:
+            if c and c not in commands:
+                commands.append(c)
     if commands:
         L.append("Produced by: " + "; then ".join(f"`{c}`" for c in commands) + f", {_versions_text(done)}.  ")
     L.append(f"Model: `{cfg.model.kind}`, observations: "

@@ -22,6 +22,9 @@ from torchrl_grrl.io import write_json_atomic
 
 #: train_progress's held-out progress check (``<run>/train_progress/<this>``), read by filter and report
 PROGRESS_CHECK = "progress_check.json"
+#: ``<run>/<stage>/<this>``: the invocations that paused a stage (:class:`StagePaused`), whose wall time and
+#: commands its ``done.json`` adds up when it finishes
+INVOCATIONS = "invocations.json"
 
 # config sections each stage's outputs depend on (upstream sections are added)
 _OWN_SECTIONS = {
@@ -207,20 +210,27 @@ def run_stage(cfg, stage: str, fn: Callable[[DictConfig], dict], *, skip_done: b
     torch.set_num_threads(int(cfg.torch_threads))
     torch.manual_seed(int(cfg.seed) + STAGES.index(stage))
     t0 = time.perf_counter()
+    command = (f"python -m recipes.shoelace.{Path(sys.argv[0]).stem} " + " ".join(sys.argv[1:])).strip()
+    # the invocations that paused this stage before (their wall time is part of the stage's)
+    earlier_path = run_dir(cfg) / stage / INVOCATIONS
+    earlier = json.loads(earlier_path.read_text()) if earlier_path.is_file() else []
     try:
         summary = fn(cfg)
     except StagePaused as paused:
-        print(f"[{stage}] paused after {time.perf_counter() - t0:.0f}s: {paused} -- run the same command again to "
-              f"continue", flush=True)
+        wall = time.perf_counter() - t0
+        write_json_atomic(earlier_path, earlier + [{"command": command, "wall_s": round(wall, 1), "paused": True}])
+        print(f"[{stage}] paused after {wall:.0f}s: {paused} -- run the same command again to continue", flush=True)
         raise
     wall = time.perf_counter() - t0
     line = summary.pop("line", "")
-    command = f"python -m recipes.shoelace.{Path(sys.argv[0]).stem} " + " ".join(sys.argv[1:])
-    info = {"stage": stage, "line": line, "wall_s": round(wall, 1), "summary": summary, "command": command.strip(),
-            "versions": package_versions(), "config": fingerprint(cfg, stage),
+    invocations = earlier + [{"command": command, "wall_s": round(wall, 1)}]
+    total = sum(i["wall_s"] for i in invocations)
+    info = {"stage": stage, "line": line, "wall_s": round(total, 1), "summary": summary, "command": command,
+            "invocations": invocations, "versions": package_versions(), "config": fingerprint(cfg, stage),
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
     write_json_atomic(done_path(cfg, stage), info)
-    print(f"[{stage}] {line} ({wall:.0f}s)", flush=True)
+    more = f"; {total:.0f}s over {len(invocations)} invocations" if len(invocations) > 1 else ""
+    print(f"[{stage}] {line} ({wall:.0f}s{more})", flush=True)
     return info
 
 

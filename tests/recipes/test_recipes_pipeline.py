@@ -311,6 +311,12 @@ def test_evaluate_pauses_at_its_time_limit_and_the_same_command_continues(tmp_pa
     assert "paused" not in out and len(calls) == 16 and len(set(calls)) == 16
     assert calls[:8] == [c for c in calls if c.endswith("ε=zero")]  # every ε = 0 pass before any sampled one
     assert rundir.read_done(cfg, "report") is not None
+    # the stage's record counts both invocations: the paused one and the one that finished it
+    done = rundir.read_done(cfg, "evaluate")
+    inv = done["invocations"]
+    assert len(inv) == 2 and inv[0].get("paused") and not inv[1].get("paused")
+    assert done["wall_s"] == pytest.approx(sum(i["wall_s"] for i in inv), abs=0.2) and done["command"] == inv[1]["command"]
+    assert len(rundir.read_done(cfg, "warmup")["invocations"]) == 1
 
 
 FULL_TINY = [
