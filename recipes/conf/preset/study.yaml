@@ -17,7 +17,8 @@
 # process pool ~4.1 min per policy and 100 layouts at load ~3 (~2.5 min near idle, the last sampled passes;
 # most episodes run to the 500-step limit), 24 evaluations 89.5 min; warm-up (48 episodes) 294 s, steering with
 # its final evaluation 413 s, the report with its videos 41 s. In all 126 min of stage time: the three parts
-# above fit 90 min each.
+# above fit 90 min each. Rerun 2026-12-18 with goal features (docs/reports/study, demos adopted from the run above):
+# part 1 without collect_demos 20.8 min, part 2 81.5 min (beside another job for its first 40 min), part 3 28.1 min.
 preset_name: study      # names the run directory (runs/study)
 
 task:                   # jittered shoe pose and lace (5% crossed ends, ~6% shoes that need moving): at difficulty 0
