@@ -95,6 +95,7 @@ warmup:
   episodes: 16          # rollouts into the off-policy buffer (split evenly over the sources)
   source: offline       # whose: start (the steered policy, steer.start_from) | offline (every offline-trained variant and seed, the start first; the paper's "offline-trained checkpoints")
   realign_updates: 200  # critic re-alignment updates (backbone frozen, predictor untouched)
+  realign_target: td    # what re-alignment fits the action critic to: td (its temporal-difference target) | return (each warm-up rollout's own discounted return, Monte-Carlo, as train_progress's warm start)
   workers: 2            # collector env workers
   sigma: 0.5            # exploration std in noise space of these rollouts (1: the offline policy's own N(0, I)); why: docs/calibration-2026-12.md
   heldout_every: 4      # every k-th warm-up episode is held out of re-alignment to check it (0: no check)

@@ -288,6 +288,7 @@ class WarmupSchema:
     episodes: int = num(8, 1)
     source: str = choice("offline", ("start", "offline"))
     realign_updates: int = num(200, 0)
+    realign_target: str = choice("td", ("td", "return"))
     workers: int = num(2, 1)
     sigma: float = num(1.0, 0.0, lo_open=True)
     heldout_every: int = num(5, 0)

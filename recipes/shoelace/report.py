@@ -495,8 +495,18 @@ def build_report(cfg) -> tuple[str, dict, dict]:
         L.append("Critic re-alignment check (`warmup/realign_check.json`): not run.\n")
     else:
         b, a = realign.get("heldout_loss_before"), realign.get("heldout_loss_after")
-        verdict = "went down" if (a is not None and b is not None and a < b) else "did **not** go down"
-        L.append(f"Critic re-alignment on held-out warm-up rollouts: loss {b:.4g} before, {a:.4g} after ({verdict}).\n")
+        rb, ra = realign.get("heldout_return_loss_before"), realign.get("heldout_return_loss_after")
+        if rb is not None and ra is not None:  # judged against the rollouts' own return, a target that does not move
+            verdict = "went down" if ra < rb else "did **not** go down"
+            mb, ma = realign.get("heldout_value_mae_before"), realign.get("heldout_value_mae_after")
+            L.append(f"Critic re-alignment ({realign.get('updates', '?')} updates on the "
+                     f"{realign.get('realign_target', 'td')} target) checked on {realign.get('heldout_episodes', '?')} "
+                     f"held-out warm-up rollouts ({realign.get('heldout_successes', '?')} successful): cross-entropy to "
+                     f"their own discounted return {rb:.4g} before, {ra:.4g} after ({verdict}); mean |value - return| "
+                     f"{mb:.3f} -> {ma:.3f}; TD loss against the moving target networks {b:.4g} -> {a:.4g}.\n")
+        else:
+            verdict = "went down" if (a is not None and b is not None and a < b) else "did **not** go down"
+            L.append(f"Critic re-alignment on held-out warm-up rollouts: loss {b:.4g} before, {a:.4g} after ({verdict}).\n")
 
     # ---- progress and filter
     L.append("## Progress model and filter quality\n")

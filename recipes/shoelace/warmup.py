@@ -15,13 +15,20 @@ steered flow, whatever noise the data carries); then the action and noise critic
 are re-aligned on them (``SteeringUpdater.step(..., update_actor=False)``; backbone frozen, noise
 predictor untouched) so that online steering starts from critics of the policy it steers.
 
+``warmup.realign_target`` is what the action critic is fitted to: ``td`` its temporal-difference
+target, ``return`` each rollout's own discounted return (Monte-Carlo: the rollouts are whole episodes
+with known outcomes, as the demos are for ``train_progress``'s warm start).
+
 The re-alignment is checked: every ``warmup.heldout_every``-th warm-up episode (in the order of
-:func:`warmup_episodes`, a deterministic split) is kept out of it, and the action critic's loss on
-``warmup.heldout_batches`` fixed batches of held-out slices is measured before and after.
+:func:`warmup_episodes`, a deterministic split) is kept out of it, and on ``warmup.heldout_batches``
+fixed batches of held-out slices the action critic is measured before and after against the
+rollouts' own return (cross-entropy and mean |value - return|: a target the updates do not move;
+``improved`` is judged on it) and by its TD loss against its current target networks.
 Outputs ``<run>/warmup/rollouts/batch_*.pt`` (resumable per batch), ``agent.pt`` and
-``realign_check.json`` = ``{"heldout_loss_before", "heldout_loss_after", "train_loss_before",
-"train_loss_after", "heldout_episodes", "heldout_successes", "heldout_steps", "train_episodes",
-"updates", "improved"}``.
+``realign_check.json`` = ``{"heldout_return_loss_before", "heldout_return_loss_after",
+"heldout_value_mae_before", "heldout_value_mae_after", "heldout_loss_before", "heldout_loss_after",
+"train_loss_before", "train_loss_after", "heldout_episodes", "heldout_successes", "heldout_steps",
+"train_episodes", "updates", "realign_target", "improved", ...}``.
 """
 from __future__ import annotations
 
@@ -76,6 +83,16 @@ def fixed_batches(cfg, episodes: list, count: int, seed: int) -> list:
     with torch.random.fork_rng():
         torch.manual_seed(seed)
         return [replay.sample(int(cfg.steer.batch_slices)) for _ in range(count)]
+
+
+def with_return(episode, gamma: float, key="return_to_go"):
+    """A copy of ``episode`` (``[T]``) with its own discounted return from each step under ``key``: the fixed
+    target of the Monte-Carlo re-alignment and of the re-alignment check."""
+    from torchrl_grrl.data import discounted_return
+
+    ret = discounted_return(episode["next", "reward"].reshape(-1).float(), episode["next", "done"].reshape(-1).bool(),
+                            gamma)
+    return episode.clone(False).set(key, ret.reshape(episode.shape))
 
 
 def warmup_sources(cfg, start: tuple) -> list[tuple[str, int, Path]]:
@@ -174,7 +191,9 @@ def run(cfg) -> dict:
         c["episodes"] += len(b["episodes"])
         c["successes"] += sum(r["success"] for r in b["episodes"])
     device = torch.device(cfg.device)
-    train_eps, heldout_eps = split_heldout(warmup_episodes(saved), int(w.heldout_every))
+    ret_key = agent.losses[0].tensor_keys.return_to_go
+    train_eps, heldout_eps = split_heldout([with_return(ep, float(cfg.gamma), ret_key) for ep in warmup_episodes(saved)],
+                                           int(w.heldout_every))
     replay = make_replay(cfg)
     for ep in train_eps:
         replay.warm_start(ep, policy_version=0)
@@ -183,40 +202,57 @@ def run(cfg) -> dict:
         seed_check = int(cfg.seed) * 7 + 41_000
         check_batches = {"heldout": [b.to(device) for b in fixed_batches(cfg, heldout_eps, int(w.heldout_batches), seed_check)],
                          "train": [b.to(device) for b in fixed_batches(cfg, train_eps, int(w.heldout_batches), seed_check + 1)]}
+
+    def measure():  # TD loss against the current targets, and against each rollout's own return (fixed)
+        m = {k: agent.updater.critic_loss(v) for k, v in check_batches.items()}
+        for k, v in check_batches.items():
+            err = agent.updater.critic_return_error(v)
+            m[f"{k}_return"], m[f"{k}_value_mae"] = err["loss"], err["value_mae"]
+        return m
+
     before_path = out / "realign_before.json"  # the critic's loss before any update (kept across a resume)
-    if before_path.is_file():
-        before = json.loads(before_path.read_text())
-    else:
-        before = {k: agent.updater.critic_loss(v) for k, v in check_batches.items()}
+    before = json.loads(before_path.read_text()) if before_path.is_file() else None
+    if before is None or (check_batches and "heldout_return" not in before):  # (a record from before the return check)
+        before = measure()
         write_json_atomic(before_path, before)
     logger = make_logger(cfg, "warmup")
     n = int(cfg.steer.batch_slices)
     last = {}
     if int(w.realign_updates) > 0:
         last = train_loop(desc="critic re-alignment", steps=int(w.realign_updates),
-                          step_fn=lambda i: dict(agent.updater.step(replay.sample(n).to(device), update_actor=False)),
+                          step_fn=lambda i: dict(agent.updater.step(replay.sample(n).to(device), update_actor=False,
+                                                                    critic_target=str(w.realign_target))),
                           state={"agent": agent}, ckpt_path=out / "checkpoint.pt", checkpoint_every=50,
                           logger=logger, prefix="realign/")
-    after = {k: agent.updater.critic_loss(v) for k, v in check_batches.items()}
+    after = measure()
     ep_success = lambda ep: bool((ep["next", "reward"] > 0).any())  # noqa: E731
     check = {
         "heldout_loss_before": before.get("heldout"), "heldout_loss_after": after.get("heldout"),
         "train_loss_before": before.get("train"), "train_loss_after": after.get("train"),
-        "improved": bool(after["heldout"] < before["heldout"]) if heldout_eps else None,
+        "heldout_return_loss_before": before.get("heldout_return"), "heldout_return_loss_after": after.get("heldout_return"),
+        "heldout_value_mae_before": before.get("heldout_value_mae"), "heldout_value_mae_after": after.get("heldout_value_mae"),
+        "train_return_loss_before": before.get("train_return"), "train_return_loss_after": after.get("train_return"),
+        # judged on the fixed target: the TD loss's target networks move with the updates
+        "improved": bool(after["heldout_return"] < before["heldout_return"]) if heldout_eps else None,
         "heldout_episodes": len(heldout_eps), "heldout_successes": sum(ep_success(ep) for ep in heldout_eps),
         "heldout_steps": sum(ep.shape[0] for ep in heldout_eps), "train_episodes": len(train_eps),
         "train_successes": sum(ep_success(ep) for ep in train_eps), "heldout_every": int(w.heldout_every),
         "heldout_batches": int(w.heldout_batches), "batch_slices": n, "updates": int(w.realign_updates),
+        "realign_target": str(w.realign_target),
         "loss": "loss_qvalue of the action critic (categorical TD cross-entropy against its target networks)",
+        "return_loss": "cross-entropy of the action critic to each rollout's own discounted return (two-hot), "
+                       "and value_mae the mean |value - return|: a target the updates do not move",
     }
     write_json_atomic(out / "realign_check.json", check)
     save_atomic(agent.state_dict(), out / "agent.pt")
     success = sum(r["success"] for r in records) / max(len(records), 1)
     steps = sum(b["data"].numel() for b in saved)
     if heldout_eps:
-        check_line = (f"held-out critic loss {check['heldout_loss_before']:.3f} -> {check['heldout_loss_after']:.3f} "
-                      f"({len(heldout_eps)} episodes, {check['heldout_successes']} successful; training split "
-                      f"{check['train_loss_before']:.3f} -> {check['train_loss_after']:.3f})")
+        check_line = (f"held-out critic against the rollouts' own return: loss {check['heldout_return_loss_before']:.3f} -> "
+                      f"{check['heldout_return_loss_after']:.3f}, value error {check['heldout_value_mae_before']:.3f} -> "
+                      f"{check['heldout_value_mae_after']:.3f}; TD loss {check['heldout_loss_before']:.3f} -> "
+                      f"{check['heldout_loss_after']:.3f} ({len(heldout_eps)} episodes, {check['heldout_successes']} "
+                      f"successful; training split TD {check['train_loss_before']:.3f} -> {check['train_loss_after']:.3f})")
     else:
         check_line = "no held-out episodes (warmup.heldout_every=0 or too few episodes): re-alignment unchecked"
     from recipes.shoelace.rollouts import STAGE_FLAG_NAMES
@@ -227,7 +263,7 @@ def run(cfg) -> dict:
         "line": f"{len(records)} episodes of {of} at σ={sigma:g} ({success:.0%} successful, "
                 f"{sum(r['success'] for r in records)} successes, threaded {stage_counts['threaded']}, pulled tight "
                 f"{stage_counts['pulled_tight']}, {steps} steps) in the off-policy buffer; critics "
-                f"re-aligned for {int(w.realign_updates)} updates (loss_qvalue {last.get('loss_qvalue', float('nan')):.3f}); "
+                f"re-aligned for {int(w.realign_updates)} updates on the {w.realign_target} target (loss_qvalue {last.get('loss_qvalue', float('nan')):.3f}); "
                 + check_line,
         "episodes": len(records), "success": success, "successes": sum(r["success"] for r in records),
         "steps": steps, "stage_counts": stage_counts, "final_metrics": last, "records": records, "start_from": variant, "start_seed": seed,

@@ -166,7 +166,12 @@ def synthetic_run(root, *, optional: bool, outcomes: dict, steered=None):
                                                        ("regression", 0.6, 0.4))}
         _write(run / "train_progress" / "progress_check.json",
                {"mae_heldout": 0.042, "threshold": 0.05, "passed": True, "episodes": 5, "gamma": 0.998})
-        _write(run / "warmup" / "realign_check.json", {"heldout_loss_before": 3.5, "heldout_loss_after": 2.25})
+        # the TD loss fell, but against the rollouts' own return (the fixed target) the critic got worse
+        _write(run / "warmup" / "realign_check.json", {"heldout_loss_before": 3.5, "heldout_loss_after": 2.25,
+                                                       "heldout_return_loss_before": 2.0, "heldout_return_loss_after": 2.5,
+                                                       "heldout_value_mae_before": 0.3, "heldout_value_mae_after": 0.35,
+                                                       "updates": 20, "realign_target": "td", "heldout_episodes": 4,
+                                                       "heldout_successes": 1})
         _write(run / "steer" / "online_curve.json", {"round": [1, 2], "env_steps": [500, 1000], "episodes": [2, 4],
                                                      "success": [0.5, 1.0], "eval_success": [None, 0.75]})
     _write(run / "filter" / "filter_quality.json", fq)
@@ -218,7 +223,9 @@ def test_the_report_states_its_own_figures_and_summary_json_follows_the_schema(t
     assert "45.7" in text and "83.3" in text and "sampled ε" in text
     assert "the 10 layouts are 3 distinct episode starts" in text and "Most layouts repeat" in text
     assert "0.0420" in text and "passed" in text  # the progress check
-    assert "loss 3.5 before, 2.25 after (went down)" in text
+    assert ("20 updates on the td target) checked on 4 held-out warm-up rollouts (1 successful): cross-entropy to "
+            "their own discounted return 2 before, 2.5 after (did **not** go down); mean |value - return| 0.300 -> "
+            "0.350; TD loss against the moving target networks 3.5 -> 2.25") in text
     assert "| 2 | 1000 | 4 | 100.0 | 75.0 |" in text  # the online curve's rows
     assert "CALIBRATION" not in text and "0.47" not in text and "docs/calibration-2026-12.md" in text
     per_seed = next(line for line in text.splitlines() if line.startswith("| BC on all demos |"))

@@ -159,7 +159,8 @@ def test_the_whole_pipeline_end_to_end(tmp_path):
     # the re-alignment check on held-out warm-up episodes, and the online curve per round
     check = json.loads((run / "warmup" / "realign_check.json").read_text())
     assert check["heldout_episodes"] >= 1 and check["heldout_loss_before"] > 0 and check["heldout_loss_after"] > 0
-    assert check["improved"] == (check["heldout_loss_after"] < check["heldout_loss_before"])
+    assert check["heldout_return_loss_before"] >= 0 and 0 <= check["heldout_value_mae_after"] <= 1
+    assert check["improved"] == (check["heldout_return_loss_after"] < check["heldout_return_loss_before"])
     curve = json.loads((run / "steer" / "online_curve.json").read_text())
     assert curve["start_from"] == "filtered_mirror" and 1 <= len(curve["round"]) <= cfg.steer.rounds + 1
     assert all(len(curve[k]) == len(curve["round"]) for k in ("env_steps", "episodes", "success", "eval_success"))

@@ -104,3 +104,48 @@ def test_realignment_lowers_the_critic_loss_on_held_out_rollouts():
 
     with pytest.raises(ValueError, match="no batches"):
         updater.critic_loss([])
+
+
+def with_return(batch, gamma):
+    from torchrl_grrl.data import discounted_return
+
+    ret = torch.stack([discounted_return(batch["next", "reward"][b].reshape(-1), batch["next", "done"][b].reshape(-1), gamma)
+                       for b in range(batch.shape[0])])
+    return batch.set("return_to_go", ret)
+
+
+def test_monte_carlo_realignment_fits_the_rollouts_own_return():
+    """``critic_target="return"``: the critic regresses on each rollout's discounted return; the check against
+    that fixed target goes down on held-out rollouts, and measuring it moves nothing."""
+    import pytest
+
+    torch.manual_seed(0)
+    cfg = GRRLConfig(state_dim=6, action_dim=3, chunk_len=4, cameras=(), d_model=32, num_atoms=11, max_instruction_len=8)
+    model = GRRLModel(cfg, WordTokenizer.build(TEXT, max_len=8)).freeze_backbone()
+    losses = make_steering_losses(
+        flow_policy=model.policy(num_steps=3),
+        noise_predictor=model.noise_predictor_network(),
+        noise_critic=model.noise_critic_network(),
+        qvalue_network=model.qvalue_networks(),
+        support=CategoricalSupport(num_atoms=cfg.num_atoms),
+        gamma=0.9,
+    )
+    updater = SteeringUpdater(*losses, lr=1e-2)
+    train = [with_return(rollout_slices(cfg, batch=8, seed=s), 0.9) for s in range(4)]
+    heldout = [with_return(rollout_slices(cfg, batch=8, seed=100 + s), 0.9) for s in range(2)]
+    heads = [p.detach().clone() for p in updater.critic_params]
+    before = updater.critic_return_error(heldout)
+    assert all(torch.equal(h, p) for h, p in zip(heads, updater.critic_params))
+    assert 0 <= before["value_mae"] <= 1
+    for i in range(40):
+        metrics = updater.step(train[i % len(train)], update_actor=False, critic_target="return")
+    after = updater.critic_return_error(heldout)
+    assert after["loss"] < 0.9 * before["loss"] and after["value_mae"] < before["value_mae"], (before, after)
+    # the regression target is the return itself: half the rollouts succeed at their last step
+    assert float(metrics["target_mean"]) == pytest.approx(float(torch.cat([b["return_to_go"] for b in train]).mean()), abs=0.2)
+    with pytest.raises(ValueError, match="critic_target must be 'td' or 'return'"):
+        updater.step(train[0], critic_target="mc")
+    with pytest.raises(ValueError, match="no batches"):
+        updater.critic_return_error([])
+    with pytest.raises(KeyError, match="return_to_go"):
+        updater.critic_return_error([rollout_slices(cfg)])

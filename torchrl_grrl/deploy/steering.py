@@ -289,9 +289,21 @@ class SteeringUpdater:
             flat = flat[mask.reshape(flat.shape[0], -1)[:, 0].bool()]
         return flat.exclude("next")
 
-    def step(self, batch: TensorDictBase, *, update_actor: bool = True) -> TensorDict:
-        """One update on ``batch``; ``update_actor=False`` trains the two critics only."""
-        loss_q, info = self.qvalue_loss.qvalue_loss(batch)
+    def step(self, batch: TensorDictBase, *, update_actor: bool = True, critic_target: str = "td") -> TensorDict:
+        """One update on ``batch``; ``update_actor=False`` trains the two critics only.
+
+        ``critic_target="td"`` trains the action critic on its temporal-difference target
+        (:meth:`~torchrl_grrl.objectives.CategoricalTD3BCLoss.qvalue_loss`); ``"return"`` regresses it on
+        the batch's own Monte-Carlo return (``return_to_go``,
+        :meth:`~torchrl_grrl.objectives.CategoricalTD3BCLoss.return_loss`): for re-alignment on complete
+        rollouts, where the outcome is known and a sparse reward would take many TD backups to arrive.
+        """
+        if critic_target == "td":
+            loss_q, info = self.qvalue_loss.qvalue_loss(batch)
+        elif critic_target == "return":
+            loss_q, info = self.qvalue_loss.return_loss(batch)
+        else:
+            raise ValueError(f"SteeringUpdater.step: critic_target must be 'td' or 'return', got {critic_target!r}.")
         self._apply(self.critic_optim, self.critic_params, loss_q)
         states = self._states(batch)
         distill = self.distillation(states)
@@ -324,6 +336,27 @@ class SteeringUpdater:
             raise ValueError("SteeringUpdater.critic_loss: no batches to evaluate.")
         return float(sum(float(self.qvalue_loss.qvalue_loss(b)[0]) for b in batches) / len(batches))
 
+    @torch.no_grad()
+    def critic_return_error(self, batches) -> dict[str, float]:
+        """The action critic against the batches' own Monte-Carlo return (``return_to_go``), averaged over
+        ``batches``, without updating anything: ``{"loss": cross-entropy to the return's two-hot encoding,
+        "value_mae": mean |value - return| over the valid heads}``.
+
+        Unlike :meth:`critic_loss`, whose target moves with the target networks, this target is fixed by
+        the data: a before / after comparison measures the critic alone.
+        """
+        batches = list(batches)
+        if not batches:
+            raise ValueError("SteeringUpdater.critic_return_error: no batches to evaluate.")
+        loss = mae = 0.0
+        for b in batches:
+            value, info = self.qvalue_loss.return_loss(b)
+            _, valid, _ = self.qvalue_loss._layout(b)
+            err = (info["pred_value"].mean(0) - info["target_value"]).abs()
+            loss += float(value)
+            mae += float((err * valid).sum() / valid.sum().clamp_min(1))
+        return {"loss": loss / len(batches), "value_mae": mae / len(batches)}
+
     def state_dict(self) -> dict:
         """What resuming needs: the three losses (weights and targets), the three optimisers, the update count."""
         return {
@@ -342,9 +375,9 @@ class SteeringUpdater:
             o.load_state_dict(sd)
         self.num_updates = state_dict["num_updates"]
 
-    def round(self, sample, num_updates: int, *, update_actor: bool = True) -> TensorDict:
+    def round(self, sample, num_updates: int, *, update_actor: bool = True, critic_target: str = "td") -> TensorDict:
         """``num_updates`` steps on batches from ``sample()``; returns the mean metrics."""
-        history = [self.step(sample(), update_actor=update_actor) for _ in range(num_updates)]
+        history = [self.step(sample(), update_actor=update_actor, critic_target=critic_target) for _ in range(num_updates)]
         if not history:
             return TensorDict({})
         keys = set.intersection(*(set(h.keys()) for h in history))
