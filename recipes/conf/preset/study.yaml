@@ -46,7 +46,15 @@ evaluate:
   episodes: 100         # fixed layouts per policy (>= 100), the same for every row and pass
   noise: [zero, sample] # both evaluation passes: ε = 0 (the headline, summary.json) and sampled ε
 
-warmup:                 # every offline-trained policy (4 variants x 3 seeds) rolled out 4 times at sigma 0.5: the
-  episodes: 48          # off-policy buffer holds the successes of the rows that have any (~2-3 min of rollouts)
+warmup:                 # every offline-trained policy (4 variants x 3 seeds) rolled out 8 times at sigma 0.2: at 0.5
+  episodes: 96          # 49 rollouts held no success (threaded 16%), at 0.2 99 rollouts held 2 (threaded 32%)
+  sigma: 0.2            # (docs/calibration-2026-12.md, session 13; ~10 min of rollouts)
+  realign_target: return  # the critic fitted to the rollouts' own return: held-out value error 0.458 -> 0.019
+                          # (TD target: 0.458 -> 0.450), measured on the same rollouts
 
-steer: {}               # slot (steering helper): rounds, episodes per round, trust region
+steer:                  # exploration and trust region at the warm-up's scale; 8 rounds of 8 episodes (the paper: 12)
+  sigma_init: 0.2
+  sigma_end: 0.1
+  trust_scale: 0.2
+  rounds: 8
+  episodes_per_round: 8
