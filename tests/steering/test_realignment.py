@@ -41,7 +41,8 @@ def changed(before, params):
     return any(not torch.equal(b, p) for b, p in zip(before, params))
 
 
-def test_realignment_trains_critic_heads_with_the_backbone_frozen():
+def small_agent():
+    """``(cfg, model, updater)``: a tiny GR-RL model with its backbone frozen and a steering updater over it."""
     torch.manual_seed(0)
     cfg = GRRLConfig(state_dim=6, action_dim=3, chunk_len=4, cameras=(), d_model=32, num_atoms=11, max_instruction_len=8)
     model = GRRLModel(cfg, WordTokenizer.build(TEXT, max_len=8)).freeze_backbone()
@@ -53,7 +54,11 @@ def test_realignment_trains_critic_heads_with_the_backbone_frozen():
         support=CategoricalSupport(num_atoms=cfg.num_atoms),
         gamma=0.9,
     )
-    updater = SteeringUpdater(*losses, lr=1e-2)
+    return cfg, model, SteeringUpdater(*losses, lr=1e-2)
+
+
+def test_realignment_trains_critic_heads_with_the_backbone_frozen():
+    cfg, model, updater = small_agent()
     backbone = list(model.backbone.parameters())
     predictor = list(model.noise_predictor.parameters())
     flow = list(model.action_expert.parameters())
@@ -78,18 +83,7 @@ def test_realignment_trains_critic_heads_with_the_backbone_frozen():
 
 def test_realignment_lowers_the_critic_loss_on_held_out_rollouts():
     """The re-alignment check of the warm-up: rollouts the updates never saw get a lower critic loss."""
-    torch.manual_seed(0)
-    cfg = GRRLConfig(state_dim=6, action_dim=3, chunk_len=4, cameras=(), d_model=32, num_atoms=11, max_instruction_len=8)
-    model = GRRLModel(cfg, WordTokenizer.build(TEXT, max_len=8)).freeze_backbone()
-    losses = make_steering_losses(
-        flow_policy=model.policy(num_steps=3),
-        noise_predictor=model.noise_predictor_network(),
-        noise_critic=model.noise_critic_network(),
-        qvalue_network=model.qvalue_networks(),
-        support=CategoricalSupport(num_atoms=cfg.num_atoms),
-        gamma=0.9,
-    )
-    updater = SteeringUpdater(*losses, lr=1e-2)
+    cfg, model, updater = small_agent()
     train = [rollout_slices(cfg, batch=8, seed=s) for s in range(4)]
     heldout = [rollout_slices(cfg, batch=8, seed=100 + s) for s in range(2)]
     heads = [p.detach().clone() for p in updater.critic_params]
@@ -119,18 +113,7 @@ def test_monte_carlo_realignment_fits_the_rollouts_own_return():
     that fixed target goes down on held-out rollouts, and measuring it moves nothing."""
     import pytest
 
-    torch.manual_seed(0)
-    cfg = GRRLConfig(state_dim=6, action_dim=3, chunk_len=4, cameras=(), d_model=32, num_atoms=11, max_instruction_len=8)
-    model = GRRLModel(cfg, WordTokenizer.build(TEXT, max_len=8)).freeze_backbone()
-    losses = make_steering_losses(
-        flow_policy=model.policy(num_steps=3),
-        noise_predictor=model.noise_predictor_network(),
-        noise_critic=model.noise_critic_network(),
-        qvalue_network=model.qvalue_networks(),
-        support=CategoricalSupport(num_atoms=cfg.num_atoms),
-        gamma=0.9,
-    )
-    updater = SteeringUpdater(*losses, lr=1e-2)
+    cfg, model, updater = small_agent()
     train = [with_return(rollout_slices(cfg, batch=8, seed=s), 0.9) for s in range(4)]
     heldout = [with_return(rollout_slices(cfg, batch=8, seed=100 + s), 0.9) for s in range(2)]
     heads = [p.detach().clone() for p in updater.critic_params]
