@@ -98,8 +98,10 @@ BUDGETS = {
     "tiny": Budget(seeds=1, num_demos=6, hidden=32, critic_steps=20, bc_steps=20, eval_episodes=2,
                    steer_frames=40, steer_batch=20, steer_start=10, steer_utd=0.1, steer_evals=2),
     "small": Budget(seeds=3, num_demos=30, critic_steps=800, bc_steps=800),
-    "full": Budget(seeds=5, num_demos=100, hidden=256, critic_steps=6000, bc_steps=6000, eval_episodes=50,
-                   steer_frames=20000, steer_batch=200, steer_start=1000, steer_utd=0.25, steer_evals=6),
+    # sized by measurement to the 3 h on 2 cores (docs/benchmarks/dmc/README.md, 2026-12-18): with 6000 /
+    # 6000 steps and 20000 steering frames one (task, seed) unit took 30.8 min on one core (~6.4 h in all)
+    "full": Budget(seeds=5, num_demos=100, hidden=256, critic_steps=3000, bc_steps=4000, eval_episodes=50,
+                   steer_frames=8000, steer_batch=200, steer_start=1000, steer_utd=0.25, steer_evals=5),
 }
 
 
