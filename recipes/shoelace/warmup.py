@@ -210,11 +210,9 @@ def run(cfg) -> dict:
             m[f"{k}_return"], m[f"{k}_value_mae"] = err["loss"], err["value_mae"]
         return m
 
-    before_path = out / "realign_before.json"  # the critic's loss before any update (kept across a resume)
-    before = json.loads(before_path.read_text()) if before_path.is_file() else None
-    if before is None or (check_batches and "heldout_return" not in before):  # (a record from before the return check)
-        before = measure()
-        write_json_atomic(before_path, before)
+    # the offline critic's figures: measured before train_loop restores a resumed re-alignment's checkpoint
+    before = measure()
+    write_json_atomic(out / "realign_before.json", before)
     logger = make_logger(cfg, "warmup")
     n = int(cfg.steer.batch_slices)
     last = {}
