@@ -325,3 +325,16 @@ def test_the_situation_key_tells_layouts_apart_as_a_state_only_policy_can():
     assert len({k for k, _ in flat}) <= 3 * 2 * 4
     varied = keys(0.2)
     assert len({k for k, _ in varied}) == len(varied)  # continuous jitter: every layout its own start
+
+
+def test_a_realignment_record_from_before_the_return_check_is_reported_by_its_td_loss(tmp_path):
+    """Runs whose warm-up predates the fixed-target check: the report states their TD loss and verdict."""
+    from recipes.shoelace import report
+
+    outcomes = {v: {0: {"zero": [1, 0, 0, 1]}} for v in ("all", "filtered", "filtered_mirror")}
+    run = synthetic_run(tmp_path, optional=False, outcomes=outcomes, steered=None)
+    _write(run / "warmup" / "realign_check.json", {"heldout_loss_before": 4.24, "heldout_loss_after": 4.3})
+    report.run(validate(load_config(tiny(tmp_path))))
+    text = (run / "report" / "report.md").read_text()
+    assert "Critic re-alignment on held-out warm-up rollouts: loss 4.24 before, 4.3 after (did **not** go down)." in text
+    assert "own discounted return" not in text

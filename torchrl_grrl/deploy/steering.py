@@ -375,9 +375,9 @@ class SteeringUpdater:
             o.load_state_dict(sd)
         self.num_updates = state_dict["num_updates"]
 
-    def round(self, sample, num_updates: int, *, update_actor: bool = True, critic_target: str = "td") -> TensorDict:
+    def round(self, sample, num_updates: int, *, update_actor: bool = True) -> TensorDict:
         """``num_updates`` steps on batches from ``sample()``; returns the mean metrics."""
-        history = [self.step(sample(), update_actor=update_actor, critic_target=critic_target) for _ in range(num_updates)]
+        history = [self.step(sample(), update_actor=update_actor) for _ in range(num_updates)]
         if not history:
             return TensorDict({})
         keys = set.intersection(*(set(h.keys()) for h in history))
