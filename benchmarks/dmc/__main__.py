@@ -6,7 +6,9 @@
 Runs, per task and seed, the rows asked for (see :mod:`benchmarks.dmc.rows`), writes one result
 file per (task, row, seed) atomically (a rerun skips those already there, so an interrupted run
 resumes and a run can go task by task), then the summary (mean and 95% CI over seeds) as
-``results.md`` and ``results.json`` next to them, and ends with one JSON line. Rows not run
+``results.md`` and ``results.json`` next to them, and ends with one JSON line. With ``--docs``, a
+budget's whole benchmark (its default tasks, every row, all its seeds) also writes
+``docs/benchmarks/dmc/<budget>.json`` (e.g. ``full.json``), the file the README quotes. Rows not run
 (steering) are ``null`` in the JSON and "not run" in the markdown.
 
 Results go to ``~/.cache/torchrl-grrl/benchmarks-dmc/<budget>`` unless ``--results`` names a
@@ -27,6 +29,10 @@ from benchmarks.dmc.tasks import TASKS
 
 ROWS = ("filter", "bc", "mirror", "steer", "dropin", "qchunk")
 BUDGET_NAMES = ("small", "full", "tiny")  # tiny: a seconds-long smoke of the schema (tests)
+#: the tasks a budget runs when ``--tasks`` is not given (default: all of them). The full budget's
+#: four fit its 3 h on two cores (a unit is ~15-17 min on one core); point_mass-hard, the one task
+#: without a mirror map, runs there on request (``--tasks point_mass-hard``).
+DEFAULT_TASKS = {"full": ("point_mass-easy", "reacher-easy", "cartpole-swingup_sparse", "reacher-hard")}
 
 
 class InputError(ValueError):
@@ -37,7 +43,8 @@ def parse(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m benchmarks.dmc", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--budget", required=True, help="small (3 seeds, smoke-level, <= 30 min) | full (5 seeds) | tiny (tests)")
-    p.add_argument("--tasks", default=None, help=f"comma-separated subset of: {', '.join(TASKS)} (default: all)")
+    p.add_argument("--tasks", default=None, help=f"comma-separated subset of: {', '.join(TASKS)} (default: all; "
+                   f"--budget full: {', '.join(DEFAULT_TASKS['full'])})")
     p.add_argument("--seeds", type=int, default=None, help="seeds per task (default: the budget's)")
     p.add_argument("--rows", default=None, help=f"comma-separated subset of: {', '.join(ROWS)} (default: all; "
                    "'mirror' skips the tasks without a mirror map unless they are named in --tasks)")
@@ -57,7 +64,10 @@ def validate(args) -> tuple[list[str], list[str], int]:
     """``(tasks, rows, seeds)``, or :class:`InputError` naming the first problem."""
     if args.budget not in BUDGET_NAMES:
         raise InputError(f"unknown budget {args.budget!r}; choose one of: small, full")
-    tasks = list(TASKS) if args.tasks is None else [t.strip() for t in args.tasks.split(",") if t.strip()]
+    if args.tasks is None:
+        tasks = [t for t in TASKS if t in DEFAULT_TASKS.get(args.budget, TASKS)]
+    else:
+        tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     if not tasks:
         raise InputError("--tasks is empty")
     unknown = [t for t in tasks if t not in TASKS]
@@ -87,6 +97,16 @@ def validate(args) -> tuple[list[str], list[str], int]:
     if args.jobs < 1:
         raise InputError(f"--jobs must be at least 1, got {args.jobs}")
     return tasks, [r for r in ROWS if r in rows], seeds
+
+
+def complete_run(args, tasks, rows, seeds: int) -> bool:
+    """Whether an invocation is its budget's whole benchmark: every default task, every row, at least
+    the budget's seeds, the paper's critic setting."""
+    from benchmarks.dmc.rows import BUDGETS
+
+    wanted = [t for t in TASKS if t in DEFAULT_TASKS.get(args.budget, TASKS)]
+    return (set(wanted) <= set(tasks) and list(rows) == list(ROWS) and seeds >= BUDGETS[args.budget].seeds
+            and args.critic == "paper")
 
 
 def ci95(values) -> dict | None:
@@ -361,8 +381,11 @@ def main(argv=None) -> int:
     if plot_steer(summary, tasks, out / "row_4_steering.png") is not None:
         md += "\n![row 4](row_4_steering.png)\n"
     write_text_atomic(out / "results.md", md + "\n")
-    write_json_atomic(out / "results.json", {"headline": headline, "summary": summary, "wall_s": wall,
-                                             "compute_s": compute_s})
+    record = {"headline": headline, "summary": summary, "wall_s": wall, "compute_s": compute_s}
+    write_json_atomic(out / "results.json", record)
+    if args.docs and complete_run(args, tasks, rows, seeds):
+        # the complete benchmark of a budget (not one task of it) is also its headline file, e.g. full.json
+        write_json_atomic(out.parent / f"{args.budget}.json", {**record, "tasks": tasks, "seeds": seeds})
     print(md)
     print(json.dumps(headline))
     return 0

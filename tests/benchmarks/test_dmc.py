@@ -184,6 +184,22 @@ def test_mirror_row_over_the_default_tasks_skips_those_without_a_map():
     assert rows == ["filter", "mirror"] and seeds == 3 and "point_mass-hard" in tasks
 
 
+def test_the_full_budget_defaults_to_its_four_tasks_and_only_its_whole_run_is_complete():
+    from benchmarks.dmc.__main__ import complete_run, DEFAULT_TASKS, parse, ROWS, validate
+
+    tasks, rows, seeds = validate(parse(["--budget", "full"]))
+    assert tasks == ["point_mass-easy", "reacher-easy", "cartpole-swingup_sparse", "reacher-hard"]
+    assert set(tasks) == set(DEFAULT_TASKS["full"]) and rows == list(ROWS) and seeds == 5
+    assert complete_run(parse(["--budget", "full"]), tasks, rows, seeds)
+    assert validate(parse(["--budget", "small"]))[0] == list(TASKS)  # the small budget runs every task
+    assert validate(parse(["--budget", "full", "--tasks", "point_mass-hard"]))[0] == ["point_mass-hard"]
+    # one task of it, fewer seeds, fewer rows or another critic: not the full benchmark (no full.json)
+    assert not complete_run(parse(["--budget", "full"]), tasks[:1], rows, seeds)
+    assert not complete_run(parse(["--budget", "full"]), tasks, rows, 2)
+    assert not complete_run(parse(["--budget", "full"]), tasks, rows[:3], seeds)
+    assert not complete_run(parse(["--budget", "full", "--critic", "mc"]), tasks, rows, seeds)
+
+
 def test_the_benchmark_imports_only_the_library_and_public_packages():
     import ast
 
