@@ -35,6 +35,13 @@ BUDGET_NAMES = ("small", "full", "tiny")  # tiny: a seconds-long smoke of the sc
 DEFAULT_TASKS = {"full": ("point_mass-easy", "reacher-easy", "cartpole-swingup_sparse", "reacher-hard")}
 
 
+def available_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one)."""
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 class InputError(ValueError):
     """Bad command-line input, reported as one line before any work."""
 
@@ -55,7 +62,8 @@ def parse(argv=None) -> argparse.Namespace:
                    "actor, min of the ensemble) | sarsa_mean (the data's next chunk, the members' mixture) | "
                    "sarsa_mean_mc (the same after a Monte-Carlo warm start) | mc (Monte-Carlo regression only, demos only) | "
                    "mc_hindsight (the same with the hindsight failures); rows 2 and 3 read its filter")
-    p.add_argument("--jobs", type=int, default=1, help="(task, seed) units run in parallel processes (one thread each)")
+    p.add_argument("--jobs", type=int, default=None, help="(task, seed) units run in parallel processes, one torch "
+                   f"thread each (default: the CPUs this process may use, here {available_cpus()})")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p.parse_args(argv)
 
@@ -94,6 +102,8 @@ def validate(args) -> tuple[list[str], list[str], int]:
 
     if args.critic not in CRITIC_CONFIGS:
         raise InputError(f"unknown critic setting {args.critic!r}; choose one of: {', '.join(CRITIC_CONFIGS)}")
+    if args.jobs is None:
+        args.jobs = available_cpus()
     if args.jobs < 1:
         raise InputError(f"--jobs must be at least 1, got {args.jobs}")
     return tasks, [r for r in ROWS if r in rows], seeds
@@ -349,14 +359,15 @@ def main(argv=None) -> int:
     results: dict = {}
     total = sum(R.row_steps(r, budget) for _, r, _ in jobs)
     with tqdm(total=total, desc="dmc benchmark", unit="step", disable=args.no_progress, dynamic_ncols=True) as bar:
-        if args.jobs == 1:
+        workers = min(args.jobs, len(units))  # no idle processes; one unit runs here, with a per-step bar
+        if workers <= 1:
             done = (((task, seed), R.run_unit(task, seed, unit_rows, args.budget, out, cache, bar, args.critic))
                     for (task, seed), unit_rows in units.items())
         else:
             import multiprocessing
             from concurrent.futures import as_completed, ProcessPoolExecutor
 
-            pool = ProcessPoolExecutor(max_workers=args.jobs, mp_context=multiprocessing.get_context("spawn"))
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
             futures = {pool.submit(R.run_unit, task, seed, unit_rows, args.budget, out, cache, None, args.critic): (task, seed)
                        for (task, seed), unit_rows in units.items()}
 

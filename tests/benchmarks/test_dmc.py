@@ -184,6 +184,25 @@ def test_mirror_row_over_the_default_tasks_skips_those_without_a_map():
     assert rows == ["filter", "mirror"] and seeds == 3 and "point_mass-hard" in tasks
 
 
+def test_jobs_default_to_the_cpus_this_process_may_use(monkeypatch):
+    import os
+
+    from benchmarks.dmc.__main__ import available_cpus, parse, validate
+
+    args = parse(["--budget", "small"])
+    assert args.jobs is None  # resolved by validate, so "--budget small" alone uses both of two cores
+    validate(args)
+    assert args.jobs == available_cpus() >= 1
+    if hasattr(os, "sched_getaffinity"):
+        monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 3, 5})
+        args = parse(["--budget", "small"])
+        validate(args)
+        assert args.jobs == 3
+    args = parse(["--budget", "small", "--jobs", "1"])
+    validate(args)
+    assert args.jobs == 1
+
+
 def test_the_full_budget_defaults_to_its_four_tasks_and_only_its_whole_run_is_complete():
     from benchmarks.dmc.__main__ import complete_run, DEFAULT_TASKS, parse, ROWS, validate
 
