@@ -84,6 +84,26 @@ class CategoricalSupport(nn.Module):
         self._check_atoms(logits, "logits")
         return logits.softmax(-1) @ self.atoms_like(logits)
 
+    def mean_above_min(self, logits: Tensor) -> Tensor:
+        """Expected value of ``softmax(logits)`` given that the value is above ``v_min``.
+
+        The distribution restricted to the atoms ``z_1 .. z_{N-1}`` and renormalised
+        (a softmax over their logits, so it stays defined however little mass they
+        hold). With the paper's sparse success reward on ``[0, 1]`` the lowest atom
+        holds the failures, and this is the discounted success *given* that the
+        episode succeeds: progress measured as the time still to go, apart from the
+        chance of failing. Where failure is all but certain it is the shape of a
+        vanishing tail, so read it together with :meth:`mean`.
+
+        Examples:
+            >>> support = CategoricalSupport(num_atoms=3)  # atoms 0, 0.5, 1
+            >>> logits = torch.tensor([0.5, 0.25, 0.25]).log()
+            >>> support.mean(logits), support.mean_above_min(logits)
+            (tensor(0.3750), tensor(0.7500))
+        """
+        self._check_atoms(logits, "logits")
+        return logits[..., 1:].softmax(-1) @ self.atoms_like(logits)[1:]
+
     def probs_mean(self, probs: Tensor) -> Tensor:
         """Expected value of a probability vector over the atoms."""
         self._check_atoms(probs, "probs")

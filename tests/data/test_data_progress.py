@@ -86,6 +86,46 @@ def test_progress_from_logits_is_softmax_mean_of_last_head():
     torch.testing.assert_close(progress_from_logits(logits, support, pad), per_head[torch.arange(5), heads])
 
 
+def test_given_success_reading_is_the_mean_above_the_lowest_atom():
+    support = CategoricalSupport(num_atoms=7)
+    atoms = torch.linspace(0, 1, 7)
+    logits = torch.randn(5, H, 7)
+    p = logits[:, -1].softmax(-1)
+    # independent reference: drop the failure atom's probability, renormalise, take the mean
+    expected = (p[:, 1:] * atoms[1:]).sum(-1) / p[:, 1:].sum(-1)
+    torch.testing.assert_close(progress_from_logits(logits, support, reading="given_success"), expected)
+    torch.testing.assert_close(support.mean_above_min(logits[:, -1]), expected)
+    # the same chance of success with less time to go reads higher; the plain mean mixes both
+    fail = torch.tensor(0.4)
+    sooner = torch.tensor([fail, 0, 0, 0, 0, 0, 1 - fail]).log()
+    later = torch.tensor([fail, 0, 0, 1 - fail, 0, 0, 0]).log()
+    riskier = torch.tensor([0.8, 0, 0, 0, 0, 0, 0.2]).log()
+    read = lambda x, r: progress_from_logits(x, support, reading=r).item()  # noqa: E731
+    assert read(sooner, "given_success") == pytest.approx(1.0) and read(later, "given_success") == pytest.approx(0.5)
+    assert read(riskier, "given_success") == pytest.approx(1.0)  # failing more often is no drop of this reading
+    assert read(riskier, "mean") == pytest.approx(0.2) and read(sooner, "mean") == pytest.approx(0.6)
+    with pytest.raises(ValueError, match="reading must be one of"):
+        progress_from_logits(logits, support, reading="median")
+
+
+def test_scorer_reads_the_distribution_as_asked(tmp_path):
+    ds = make_dataset(tmp_path / "d")
+    support = CategoricalSupport(num_atoms=11)
+    module = critic_module()
+    rows = ds.data.clone()
+    given = ProgressScorer(module, chunk_size=H, support=support, reading="given_success").score(rows.clone())
+    # reference: the logits of each step's own chunk, read above the lowest atom on the last valid head
+    chunked = ActionChunkTransform(H)(rows.clone().unsqueeze(0))[0]
+    logits = module.module(rows[STATE], chunked["vla_action", "chunk"], chunked["action_is_pad"]).detach()
+    torch.testing.assert_close(given, progress_from_logits(logits, support, chunked["action_is_pad"],
+                                                           reading="given_success"))
+    assert not torch.allclose(given, ProgressScorer(module, chunk_size=H, support=support).score(rows.clone()))
+    with pytest.raises(ValueError, match="reading must be one of"):
+        ProgressScorer(module, chunk_size=H, support=support, reading="mode")
+    with pytest.raises(ValueError, match="pass support="):
+        ProgressScorer(module, chunk_size=H, reading="given_success")
+
+
 def test_scorer_uses_each_trajectorys_own_chunks(tmp_path):
     ds = make_dataset(tmp_path / "d")
     support = CategoricalSupport(num_atoms=11)

@@ -47,17 +47,22 @@ __all__ = [
     "filter_dataset",
     "FilteredChunkSampler",
     "PROGRESS_KEY",
+    "PROGRESS_READINGS",
     "DROP_KEY",
     "SUBOPTIMAL_KEY",
 ]
 
 PROGRESS_KEY = "progress"
 DROP_KEY = "progress_drop"
+#: how ``ρ`` reads a categorical critic's distribution: its mean (the paper's progress) or its mean given that
+#: the return is above the lowest atom (given success, :meth:`CategoricalSupport.mean_above_min`)
+PROGRESS_READINGS = ("mean", "given_success")
 SUBOPTIMAL_KEY = "suboptimal"
 
 
 def progress_from_logits(
-    logits: torch.Tensor, support: CategoricalSupport, action_is_pad: torch.Tensor | None = None
+    logits: torch.Tensor, support: CategoricalSupport, action_is_pad: torch.Tensor | None = None,
+    *, reading: str = "mean",
 ) -> torch.Tensor:
     """``ρ = support.mean(logits[..., j, :])`` on the full-chunk head ``j``.
 
@@ -71,6 +76,16 @@ def progress_from_logits(
             for a single-head critic.
         action_is_pad (Tensor, optional): ``[*B, H]``, ``True`` = padded.
 
+    Keyword Args:
+        reading (str): ``"mean"`` (default, the paper's progress: the expected
+            discounted success) or ``"given_success"``: the mean of the
+            distribution above its lowest atom
+            (:meth:`~torchrl_grrl.value.CategoricalSupport.mean_above_min`), the
+            discounted success if the episode succeeds. The first mixes the
+            chance of failing with the time still to go; the second measures
+            the time alone, so a failed attempt that costs time is a drop even
+            where the chance of failing hardly moves.
+
     Examples:
         >>> support = CategoricalSupport(num_atoms=3)
         >>> logits = torch.tensor([[0.0, 0.0, 0.0], [-1e4, -1e4, 0.0]])  # head 0, head 1
@@ -82,9 +97,12 @@ def progress_from_logits(
             f"progress_from_logits: expected a trailing dim of num_atoms={support.num_atoms}, "
             f"got {tuple(logits.shape)}."
         )
+    if reading not in PROGRESS_READINGS:
+        raise ValueError(f"progress_from_logits: reading must be one of {PROGRESS_READINGS}, got {reading!r}.")
+    read = support.mean if reading == "mean" else support.mean_above_min
     if logits.ndim < 2:
-        return support.mean(logits)
-    return support.mean(_select_head(logits, action_is_pad))
+        return read(logits)
+    return read(_select_head(logits, action_is_pad))
 
 
 def _select_head(values: torch.Tensor, action_is_pad: torch.Tensor | None) -> torch.Tensor:
@@ -125,6 +143,9 @@ class ProgressScorer:
             episode end: ``"last_valid"`` (default, see
             :func:`progress_from_logits`) or ``"last"`` (index ``H - 1``
             always).
+        reading (str): how ``ρ`` reads the logits, ``"mean"`` (default) or
+            ``"given_success"`` (see :func:`progress_from_logits`); only with
+            ``support``.
         block_size (int): rows per forward pass. Defaults to 4096.
         device (torch.device, optional): where the model runs. Defaults to
             the device of its first parameter (CPU without parameters).
@@ -172,6 +193,7 @@ class ProgressScorer:
         chunk_size: int,
         support: CategoricalSupport | None = None,
         head: str = "last_valid",
+        reading: str = "mean",
         block_size: int = 4096,
         device: torch.device | str | None = None,
     ):
@@ -181,7 +203,13 @@ class ProgressScorer:
             )
         if head not in ("last_valid", "last"):
             raise ValueError(f"ProgressScorer: head must be 'last_valid' or 'last', got {head!r}.")
+        if reading not in PROGRESS_READINGS:
+            raise ValueError(f"ProgressScorer: reading must be one of {PROGRESS_READINGS}, got {reading!r}.")
+        if reading != "mean" and support is None:
+            raise ValueError(f"ProgressScorer: reading={reading!r} reads a categorical distribution; pass support= "
+                             "(a scalar model's value has only its mean).")
         self.head = head
+        self.reading = reading
         self.model = model
         self.chunk_size = int(chunk_size)
         self.support = support
@@ -216,7 +244,7 @@ class ProgressScorer:
                     f"ProgressScorer: {self.tensor_keys.value!r} has shape {tuple(out.shape)}; "
                     f"expected [{n}, (H,) num_atoms]."
                 )
-            return progress_from_logits(out, self.support, pad if out.ndim == 3 else None)
+            return progress_from_logits(out, self.support, pad if out.ndim == 3 else None, reading=self.reading)
         flat = out.reshape(n, -1)
         if out.ndim == 3 and out.shape[-1] == 1:  # [n, H, 1]: per-head scalars
             return _select_head(out, pad)[:, 0]
