@@ -35,6 +35,8 @@ LOGGERS = ("csv", "tensorboard", "wandb")
 #: ``CategoricalTD3BCLoss``'s choices (kept here so that validating a config imports no torch)
 BOOTSTRAPS = ("actor", "data")
 TARGET_ENSEMBLES = ("min", "mean")
+#: how ρ reads the progress critic's distribution (``torchrl_grrl.data.PROGRESS_READINGS``)
+PROGRESS_READINGS = ("mean", "given_success")
 #: where the rollout stages (collect_demos, evaluate, warmup, steer) run their simulators
 COLLECTOR_BACKENDS = ("local", "ray")
 
@@ -235,6 +237,7 @@ class TrainProgressSchema:
     bootstrap: str = choice("data", BOOTSTRAPS)
     target_ensemble: str = choice("mean", TARGET_ENSEMBLES)
     hindsight_weight: float = num(0.0, 0.0)
+    reading: str = choice("mean", PROGRESS_READINGS)
     mc_warmstart: int = num(1500, 0)
     baseline_steps: Optional[int] = num(None, 0)
     heldout_demos: int = num(10, 0)

@@ -96,7 +96,7 @@ def run(cfg) -> dict:
     critic = model.qvalue_network(0)
     if model.reads_instruction:  # the instruction is kept per trajectory in the dataset
         critic = with_instructions(critic, ds.instructions())
-    scorers = {"distributional": ProgressScorer(critic, chunk_size=H,
+    scorers = {"distributional": ProgressScorer(critic, chunk_size=H, reading=str(cfg.train_progress.reading),
                                                 support=CategoricalSupport(num_atoms=int(cfg.num_atoms)),
                                                 device=device)}
     baselines = torch.load(run_dir(cfg) / "train_progress" / "baselines.pt", weights_only=False)

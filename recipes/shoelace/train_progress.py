@@ -253,7 +253,7 @@ def progress_check(cfg, model, ds, heldout, device) -> dict:
     critic = model.qvalue_network(0).to(device)  # what the filter scores
     if model.reads_instruction:
         critic = with_instructions(critic, ds.instructions())
-    scorer = ProgressScorer(critic, chunk_size=int(cfg.chunk_len),
+    scorer = ProgressScorer(critic, chunk_size=int(cfg.chunk_len), reading=str(p.reading),
                             support=CategoricalSupport(num_atoms=int(cfg.num_atoms)), device=device)
     err = progress_mc_error(scorer, ds, heldout, gamma=float(cfg.gamma))
     mae, threshold = err["mae"], float(p.mae_threshold)
@@ -264,7 +264,7 @@ def progress_check(cfg, model, ds, heldout, device) -> dict:
     else:
         line = "progress check: no held-out demo (fewer than 2 successful demos, or heldout_demos=0): not passed"
     return {"mae_heldout": mae if heldout else None, "threshold": threshold, "passed": passed,
-            "episodes": len(heldout), "gamma": float(cfg.gamma), "steps": err["steps"],
+            "episodes": len(heldout), "gamma": float(cfg.gamma), "reading": str(p.reading), "steps": err["steps"],
             "max_abs_error": err["max_abs"] if heldout else None, "per_episode_mae": err["per_trajectory"],
             "heldout_trajectories": heldout, "target": "gamma^(T-1-t): success discounted from step t to the "
                                                        "terminal step, on the full-chunk head of the data's chunk",

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from recipes.shoelace import filter as filter_stage
-from recipes.shoelace.config import BOOTSTRAPS, ConfigError, load_config, TARGET_ENSEMBLES, validate
+from recipes.shoelace.config import BOOTSTRAPS, ConfigError, load_config, PROGRESS_READINGS, TARGET_ENSEMBLES, validate
 from recipes.shoelace.rundir import PROGRESS_CHECK, run_dir
 from recipes.shoelace.train_progress import heldout_demos, training_rows
 from torchrl_grrl.io import write_json_atomic
@@ -16,14 +16,20 @@ def test_the_loss_options_are_the_librarys():
     from torchrl_grrl.objectives import CategoricalTD3BCLoss
     from torchrl_grrl.objectives._utils import ENSEMBLE_REDUCTIONS
 
+    from torchrl_grrl.data import PROGRESS_READINGS as LIBRARY_READINGS
+
     assert BOOTSTRAPS == CategoricalTD3BCLoss.BOOTSTRAPS and TARGET_ENSEMBLES == ENSEMBLE_REDUCTIONS
-    cfg = validate(load_config(["train_progress.bootstrap=actor", "train_progress.target_ensemble=min"]))
+    assert PROGRESS_READINGS == LIBRARY_READINGS
+    cfg = validate(load_config(["train_progress.bootstrap=actor", "train_progress.target_ensemble=min",
+                                "train_progress.reading=given_success"]))
     assert (cfg.train_progress.bootstrap, cfg.train_progress.target_ensemble) == ("actor", "min")
+    assert cfg.train_progress.reading == "given_success" and validate(load_config([])).train_progress.reading == "mean"
 
 
 @pytest.mark.parametrize("override, field", [
     ("train_progress.bootstrap=sarsa", "train_progress.bootstrap"),
     ("train_progress.target_ensemble=max", "train_progress.target_ensemble"),
+    ("train_progress.reading=median", "train_progress.reading"),
     ("train_progress.mae_threshold=0", "train_progress.mae_threshold"),
     ("train_progress.heldout_demos=-1", "train_progress.heldout_demos"),
     ("train_progress.baseline_steps=-5", "train_progress.baseline_steps"),
