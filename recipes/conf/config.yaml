@@ -52,7 +52,7 @@ train_progress:
   bootstrap: data       # critic target's next chunk: data (SARSA: the dataset's own next chunk) | actor (the paper's TD3+BC: target actor)
   target_ensemble: mean # how the bootstrap reduces the critic ensemble: mean (mixture of the members) | min (lowest-mean member, the paper's)
   hindsight_weight: 0.0 # loss weight of a hindsight failure's step against a demo's step (every step weighs the same at 1)
-  reading: mean         # how ρ reads the critic's distribution, in the check and the filter: mean (the paper's expected discounted success) | given_success (its mean above the lowest atom: the time still to go if the episode succeeds; docs/calibration-2026-12.md, session 15)
+  reading: given_success  # how ρ reads the critic's distribution, in the check and the filter: given_success (its mean above the lowest atom: the time still to go if the episode succeeds) | mean (the paper's expected discounted success); measured on the quick and a study demo set, docs/calibration-2026-12.md (session 15)
   mc_warmstart: 1500    # of the `steps` updates, the first this many regress the critic on the data's discounted return (Monte-Carlo warm start)
   baseline_steps: null  # gradient steps of each ablation baseline (scalar TD3+BC, regression); null: = steps (equal budget); 0 skips them
   heldout_demos: 10     # successful demos left out of training for the progress check (at most half the successful ones)

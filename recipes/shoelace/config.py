@@ -237,7 +237,7 @@ class TrainProgressSchema:
     bootstrap: str = choice("data", BOOTSTRAPS)
     target_ensemble: str = choice("mean", TARGET_ENSEMBLES)
     hindsight_weight: float = num(0.0, 0.0)
-    reading: str = choice("mean", PROGRESS_READINGS)
+    reading: str = choice("given_success", PROGRESS_READINGS)
     mc_warmstart: int = num(1500, 0)
     baseline_steps: Optional[int] = num(None, 0)
     heldout_demos: int = num(10, 0)

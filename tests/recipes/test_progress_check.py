@@ -21,9 +21,9 @@ def test_the_loss_options_are_the_librarys():
     assert BOOTSTRAPS == CategoricalTD3BCLoss.BOOTSTRAPS and TARGET_ENSEMBLES == ENSEMBLE_REDUCTIONS
     assert PROGRESS_READINGS == LIBRARY_READINGS
     cfg = validate(load_config(["train_progress.bootstrap=actor", "train_progress.target_ensemble=min",
-                                "train_progress.reading=given_success"]))
+                                "train_progress.reading=mean"]))
     assert (cfg.train_progress.bootstrap, cfg.train_progress.target_ensemble) == ("actor", "min")
-    assert cfg.train_progress.reading == "given_success" and validate(load_config([])).train_progress.reading == "mean"
+    assert cfg.train_progress.reading == "mean" and validate(load_config([])).train_progress.reading == "given_success"
 
 
 @pytest.mark.parametrize("override, field", [
