@@ -520,8 +520,11 @@ def build_report(cfg) -> tuple[str, dict, dict]:
             L.append("Progress check: **not passed** -- no held-out successful demo to measure it on "
                      f"(`train_progress.heldout_demos` = {cfg.train_progress.heldout_demos}).\n")
         else:
+            reading = {"mean": ", ρ the mean of the critic's distribution (the paper's)",
+                       "given_success": ", ρ the critic's distribution read given success (its mean above the "
+                                        "lowest atom, `train_progress.reading`)"}.get(check.get("reading"), "")
             L.append(f"Progress check on {check.get('episodes', '?')} held-out successful demos (gamma "
-                     f"{check.get('gamma', '?')}): mean absolute error of ρ against the discounted Monte-Carlo "
+                     f"{check.get('gamma', '?')}{reading}): mean absolute error of ρ against the discounted Monte-Carlo "
                      f"success {mae:.4f}, threshold {check.get('threshold', '?')}: "
                      f"{'passed' if check.get('passed') else '**failed**'}{waived}.\n")
     window = filt.get("window", cfg.chunk_len)

@@ -165,7 +165,8 @@ def synthetic_run(root, *, optional: bool, outcomes: dict, steered=None):
                                        for m, a, f in (("distributional", 0.81, 0.61), ("scalar", 0.7, 0.5),
                                                        ("regression", 0.6, 0.4))}
         _write(run / "train_progress" / "progress_check.json",
-               {"mae_heldout": 0.042, "threshold": 0.05, "passed": True, "episodes": 5, "gamma": 0.998})
+               {"mae_heldout": 0.042, "threshold": 0.05, "passed": True, "episodes": 5, "gamma": 0.998,
+                "reading": "given_success"})
         # the TD loss fell, but against the rollouts' own return (the fixed target) the critic got worse
         _write(run / "warmup" / "realign_check.json", {"heldout_loss_before": 3.5, "heldout_loss_after": 2.25,
                                                        "heldout_return_loss_before": 2.0, "heldout_return_loss_after": 2.5,
@@ -223,6 +224,7 @@ def test_the_report_states_its_own_figures_and_summary_json_follows_the_schema(t
     assert "45.7" in text and "83.3" in text and "sampled ε" in text
     assert "the 10 layouts are 3 distinct episode starts" in text and "Most layouts repeat" in text
     assert "0.0420" in text and "passed" in text  # the progress check
+    assert "(gamma 0.998, ρ the critic's distribution read given success" in text  # and the reading it used
     assert ("20 updates on the td target) checked on 4 held-out warm-up rollouts (1 successful): cross-entropy to "
             "their own discounted return 2 before, 2.5 after (did **not** go down); mean |value - return| 0.300 -> "
             "0.350; TD loss against the moving target networks 3.5 -> 2.25") in text
