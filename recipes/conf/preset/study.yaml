@@ -34,9 +34,10 @@ train_progress:         # twice quick's Monte-Carlo critic (the error curve was 
   heldout_demos: 15
 
 filter:
-  # printed and reported either way. Measured 2026-12-17 on the study's demos at 3000 updates: held-out MAE
-  # 0.053 (gamma 0.998) and 0.052 (gamma 0.997) on 15 demos, about the floor the demos' own 10% failures set
-  # (docs/calibration-2026-12.md): the study filters anyway, and its report says the check failed
+  # printed and reported either way. With ρ read as the distribution's mean the check failed on the study's
+  # demos (held-out MAE 0.053-0.083: the failed demos' long retries pull the value down); read given success
+  # (train_progress.reading, the default since 2026-12-18) it passed on a study demo set (0.033,
+  # docs/calibration-2026-12.md, session 15). Still waived until a study run passes it with these defaults.
   require_progress_check: false
 
 train_policy:
