@@ -35,7 +35,7 @@ train_progress:         # twice quick's Monte-Carlo critic (the error curve was 
 
 filter:
   # printed and reported either way. With ρ read as the distribution's mean the check failed on the study's
-  # demos (held-out MAE 0.053-0.083: the failed demos' long retries pull the value down); read given success
+  # demos (held-out MAE 0.053-0.068; 0.083 with fewer, longer failed demos: their retries pull the value down); read given success
   # (train_progress.reading, the default since 2026-12-18) it passed on a study demo set (0.033,
   # docs/calibration-2026-12.md, session 15). Still waived until a study run passes it with these defaults.
   require_progress_check: false
