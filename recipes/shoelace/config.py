@@ -400,6 +400,11 @@ def _stages(cfg) -> None:
     _rule(not bad, "stages", f"lists unknown stages {bad}; stages are {list(STAGES)}", stages)
     _rule(stages == [s for s in STAGES if s in stages], "stages", f"must keep the pipeline order {list(STAGES)}",
           stages)
+    # upstream supplies only the stages before the first one run: with collect_demos first it would be ignored
+    _rule(cfg.run.upstream is None or not stages or stages[0] != STAGES[0], "run.upstream",
+          f"has nothing to supply when `stages` starts at '{STAGES[0]}' (it copies the finished stages before the "
+          f"first one run); list the stages to run after the adopted ones, e.g. stages=[train_policy,evaluate]",
+          cfg.run.upstream)
     variants = list(cfg.train_policy.variants)
     _rule(variants == [v for v in VARIANTS if v in variants] and len(set(variants)) == len(variants),
           "train_policy.variants", f"must be distinct and in the order {list(VARIANTS)}", variants)

@@ -85,13 +85,15 @@ def test_upstream_stages_are_copied_once_and_checked_against_the_config(tmp_path
     assert adopt_upstream(validate(load_config(tiny(tmp_path, "run.name=plain"))), "train_policy") == []
 
     # the demos depend on `seed`: a job that changes it cannot reuse them
-    bad = validate(load_config([*tiny(tmp_path, "run.name=job1"), f"run.upstream={up}", "seed=1"]))
+    bad = validate(load_config([*tiny(tmp_path, "run.name=job1"), f"run.upstream={up}", "seed=1",
+                                "stages=[train_policy]"]))
     with pytest.raises(ConfigError, match=r"stage 'collect_demos'.*seed: 0 -> 1"):
         adopt_upstream(bad, "train_policy")
     assert not (tmp_path / "job1" / "collect_demos").exists()
     # a stage the first one needs has not finished upstream
     with pytest.raises(FileNotFoundError, match=r"stage 'train_policy' has not finished"):
-        adopt_upstream(validate(load_config([*tiny(tmp_path, "run.name=job2"), f"run.upstream={up}"])), "evaluate")
+        adopt_upstream(validate(load_config([*tiny(tmp_path, "run.name=job2"), f"run.upstream={up}",
+                                             "stages=[evaluate]"])), "evaluate")
 
 
 def test_upstream_must_be_another_existing_run_directory(tmp_path):
@@ -100,6 +102,17 @@ def test_upstream_must_be_another_existing_run_directory(tmp_path):
     (tmp_path / "tiny").mkdir()
     with pytest.raises(ConfigError, match="run.upstream.*this run's own directory"):
         validate(load_config(tiny(tmp_path, f"run.upstream={tmp_path / 'tiny'}")))
+
+
+def test_upstream_with_every_stage_run_here_is_an_error_not_ignored(tmp_path):
+    up = _fake_upstream(validate(load_config(tiny(tmp_path, "run.name=base"))))
+    # the default stages start at collect_demos: there is nothing before it to copy
+    with pytest.raises(ConfigError, match=r"run.upstream.*nothing to supply.*'collect_demos'"):
+        validate(load_config(tiny(tmp_path, "run.name=job", f"run.upstream={up}")))
+    with pytest.raises(ConfigError, match=r"run.upstream.*nothing to supply"):
+        validate(load_config(tiny(tmp_path, "run.name=job", f"run.upstream={up}", "stages=[collect_demos,filter]")))
+    cfg = validate(load_config(tiny(tmp_path, "run.name=job", f"run.upstream={up}", "stages=[train_progress]")))
+    assert adopt_upstream(cfg, "train_progress") == ["collect_demos"]
 
 
 # ----------------------------------------------------------------------------- collation on fake jobs
