@@ -6,9 +6,12 @@ Adam step and a SoftUpdate. The two are measured interleaved in the same
 process, so the ratio is robust to machine load; the H=8 row uses [32, 8]
 slices (256 chunk starts, 8 heads each).
 
-    python benchmarks/bench_losses.py [--rounds 15] [--iters 20] [--threads 1]
+    python benchmarks/bench_losses.py [--rounds 15] [--iters 20] [--threads 1] [--profile]
 
-Ends with one JSON line: categorical_td3bc_over_torchrl_td3bc, update_ms_h8.
+``--profile`` adds a per-part breakdown of each categorical case (the loss terms' forwards, the
+bootstrap target alone, the backward, Adam, SoftUpdate). Ends with one JSON line:
+categorical_td3bc_over_torchrl_td3bc, h8_over_h1 (the H=8 update over the H=1 update at equal chunk
+starts), update_ms_h8, update_ms_h1, torchrl_td3bc_update_ms.
 """
 from __future__ import annotations
 
@@ -114,12 +117,34 @@ def per_update_ms(update, iters):
     return (time.perf_counter() - start) / iters * 1e3
 
 
-def main():
+def profile_parts(update: Updater, iters: int) -> dict[str, float]:
+    """Milliseconds per call of each part of one update (the forwards overlap: the critic term
+    includes its bootstrap target)."""
+    loss, data = update.loss, update.data
+
+    def backward():
+        out = loss(data)
+        (out["loss_actor"] + out["loss_qvalue"]).backward()
+
+    parts = {
+        "bootstrap target (no grad)": per_update_ms(lambda: loss.target_distribution(data), iters),
+        "critic term forward (with its target)": per_update_ms(lambda: loss.qvalue_loss(data), iters),
+        "actor term forward": per_update_ms(lambda: loss.actor_loss(data), iters),
+    }
+    forward = per_update_ms(lambda: loss(data), iters)
+    parts["backward (both terms)"] = per_update_ms(backward, iters) - forward
+    parts["Adam step"] = per_update_ms(update.optim.step, iters)
+    parts["SoftUpdate"] = per_update_ms(update.target.step, iters)
+    return parts
+
+
+def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--rounds", type=int, default=15)
     parser.add_argument("--iters", type=int, default=20)
     parser.add_argument("--threads", type=int, default=1)
-    args = parser.parse_args()
+    parser.add_argument("--profile", action="store_true", help="print a per-part breakdown of each categorical case")
+    args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     cases = {
@@ -141,13 +166,25 @@ def main():
     print(f"{'case':48s} {'ms/update':>10s} {'vs TD3BCLoss':>13s}")
     for name, value in median.items():
         print(f"{name:48s} {value:10.2f} {value / base:12.2f}x")
+    if args.profile:
+        for name, update in cases.items():
+            if not name.startswith("CategoricalTD3BCLoss"):
+                continue
+            parts = profile_parts(update, args.iters)
+            print(f"\n{name}: per part (ms; share of the measured update, {median[name]:.2f} ms)")
+            for part, ms in parts.items():
+                print(f"  {part:46s} {ms:8.2f} {ms / median[name]:7.0%}")
     ratio = median["CategoricalTD3BCLoss H=1"] / base
-    print(json.dumps({
+    h8 = median["CategoricalTD3BCLoss H=8, [32, 8] slices"]
+    headline = {
         "categorical_td3bc_over_torchrl_td3bc": round(ratio, 3),
+        "h8_over_h1": round(h8 / median["CategoricalTD3BCLoss H=1"], 3),
         "update_ms_h8": round(median["CategoricalTD3BCLoss H=8, [32, 8] slices"], 3),
         "update_ms_h1": round(median["CategoricalTD3BCLoss H=1"], 3),
         "torchrl_td3bc_update_ms": round(base, 3),
-    }))
+    }
+    print(json.dumps(headline))
+    return headline
 
 
 if __name__ == "__main__":

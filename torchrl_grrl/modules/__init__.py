@@ -10,6 +10,7 @@ from torchrl_grrl.modules.checkpoint import CheckpointError, load_checkpoint, sa
 from torchrl_grrl.modules.config import GRRLConfig
 from torchrl_grrl.modules.critic import ChunkCritic, ChunkCriticEnsemble
 from torchrl_grrl.modules.family import ChunkModelFamily, flow_policy
+from torchrl_grrl.modules.heads import full_chunk_head_only, only_full_chunk_head_requested
 from torchrl_grrl.modules.mlp_chunk import (MLPChunkActor, MLPChunkCritic, MLPChunkFlow, RegressionProgressModel,
                                             ScalarChunkCritic)
 from torchrl_grrl.modules.mlp_model import MLPChunkModel
@@ -44,6 +45,8 @@ __all__ = [
     "ScalarChunkCritic",
     "WordTokenizer",
     "flow_policy",
+    "full_chunk_head_only",
     "load_checkpoint",
+    "only_full_chunk_head_requested",
     "save_checkpoint",
 ]

@@ -15,6 +15,8 @@ import torch
 from torch import nn, Tensor
 from torchrl.modules import MLP
 
+from torchrl_grrl.modules.heads import only_full_chunk_head_requested
+
 __all__ = ["MLPChunkActor", "MLPChunkCritic", "MLPChunkFlow", "RegressionProgressModel", "ScalarChunkCritic"]
 
 
@@ -23,6 +25,9 @@ class MLPChunkCritic(nn.Module):
 
     Every head is the same MLP applied to ``[s, a_0..a_j, 0.., onehot(j)]``:
     later actions are zeroed, so head ``j`` cannot depend on them.
+    Each head is one MLP pass; inside
+    :func:`~torchrl_grrl.modules.full_chunk_head_only` only the last head is
+    computed and the output is ``[..., 1, num_atoms]``.
 
     Args:
         obs_dim (int): observation size.
@@ -78,6 +83,17 @@ class MLPChunkCritic(nn.Module):
                 f"MLPChunkCritic: chunk must be [..., {self.horizon}, {self.action_dim}], got {list(chunk.shape)}."
             )
         batch = torch.broadcast_shapes(observation.shape[:-1], chunk.shape[:-2])
+        if only_full_chunk_head_requested():
+            # the last head alone (its causal mask is all ones): one MLP pass instead of H
+            x = torch.cat(
+                [
+                    observation.expand(*batch, self.obs_dim),
+                    chunk.flatten(-2).expand(*batch, self.horizon * self.action_dim),
+                    self.head_code[-1].expand(*batch, self.horizon),
+                ],
+                -1,
+            )
+            return self.net(x).unsqueeze(-2)
         actions = (chunk.unsqueeze(-3) * self.causal).flatten(-2)  # [..., H, H*A]
         x = torch.cat(
             [

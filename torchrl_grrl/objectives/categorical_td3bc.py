@@ -24,6 +24,7 @@ from torchrl_grrl.objectives._utils import (
     reduce_ensemble,
     weighted_reduce,
 )
+from torchrl_grrl.modules.heads import full_chunk_head_only
 from torchrl_grrl.value import CategoricalSupport
 
 __all__ = ["CategoricalTD3BCLoss"]
@@ -541,16 +542,22 @@ class CategoricalTD3BCLoss(LossModule):
         td.set(key, chunk)
         return td
 
-    def _logits(self, td: TensorDictBase, params, horizon: int) -> torch.Tensor:
-        out = self._vmap_qvalue(td, params)
+    def _logits(self, td: TensorDictBase, params, horizon: int, last_only: bool = False) -> torch.Tensor:
+        """The ensemble's logits ``[E, *B, T, H, N]``; with ``last_only`` the critic may return 1 head."""
+        with full_chunk_head_only(last_only):
+            out = self._vmap_qvalue(td, params)
         logits = out.get(self.tensor_keys.value_logits, default=None)
         if logits is None:
             raise KeyError(
                 f"{type(self).__name__}: the qvalue_network did not write {self.tensor_keys.value_logits!r}; "
                 "match its out_keys or call loss.set_keys(value_logits=...)."
             )
-        check_trailing(logits, (horizon, self.support.num_atoms), type(self).__name__, "the critic logits")
+        self._check_heads(logits, horizon, last_only)
         return logits
+
+    def _check_heads(self, logits: torch.Tensor, horizon: int, last_only: bool) -> None:
+        heads = 1 if last_only and logits.ndim >= 2 and logits.shape[-2] == 1 else horizon
+        check_trailing(logits, (heads, self.support.num_atoms), type(self).__name__, "the critic logits")
 
     def _actor_chunk(self, td: TensorDictBase, params) -> TensorDictBase:
         with params.to_module(self.actor_network, preserve_module_state=False):
@@ -597,7 +604,8 @@ class CategoricalTD3BCLoss(LossModule):
             next_chunk = next_chunk.clamp(self.min_action, self.max_action)
         next_critic = self._critic_input(self._next_inputs(tensordict, self.qvalue_network.in_keys), next_chunk)
         critic_params = self.target_qvalue_network_params if self.delay_qvalue else self.qvalue_network_params
-        return self._logits(next_critic, critic_params, horizon)[..., -1, :].softmax(-1)
+        # only the full-chunk head is read: a critic may skip the others
+        return self._logits(next_critic, critic_params, horizon, last_only=True)[..., -1, :].softmax(-1)
 
     def _data_bootstrap(
         self, tensordict: TensorDictBase, chunk: torch.Tensor, valid: torch.Tensor, done: torch.Tensor
@@ -753,9 +761,9 @@ class CategoricalTD3BCLoss(LossModule):
         critic_in = self._critic_input(tensordict, policy_chunk)
         # The critic is frozen here; gradients flow only through the actor's chunk.
         params = self.qvalue_network_params.detach()[0]
-        with params.to_module(self.qvalue_network, preserve_module_state=False):
+        with params.to_module(self.qvalue_network, preserve_module_state=False), full_chunk_head_only():
             logits = self.qvalue_network(critic_in).get(self.tensor_keys.value_logits)
-        check_trailing(logits, (chunk.shape[-2], self.support.num_atoms), type(self).__name__, "the critic logits")
+        self._check_heads(logits, chunk.shape[-2], last_only=True)
         value = self.support.mean(logits[..., -1, :])  # [*B, T]
         if self.action_scale.dim() and self.action_scale.shape[-1] != chunk.shape[-1]:
             raise ValueError(

@@ -10,6 +10,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import _vmap_func
 
+from torchrl_grrl.modules.heads import full_chunk_head_only
 from torchrl_grrl.objectives._utils import (
     check_choice,
     check_reduction,
@@ -179,12 +180,16 @@ class NoiseDistillationLoss(LossModule):
     def _target_probs(self, inputs: TensorDictBase, horizon: int) -> torch.Tensor:
         owner = type(self).__name__
         key = self.tensor_keys.value_logits
+        # only the full-chunk head is read: a critic may return just that one (full_chunk_head_only)
+        with full_chunk_head_only():
+            if self.qvalue_params is None:
+                logits = get_entry(self.qvalue_network(inputs), key, owner, "the action critic must write it")
+            else:
+                logits = get_entry(self._vmap_qvalue(inputs, self.qvalue_params.detach()), key, owner)
+        heads = 1 if logits.ndim >= 2 and logits.shape[-2] == 1 else horizon
+        check_trailing(logits, (heads, self.support.num_atoms), owner, "the action-critic logits")
         if self.qvalue_params is None:
-            logits = get_entry(self.qvalue_network(inputs), key, owner, "the action critic must write it")
-            check_trailing(logits, (horizon, self.support.num_atoms), owner, "the action-critic logits")
             return logits[..., -1, :].softmax(-1)
-        logits = get_entry(self._vmap_qvalue(inputs, self.qvalue_params.detach()), key, owner)
-        check_trailing(logits, (horizon, self.support.num_atoms), owner, "the action-critic logits")
         probs = logits[..., -1, :].softmax(-1)  # [E, *B, N]
         return reduce_ensemble(self.support, probs, self.target_ensemble)
 
