@@ -15,10 +15,14 @@ trained policy emits), in two regimes:
   per-dimension problems goes through the active-set solver.
 
 Headline (last line, JSON): ``solve_over_policy_call`` and
-``solve_us_per_chunk`` for the inactive regime at batch 64; every batch size
-and the active regime are in the same JSON object.
+``solve_us_per_chunk`` for the inactive regime at batch 64,
+``active_solve_over_policy_call`` (and its ``active_constrained_fraction``) for
+the active one; every batch size and regime are in the same JSON object.
 
-Usage: ``python benchmarks/bench_trajopt.py [--repeats 30] [--batches 1 16 64 256]``
+``--profile`` adds, at the headline batch and for both regimes, the operators the solve spends its
+time in (PyTorch profiler, self CPU time) and how many it dispatches per solve.
+
+Usage: ``python benchmarks/bench_trajopt.py [--repeats 30] [--batches 1 16 64 256] [--profile]``
 """
 from __future__ import annotations
 
@@ -60,11 +64,30 @@ def smooth_chunks(batch: int, amplitude: float, generator: torch.Generator):
     return chunk, hist
 
 
-def main():
+def profile_solve(opt, chunk, hist, repeats: int, top: int = 10) -> None:
+    """Print the operators one solve spends its time in and how many it dispatches."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(repeats):
+            opt(chunk, hist)
+    events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+    total = sum(e.self_cpu_time_total for e in events)
+    # views (as_strided, view, select, ...) cost almost nothing each; count the rest as dispatched work
+    calls = sum(e.count for e in events if e.self_cpu_time_total / max(e.count, 1) > 1.0)
+    print(f"  {total / repeats:8.0f} us of operator time per solve, {calls / repeats:.0f} operator calls "
+          f"of > 1 us each; top operators:")
+    for e in events[:top]:
+        print(f"    {e.key:36s} {e.self_cpu_time_total / repeats:8.0f} us {e.self_cpu_time_total / total:6.1%} "
+              f"{e.count / repeats:6.1f} calls")
+
+
+def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64, 256])
-    args = parser.parse_args()
+    parser.add_argument("--profile", action="store_true", help="where the solve's time goes, at the headline batch")
+    args = parser.parse_args(argv)
     if HEADLINE_BATCH not in args.batches:
         args.batches.append(HEADLINE_BATCH)
     torch.set_num_threads(1)
@@ -106,9 +129,17 @@ def main():
                     for r in ("inactive", "active")
                 )
             )
+            if args.profile and batch == HEADLINE_BATCH:
+                for regime, amplitude in (("inactive", 0.6), ("active", 1.0)):
+                    chunk, hist = smooth_chunks(batch, amplitude, gen)
+                    print(f"profile, batch {batch}, {regime} regime:")
+                    profile_solve(opt, chunk, hist, args.repeats)
     head = rows[HEADLINE_BATCH]["inactive"]
-    print(json.dumps({
+    active = rows[HEADLINE_BATCH]["active"]
+    headline = {
         "solve_over_policy_call": round(head["solve_over_policy_call"], 4),
+        "active_solve_over_policy_call": round(active["solve_over_policy_call"], 4),
+        "active_constrained_fraction": round(active["constrained_fraction"], 4),
         "solve_us_per_chunk": round(head["solve_us_per_chunk"], 2),
         "headline_batch": HEADLINE_BATCH,
         "horizon": H,
@@ -124,7 +155,9 @@ def main():
             }
             for b, r in rows.items()
         },
-    }))
+    }
+    print(json.dumps(headline))
+    return headline
 
 
 if __name__ == "__main__":

@@ -1,0 +1,25 @@
+"""benchmarks/bench_trajopt.py: both regimes run, --profile lists the operators, one JSON line."""
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+import bench_trajopt  # noqa: E402
+
+
+def test_the_json_line_holds_both_regimes_headlines_and_profile_lists_operators(capsys):
+    threads = torch.get_num_threads()
+    try:
+        out = bench_trajopt.main(["--repeats", "1", "--batches", "8", "--profile"])
+    finally:
+        torch.set_num_threads(threads)  # the benchmark pins its own thread count
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert json.loads(lines[-1]) == out
+    head = out["by_batch"][str(bench_trajopt.HEADLINE_BATCH)]  # the headline batch is always measured
+    assert out["active_solve_over_policy_call"] == pytest.approx(head["active_solve_over_policy_call"], abs=1e-4)
+    assert out["solve_over_policy_call"] == pytest.approx(head["inactive_solve_over_policy_call"], abs=1e-4)
+    assert 0.1 < out["active_constrained_fraction"] < 0.6 and head["inactive_constrained_fraction"] == 0
+    assert sum("operator calls" in line for line in lines) == 2  # one profile per regime
