@@ -13,9 +13,10 @@
    the ratio of their sampling times (goal <= 1.5).
 
 Ends with one JSON line holding ``dual_over_single_sample`` and
-``progress_transitions_per_s``.
+``progress_transitions_per_s``. ``--profile`` adds where each sampling call
+spends its time (the functions with the most cumulative time, from cProfile).
 
-    python benchmarks/bench_replay.py [--steps 100000] [--reps 200]
+    python benchmarks/bench_replay.py [--steps 100000] [--reps 200] [--profile]
 """
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ import argparse
 import json
 import tempfile
 import time
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
@@ -80,7 +82,32 @@ def interleaved_medians(fn_a, fn_b, reps):
     return float(torch.tensor(ta).median()), float(torch.tensor(tb).median())
 
 
-def main():
+def profile_calls(name: str, fn, reps: int, top: int = 12) -> None:
+    """Print the functions ``fn`` spends the most cumulative time in, per call."""
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    prof.enable()
+    for _ in range(reps):
+        fn()
+    prof.disable()
+    stats = pstats.Stats(prof)
+    total = stats.total_tt
+    rows = sorted(stats.stats.items(), key=lambda kv: kv[1][3], reverse=True)
+    print(f"profile, {name}: {total / reps * 1e3:.2f} ms of Python time per call; by cumulative time:")
+    shown = 0
+    for (path, line, func), (_, ncalls, _, cum, _) in rows:
+        if func in ("<lambda>", "profile_calls") or path == "~":
+            continue
+        where = f"{Path(path).parent.name}/{Path(path).name}:{line}"
+        print(f"  {cum / reps * 1e3:7.3f} ms {ncalls / reps:6.1f} calls  {func} ({where})")
+        shown += 1
+        if shown == top:
+            break
+
+
+def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=100_000, help="transitions in the scored dataset")
     p.add_argument("--traj-len", type=int, default=200, help="steps per trajectory")
@@ -94,7 +121,8 @@ def main():
     p.add_argument("--slice-len", type=int, default=17, help="steps per slice (chunk + 1)")
     p.add_argument("--reps", type=int, default=100, help="samples per timing round")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
-    args = p.parse_args()
+    p.add_argument("--profile", action="store_true", help="where each sampling call spends its time (cProfile)")
+    args = p.parse_args(argv)
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
     H = args.chunk
@@ -159,14 +187,19 @@ def main():
     ratio = t_dual / t_single
     print(f"replay sampling ({args.slices} slices x {args.slice_len} steps, chunk {H}, {len(single)} transitions): "
           f"single {t_single * 1e3:.2f} ms, dual {t_dual * 1e3:.2f} ms, dual / single = {ratio:.2f} (goal <= 1.5)")
-    print(json.dumps({
+    if args.profile:
+        profile_calls("single buffer + transforms", lambda: prepare(single.sample()), args.reps)
+        profile_calls("DualReplayBuffer.sample", lambda: dual.sample(args.slices), args.reps)
+    headline = {
         "dual_over_single_sample": round(ratio, 3),
         "progress_transitions_per_s": round(progress_tps, 1),
         "progress_scorer_over_bare_forward": round(progress_tps / forward_tps, 3),
         "single_sample_ms": round(t_single * 1e3, 3),
         "dual_sample_ms": round(t_dual * 1e3, 3),
         "dataset_transitions": n,
-    }))
+    }
+    print(json.dumps(headline))
+    return headline
 
 
 if __name__ == "__main__":
