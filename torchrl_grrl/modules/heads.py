@@ -1,8 +1,10 @@
 """A hint to chunk critics that only their full-chunk head will be read.
 
 A Q-chunking critic writes one head per chunk prefix, ``[..., H, num_atoms]``,
-but several readers use only the last one, ``H - 1``: the TD3 bootstrap at the
-next state, the actor term, the progress score, the noise critic's target. A
+but several readers use only the last one, ``H - 1``: the actor bootstrap at
+the next state and the actor term of
+:class:`~torchrl_grrl.objectives.CategoricalTD3BCLoss`, the target of
+:class:`~torchrl_grrl.objectives.NoiseDistillationLoss`. A
 critic whose heads cost one forward pass each (e.g.
 :class:`~torchrl_grrl.modules.MLPChunkCritic`) can then skip the other
 ``H - 1``. Inside :func:`full_chunk_head_only` such a critic *may* return

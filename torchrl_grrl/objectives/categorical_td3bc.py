@@ -134,7 +134,11 @@ class CategoricalTD3BCLoss(LossModule):
     A flat batch ``[B]`` of independent transitions is valid with ``H = 1``
     and ``bootstrap="actor"``.
     The bootstrap value of every next state is computed once per slice step
-    and shared by all the chunks and heads that need it.
+    and shared by all the chunks and heads that need it. The actor bootstrap
+    and the actor term read only the full-chunk head and ask the critic for it
+    alone (:func:`~torchrl_grrl.modules.full_chunk_head_only`): a critic that
+    pays one pass per head, such as
+    :class:`~torchrl_grrl.modules.MLPChunkCritic`, then runs one.
 
     Args:
         actor_network (TensorDictModule): reads observations, writes the chunk
