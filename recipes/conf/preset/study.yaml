@@ -19,6 +19,7 @@
 # its final evaluation 413 s, the report with its videos 41 s. In all 126 min of stage time: the three parts
 # above fit 90 min each. Rerun 2026-12-18 with goal features (docs/reports/study, demos adopted from the run above):
 # part 1 without collect_demos 20.8 min, part 2 81.5 min (beside another job for its first 40 min), part 3 28.1 min.
+# Rerun 2026-12-18 (session 16, ρ read given success, docs/reports/study): parts 20.3, 80.3 and 40.3 min.
 preset_name: study      # names the run directory (runs/study)
 
 task:                   # jittered shoe pose and lace (5% crossed ends, ~6% shoes that need moving): at difficulty 0
@@ -34,11 +35,10 @@ train_progress:         # twice quick's Monte-Carlo critic (the error curve was 
   heldout_demos: 15
 
 filter:
-  # printed and reported either way. With ρ read as the distribution's mean the check failed on the study's
-  # demos (held-out MAE 0.053-0.068; 0.083 with fewer, longer failed demos: their retries pull the value down); read given success
-  # (train_progress.reading, the default since 2026-12-18) it passed on a study demo set (0.033,
-  # docs/calibration-2026-12.md, session 15). Still waived until a study run passes it with these defaults.
-  require_progress_check: false
+  # the progress check gates the filter (the default). Read as the distribution's mean ρ missed it on the study's
+  # demos (held-out MAE 0.053-0.068); read given success (train_progress.reading, the default since 2026-12-18)
+  # it passed on them: 0.034 (docs/reports/study, 2026-12-18, session 16). The preset waived the check until then.
+  require_progress_check: true
 
 train_policy:
   seeds: [0, 1, 2]      # training seeds per offline row (>= 3): per-seed rates and the bootstrap over seeds
