@@ -4,18 +4,13 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 import bench_losses  # noqa: E402
 
 
 def test_the_json_line_holds_the_headline_ratios_and_profile_lists_the_parts(capsys):
-    threads = torch.get_num_threads()
-    try:
-        out = bench_losses.main(["--rounds", "1", "--iters", "1", "--profile"])
-    finally:
-        torch.set_num_threads(threads)  # the benchmark pins its own thread count
+    out = bench_losses.main(["--rounds", "1", "--iters", "1", "--profile"])  # conftest gives the thread count back
     lines = capsys.readouterr().out.strip().splitlines()
     assert json.loads(lines[-1]) == out
     assert out["h8_over_h1"] == pytest.approx(out["update_ms_h8"] / out["update_ms_h1"], rel=1e-2)

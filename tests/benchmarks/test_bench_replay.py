@@ -4,19 +4,14 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 import bench_replay  # noqa: E402
 
 
 def test_the_json_line_holds_the_ratios_and_profile_shows_both_sampling_paths(capsys):
-    threads = torch.get_num_threads()
-    try:
-        out = bench_replay.main(["--steps", "400", "--traj-len", "50", "--replay-steps", "800", "--slices", "8",
-                                 "--reps", "3", "--block", "256", "--hidden", "16", "--profile"])
-    finally:
-        torch.set_num_threads(threads)  # the benchmark pins its own thread count
+    out = bench_replay.main(["--steps", "400", "--traj-len", "50", "--replay-steps", "800", "--slices", "8",
+                             "--reps", "3", "--block", "256", "--hidden", "16", "--profile"])
     lines = capsys.readouterr().out.strip().splitlines()
     assert json.loads(lines[-1]) == out
     assert out["dual_over_single_sample"] == pytest.approx(out["dual_sample_ms"] / out["single_sample_ms"], rel=1e-2)

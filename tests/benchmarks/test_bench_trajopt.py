@@ -4,18 +4,13 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 import bench_trajopt  # noqa: E402
 
 
 def test_the_json_line_holds_both_regimes_headlines_and_profile_lists_operators(capsys):
-    threads = torch.get_num_threads()
-    try:
-        out = bench_trajopt.main(["--repeats", "1", "--batches", "8", "--profile"])
-    finally:
-        torch.set_num_threads(threads)  # the benchmark pins its own thread count
+    out = bench_trajopt.main(["--repeats", "1", "--batches", "8", "--profile"])  # conftest gives the thread count back
     lines = capsys.readouterr().out.strip().splitlines()
     assert json.loads(lines[-1]) == out
     head = out["by_batch"][str(bench_trajopt.HEADLINE_BATCH)]  # the headline batch is always measured
