@@ -2,7 +2,8 @@
 
 Same hidden layers (256-256 ReLU MLPs, tanh-squashed actor), batch 256, 17-d observations, 6-d actions;
 an update is the loss forward, one backward through actor + critic terms, an
-Adam step and a SoftUpdate. The two are measured interleaved in the same
+Adam step and a SoftUpdate. Both chunk critics are timed: :class:`MLPChunkCritic` (one MLP pass per
+head) and :class:`MaskedChunkCritic` (every head in one masked pass; at H=1 a plain MLP). The two are measured interleaved in the same
 process, so the ratio is robust to machine load; the H=8 row uses [32, 8]
 slices (256 chunk starts, 8 heads each).
 
@@ -11,7 +12,8 @@ slices (256 chunk starts, 8 heads each).
 ``--profile`` adds a per-part breakdown of each categorical case (the loss terms' forwards, the
 bootstrap target alone, the backward, Adam, SoftUpdate). Ends with one JSON line:
 categorical_td3bc_over_torchrl_td3bc, h8_over_h1 (the H=8 update over the H=1 update at equal chunk
-starts), update_ms_h8, update_ms_h1, torchrl_td3bc_update_ms.
+starts, per-head critic), h8_over_h1_masked (the same with the masked critic), update_ms_h8, update_ms_h1,
+update_ms_h8_masked, torchrl_td3bc_update_ms.
 """
 from __future__ import annotations
 
@@ -32,7 +34,7 @@ from torchrl.envs.transforms import ActionChunkTransform
 from torchrl.modules import MLP, Actor, ValueOperator
 from torchrl.objectives import SoftUpdate, TD3BCLoss
 
-from torchrl_grrl.modules.mlp_chunk import MLPChunkActor, MLPChunkCritic
+from torchrl_grrl.modules.mlp_chunk import MaskedChunkCritic, MLPChunkActor, MLPChunkCritic
 from torchrl_grrl.objectives import CategoricalTD3BCLoss
 
 OBS, ACT, BATCH, HIDDEN = 17, 6, 256, (256, 256)
@@ -69,10 +71,10 @@ def torchrl_td3bc():
     return loss, data
 
 
-def categorical(horizon: int, slices: int, steps: int, check_inputs: bool = True):
+def categorical(horizon: int, slices: int, steps: int, check_inputs: bool = True, critic_cls=MLPChunkCritic):
     actor = TensorDictModule(MLPChunkActor(OBS, ACT, horizon, hidden=HIDDEN), ["observation"], [("vla_action", "chunk")])
     critic = TensorDictModule(
-        MLPChunkCritic(OBS, ACT, horizon, num_atoms=51, hidden=HIDDEN),
+        critic_cls(OBS, ACT, horizon, num_atoms=51, hidden=HIDDEN),
         ["observation", ("vla_action", "chunk")],
         ["state_action_value_logits"],
     )
@@ -152,6 +154,9 @@ def main(argv=None) -> dict:
         "CategoricalTD3BCLoss H=1": Updater(*categorical(1, BATCH, 1)),
         "CategoricalTD3BCLoss H=1, check_inputs=False": Updater(*categorical(1, BATCH, 1, check_inputs=False)),
         "CategoricalTD3BCLoss H=8, [32, 8] slices": Updater(*categorical(8, 32, 8)),
+        "CategoricalTD3BCLoss H=1, masked critic": Updater(*categorical(1, BATCH, 1, critic_cls=MaskedChunkCritic)),
+        "CategoricalTD3BCLoss H=8, [32, 8] slices, masked critic": Updater(
+            *categorical(8, 32, 8, critic_cls=MaskedChunkCritic)),
     }
     times = {name: [] for name in cases}
     for update in cases.values():
@@ -179,8 +184,11 @@ def main(argv=None) -> dict:
     headline = {
         "categorical_td3bc_over_torchrl_td3bc": round(ratio, 3),
         "h8_over_h1": round(h8 / median["CategoricalTD3BCLoss H=1"], 3),
+        "h8_over_h1_masked": round(median["CategoricalTD3BCLoss H=8, [32, 8] slices, masked critic"]
+                                   / median["CategoricalTD3BCLoss H=1, masked critic"], 3),
         "update_ms_h8": round(median["CategoricalTD3BCLoss H=8, [32, 8] slices"], 3),
         "update_ms_h1": round(median["CategoricalTD3BCLoss H=1"], 3),
+        "update_ms_h8_masked": round(median["CategoricalTD3BCLoss H=8, [32, 8] slices, masked critic"], 3),
         "torchrl_td3bc_update_ms": round(base, 3),
     }
     print(json.dumps(headline))

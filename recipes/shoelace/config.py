@@ -186,6 +186,7 @@ class MLPModelSchema:
     egocentric_readers: str = choice("policy", ("all", "policy"))
     goal_features: bool = True
     critic_init_value: Optional[float] = num(0.0, 0.0, 1.0)
+    critic_arch: str = choice("per_head", ("per_head", "masked"))
 
 
 @dataclass

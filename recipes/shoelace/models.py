@@ -29,7 +29,8 @@ def build_model(cfg, *, state_dim: int, privileged_dim: int, action_dim: int, ca
                              command_features=m.get("command_features", True),
                              egocentric=EGOCENTRIC_POINTS if m.get("egocentric", False) else ((), ()),
                              egocentric_readers=m.get("egocentric_readers", "all"),
-                             goal_points=GOAL_POINTS if m.get("goal_features", False) else ())
+                             goal_points=GOAL_POINTS if m.get("goal_features", False) else (),
+                             critic_arch=m.get("critic_arch", "per_head"))
     config = GRRLConfig(state_dim=state_dim, action_dim=action_dim, chunk_len=cfg.chunk_len,
                         cameras=tuple(cameras), image_size=tuple(image_size), d_model=m.d_model,
                         num_heads=m.num_heads, backbone_layers=m.backbone_layers, mlp_ratio=m.mlp_ratio,

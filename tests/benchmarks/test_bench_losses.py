@@ -18,4 +18,5 @@ def test_the_json_line_holds_the_headline_ratios_and_profile_lists_the_parts(cap
         out["update_ms_h1"] / out["torchrl_td3bc_update_ms"], rel=1e-2)
     text = "\n".join(lines)
     for part in ("bootstrap target", "critic term forward", "actor term forward", "backward", "Adam step", "SoftUpdate"):
-        assert text.count(part) == 3, part  # once per categorical case
+        assert text.count(part) == 5, part  # once per categorical case
+    assert out["update_ms_h8_masked"] > 0 and out["h8_over_h1_masked"] > 0

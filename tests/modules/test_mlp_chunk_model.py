@@ -269,3 +269,24 @@ def test_the_tagged_checkpoint_round_trips_and_a_wrong_family_is_refused(tmp_pat
         GRRLModel.load(path)
     with pytest.raises(CheckpointError, match="chunk_len: expected 8, checkpoint has 4"):
         load_checkpoint(path, expected_config={"chunk_len": 8})
+
+
+def test_the_masked_critic_arch_builds_one_pass_critics_that_reload_and_old_checkpoints_still_match(tmp_path):
+    from torchrl_grrl.modules import MaskedChunkCritic, MLPChunkCritic
+
+    torch.manual_seed(0)
+    kw = dict(state_dim=5, privileged_dim=2, action_dim=3, chunk_len=4, hidden=(16,), relative_pairs=[(0, 2)])
+    model = MLPChunkModel(**kw, critic_arch="masked")
+    assert all(isinstance(c.critic, MaskedChunkCritic) for c in model.critics)
+    again = load_checkpoint(model.save(tmp_path / "masked.pt"))
+    assert all(isinstance(c.critic, MaskedChunkCritic) for c in again.critics)
+    with pytest.raises(CheckpointError, match="critic_arch: expected 'per_head', checkpoint has 'masked'"):
+        load_checkpoint(tmp_path / "masked.pt", expected_config=MLPChunkModel(**kw).kwargs)
+    # a checkpoint saved before the option existed was a per-head one: it matches the default
+    default = MLPChunkModel(**kw)
+    assert all(isinstance(c.critic, MLPChunkCritic) for c in default.critics)
+    saved_before = {k: v for k, v in default.kwargs.items() if k != "critic_arch"}
+    assert MLPChunkModel.checkpoint_diff(default.kwargs, saved_before) == {}
+    assert MLPChunkModel.checkpoint_diff(model.kwargs, saved_before) == {"critic_arch": ("masked", "per_head")}
+    with pytest.raises(ValueError, match="critic_arch must be one of"):
+        MLPChunkModel(**kw, critic_arch="transformer")

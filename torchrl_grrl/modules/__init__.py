@@ -11,8 +11,8 @@ from torchrl_grrl.modules.config import GRRLConfig
 from torchrl_grrl.modules.critic import ChunkCritic, ChunkCriticEnsemble
 from torchrl_grrl.modules.family import ChunkModelFamily, flow_policy
 from torchrl_grrl.modules.heads import full_chunk_head_only, only_full_chunk_head_requested
-from torchrl_grrl.modules.mlp_chunk import (MLPChunkActor, MLPChunkCritic, MLPChunkFlow, RegressionProgressModel,
-                                            ScalarChunkCritic)
+from torchrl_grrl.modules.mlp_chunk import (MaskedChunkCritic, MLPChunkActor, MLPChunkCritic, MLPChunkFlow,
+                                            RegressionProgressModel, ScalarChunkCritic)
 from torchrl_grrl.modules.mlp_model import MLPChunkModel
 from torchrl_grrl.modules.model import GRRLModel
 from torchrl_grrl.modules.noise import NoiseCritic, NoisePredictor
@@ -33,6 +33,7 @@ __all__ = [
     "FlowActionExpert",
     "GRRLConfig",
     "GRRLModel",
+    "MaskedChunkCritic",
     "MLPChunkActor",
     "MLPChunkCritic",
     "MLPChunkFlow",

@@ -17,7 +17,8 @@ from torchrl.modules import MLP
 
 from torchrl_grrl.modules.heads import only_full_chunk_head_requested
 
-__all__ = ["MLPChunkActor", "MLPChunkCritic", "MLPChunkFlow", "RegressionProgressModel", "ScalarChunkCritic"]
+__all__ = ["MaskedChunkCritic", "MLPChunkActor", "MLPChunkCritic", "MLPChunkFlow", "RegressionProgressModel",
+           "ScalarChunkCritic"]
 
 
 class MLPChunkCritic(nn.Module):
@@ -104,6 +105,117 @@ class MLPChunkCritic(nn.Module):
             -1,
         )
         return self.net(x)
+
+
+class MaskedChunkCritic(nn.Module):
+    """Causal chunk critic in one pass: head ``j`` reads the state and actions ``0..j`` only.
+
+    The same causal structure as :class:`MLPChunkCritic`, but every head comes
+    out of one MLP pass instead of one pass each: a masked MLP in the manner of
+    MADE (Germain et al., 2015, "Masked Autoencoder for Distribution
+    Estimation"). Every hidden unit has a *degree* ``d`` in ``0..H-1`` (the
+    units of a layer in ``H`` contiguous, equal blocks); a unit of degree ``d``
+    is connected to the observation, to the actions ``0..d`` and to the units of
+    the layer below of degree ``<= d``, and head ``j``'s logits to the last
+    layer's units of degree ``<= j``. So head ``j`` depends on actions ``0..j``
+    only, exactly, and the full-chunk head reads every unit. Inside
+    :func:`~torchrl_grrl.modules.full_chunk_head_only` only that head's output
+    rows are computed (``[..., 1, num_atoms]``).
+
+    A pass costs about one :class:`MLPChunkCritic` head plus the wider output
+    layer (``H * num_atoms`` logits), so an ``H``-head update costs little more
+    than a one-head one; in exchange head ``j`` has ``(j + 1) / H`` of each
+    hidden layer (the early heads are the smaller networks).
+
+    Args:
+        obs_dim (int): observation size.
+        action_dim (int): per-step action size.
+        horizon (int): chunk length ``H``.
+
+    Keyword Args:
+        num_atoms (int): logits per head. Defaults to 51.
+        hidden (sequence of int): hidden sizes, each at least ``H``. Defaults to ``(256, 256)``.
+        activation (type): activation class. Defaults to ``nn.ReLU``.
+        init_value (float, optional): start every head's distribution near this
+            value of the ``[0, 1]`` support (see
+            :meth:`~torchrl_grrl.value.CategoricalSupport.init_head`). Defaults to
+            ``None`` (PyTorch's default init).
+
+    Examples:
+        >>> import torch
+        >>> critic = MaskedChunkCritic(5, 2, 4, num_atoms=11, hidden=(16,))
+        >>> obs, chunk = torch.randn(3, 5), torch.randn(3, 4, 2)
+        >>> critic(obs, chunk).shape
+        torch.Size([3, 4, 11])
+        >>> later = chunk.clone()
+        >>> later[:, 2:] = 0.0  # actions 2 and 3 change: heads 0 and 1 do not
+        >>> torch.equal(critic(obs, chunk)[:, :2], critic(obs, later)[:, :2])
+        True
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        horizon: int,
+        *,
+        num_atoms: int = 51,
+        hidden: Sequence[int] = (256, 256),
+        activation: type[nn.Module] = nn.ReLU,
+        init_value: float | None = None,
+    ) -> None:
+        super().__init__()
+        hidden = [int(h) for h in hidden]
+        if not hidden or min(hidden) < horizon:
+            raise ValueError(
+                f"MaskedChunkCritic: every hidden layer needs at least horizon={horizon} units (one per degree), "
+                f"got hidden={hidden}."
+            )
+        self.obs_dim, self.action_dim, self.horizon, self.num_atoms = obs_dim, action_dim, horizon, num_atoms
+        sizes = [obs_dim + horizon * action_dim, *hidden]
+        self.layers = nn.ModuleList(nn.Linear(i, o) for i, o in zip(sizes[:-1], sizes[1:]))
+        self.out = nn.Linear(hidden[-1], horizon * num_atoms)
+        self.activation = activation()
+        # degrees: the observation 0, action i i; the units of a layer in H contiguous blocks
+        degree = torch.cat([torch.zeros(obs_dim, dtype=torch.long),
+                            torch.arange(horizon).repeat_interleave(action_dim)])
+        for k, n in enumerate(hidden):
+            unit = torch.arange(n) * horizon // n
+            self.register_buffer(f"mask_{k}", (degree[None, :] <= unit[:, None]).float(), persistent=False)
+            degree = unit
+        head = torch.arange(horizon).repeat_interleave(num_atoms)
+        self.register_buffer("mask_out", (degree[None, :] <= head[:, None]).float(), persistent=False)
+        if init_value is not None:
+            from torchrl_grrl.value import CategoricalSupport
+
+            support = CategoricalSupport(num_atoms=num_atoms)
+            with torch.no_grad():
+                for j in range(horizon):  # each head's block as its own logits layer
+                    block = nn.Linear(hidden[-1], num_atoms)
+                    rows = slice(j * num_atoms, (j + 1) * num_atoms)
+                    block.weight.copy_(self.out.weight[rows])
+                    support.init_head(block, init_value)
+                    self.out.weight[rows] = block.weight
+                    self.out.bias[rows] = block.bias
+
+    def forward(self, observation: Tensor, chunk: Tensor) -> Tensor:
+        if chunk.shape[-2:] != (self.horizon, self.action_dim):
+            raise ValueError(
+                f"MaskedChunkCritic: chunk must be [..., {self.horizon}, {self.action_dim}], got {list(chunk.shape)}."
+            )
+        batch = torch.broadcast_shapes(observation.shape[:-1], chunk.shape[:-2])
+        x = torch.cat([observation.expand(*batch, self.obs_dim),
+                       chunk.flatten(-2).expand(*batch, self.horizon * self.action_dim)], -1)
+        masked = self.horizon > 1  # one head: every mask is all ones (a plain MLP)
+        for k, layer in enumerate(self.layers):
+            weight = layer.weight * getattr(self, f"mask_{k}") if masked else layer.weight
+            x = self.activation(nn.functional.linear(x, weight, layer.bias))
+        if only_full_chunk_head_requested() or not masked:
+            # the full-chunk head reads every unit (its mask rows are all ones): compute its rows alone
+            last = slice((self.horizon - 1) * self.num_atoms, None)
+            return nn.functional.linear(x, self.out.weight[last], self.out.bias[last]).unsqueeze(-2)
+        logits = nn.functional.linear(x, self.out.weight * self.mask_out, self.out.bias)
+        return logits.unflatten(-1, (self.horizon, self.num_atoms))
 
 
 class MLPChunkActor(nn.Module):

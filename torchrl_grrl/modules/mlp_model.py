@@ -24,14 +24,17 @@ from torch import nn, Tensor
 from torchrl.modules import MLP
 
 from torchrl_grrl.data.actions import episode_chunks, RelativeActions
-from torchrl_grrl.modules.mlp_chunk import (MLPChunkActor, MLPChunkCritic, MLPChunkFlow, RegressionProgressModel,
-                                            ScalarChunkCritic)
+from torchrl_grrl.modules.mlp_chunk import (MaskedChunkCritic, MLPChunkActor, MLPChunkCritic, MLPChunkFlow,
+                                            RegressionProgressModel, ScalarChunkCritic)
 from torchrl_grrl.modules.normalizer import Normalizer
 
-__all__ = ["MLPChunkModel", "OBS_KEYS", "CHUNK", "NORM_CHUNK", "EGOCENTRIC_READERS"]
+__all__ = ["MLPChunkModel", "OBS_KEYS", "CHUNK", "NORM_CHUNK", "EGOCENTRIC_READERS", "CRITIC_ARCHS"]
 
 #: which networks read the egocentric features (``MLPChunkModel(egocentric_readers=...)``)
 EGOCENTRIC_READERS = ("all", "policy")
+#: chunk-critic networks: one MLP pass per head (:class:`MLPChunkCritic`) or all heads in one masked pass
+#: (:class:`MaskedChunkCritic`)
+CRITIC_ARCHS = {"per_head": MLPChunkCritic, "masked": MaskedChunkCritic}
 
 #: what every network of the family reads
 OBS_KEYS = [("observation", "state"), ("observation", "privileged"), ("observation", "last_action")]
@@ -140,7 +143,7 @@ class _Flow(nn.Module):
 
 
 class _Critic(nn.Module):
-    def __init__(self, obs: _Obs, critic: MLPChunkCritic, chunk_norm: _ChunkNorm):
+    def __init__(self, obs: _Obs, critic: MLPChunkCritic | MaskedChunkCritic, chunk_norm: _ChunkNorm):
         super().__init__()
         self.obs, self.critic, self.chunk_norm = obs, critic, chunk_norm
 
@@ -236,6 +239,9 @@ class MLPChunkModel(nn.Module):
             the instructed target), supplied by the robot: the networks also read every chosen point
             minus every egocentric anchor and the difference of every pair of chosen points (read by
             the same networks as the egocentric features); empty (default): none.
+        critic_arch (str): the chunk critics' network: ``"per_head"`` (default,
+            :class:`~torchrl_grrl.modules.MLPChunkCritic`, one MLP pass per head) or ``"masked"``
+            (:class:`~torchrl_grrl.modules.MaskedChunkCritic`, every head in one masked pass).
         egocentric_readers (str): which networks read those features: ``"all"`` (default) or
             ``"policy"`` (the flow policy and the noise predictor, the networks that act; the critics,
             the TD3+BC actor, the noise critic and the progress baselines read the rest of the vector,
@@ -252,6 +258,8 @@ class MLPChunkModel(nn.Module):
     """
 
     checkpoint_tag = "torchrl_grrl.MLPChunkModel"
+    #: keyword arguments added after checkpoints were saved, at the value such checkpoints were made with
+    _ADDED_KWARGS = {"critic_arch": "per_head"}
     #: the networks read no instruction (one task per model)
     reads_instruction = False
 
@@ -260,8 +268,10 @@ class MLPChunkModel(nn.Module):
                  noise_bound: float | None = None, actor_scale: float = 3.0, relative_pairs=(),
                  relative_to: str = "command", critic_init_value: float | None = None,
                  command_features: bool = True, egocentric=((), ()), egocentric_readers: str = "all",
-                 goal_points=()):
+                 goal_points=(), critic_arch: str = "per_head"):
         super().__init__()
+        if critic_arch not in CRITIC_ARCHS:
+            raise ValueError(f"critic_arch must be one of {tuple(CRITIC_ARCHS)}, got {critic_arch!r}.")
         if egocentric_readers not in EGOCENTRIC_READERS:
             raise ValueError(f"egocentric_readers must be one of {EGOCENTRIC_READERS}, got {egocentric_readers!r}.")
         self.kwargs = dict(state_dim=state_dim, privileged_dim=privileged_dim, action_dim=action_dim,
@@ -273,7 +283,8 @@ class MLPChunkModel(nn.Module):
                            egocentric=[[list(map(int, t)) for t in egocentric[0]],
                                        [list(map(int, t)) for t in egocentric[1]]],
                            egocentric_readers=egocentric_readers,
-                           goal_points=[[list(map(int, w)), [list(map(int, t)) for t in c]] for w, c in goal_points])
+                           goal_points=[[list(map(int, w)), [list(map(int, t)) for t in c]] for w, c in goal_points],
+                           critic_arch=critic_arch)
         for w, c in self.kwargs["goal_points"]:
             if len(w) != len(c) or not len(w):
                 raise ValueError(f"goal_points: each entry needs as many weight indices as candidate points "
@@ -296,8 +307,8 @@ class MLPChunkModel(nn.Module):
         self.flow = _Flow(obs, MLPChunkFlow(obs_dim, A, H, hidden=hidden, num_steps=flow_steps, low=-6.0, high=6.0),
                           self.action_normalizer, self.offset)
         self.critics = nn.ModuleList(
-            _Critic(value_obs, MLPChunkCritic(value_dim, A, H, num_atoms=num_atoms, hidden=hidden,
-                                             init_value=critic_init_value), self.chunk_norm)
+            _Critic(value_obs, CRITIC_ARCHS[critic_arch](value_dim, A, H, num_atoms=num_atoms, hidden=hidden,
+                                                        init_value=critic_init_value), self.chunk_norm)
             for _ in range(num_critics)
         )
         self.actor = _Actor(value_obs, MLPChunkActor(value_dim, A, H, hidden=hidden), self.action_normalizer,
@@ -406,7 +417,8 @@ class MLPChunkModel(nn.Module):
     @staticmethod
     def checkpoint_diff(expected: dict, init: dict) -> dict[str, tuple]:
         """Keyword arguments of ``expected`` that differ from the saved ones."""
-        return {k: (v, init.get(k)) for k, v in expected.items() if init.get(k) != v}
+        saved = {**MLPChunkModel._ADDED_KWARGS, **init}
+        return {k: (v, saved.get(k)) for k, v in expected.items() if saved.get(k) != v}
 
     def save(self, path: str | Path) -> Path:
         """Write a self-contained checkpoint atomically (:func:`~torchrl_grrl.modules.checkpoint.save_checkpoint`)."""

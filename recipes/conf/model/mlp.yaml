@@ -10,3 +10,4 @@ egocentric: true        # also read every lace keypoint and eyelet centre minus 
 egocentric_readers: policy  # which networks read them: policy (the flow and the noise predictor; the critics and progress baselines do not) | all
 goal_features: true     # also read the instructed tip and eyelet (bytemini.GOAL_POINTS) minus each pinch and each other (read by egocentric_readers): BC threaded 15 -> 42% (docs/calibration-2026-12.md)
 critic_init_value: 0.0  # chunk critics start near value 0 (sparse success reward); null: default init
+critic_arch: per_head  # chunk critics: per_head (MLPChunkCritic, one MLP pass per head) | masked (MaskedChunkCritic, every head in one masked pass)
