@@ -12,11 +12,15 @@ trained policy emits), in two regimes:
 * ``inactive``: the chunk stays inside the bounds -- the common case; the
   solve is the cached-factor matrix product plus the feasibility check;
 * ``active``: the motion touches the bounds (amplitude 1.0), so about a third of the
-  per-dimension problems goes through the active-set solver.
+  per-dimension problems is bound-constrained: most have one or two entries at a bound at their
+  optimum and are solved by trying those small active sets in closed form, the rest by PDAS. The
+  same problems are also timed with PDAS alone (``max_enumerated=0``, the solver before the
+  enumeration) as the in-run baseline.
 
 Headline (last line, JSON): ``solve_over_policy_call`` and
 ``solve_us_per_chunk`` for the inactive regime at batch 64,
-``active_solve_over_policy_call`` (and its ``active_constrained_fraction``) for
+``active_solve_over_policy_call`` (and its ``active_constrained_fraction``,
+``active_enumerated_fraction``, ``active_pdas_solve_over_policy_call``) for
 the active one; every batch size and regime are in the same JSON object.
 
 ``--profile`` adds, at the headline batch and for both regimes, the operators the solve spends its
@@ -99,6 +103,7 @@ def main(argv=None) -> dict:
     )
     policy = FlowMatchingModel(net, H * A, num_steps=10)
     opt = TrajectoryOptimizer(H, A, jerk_weight=10.0, low=-1.0, high=1.0, max_joint_step=0.25)
+    pdas = TrajectoryOptimizer(H, A, jerk_weight=10.0, low=-1.0, high=1.0, max_joint_step=0.25, max_enumerated=0)
 
     rows = {}
     with torch.no_grad():
@@ -116,8 +121,13 @@ def main(argv=None) -> dict:
                     "solve_us_per_chunk": solve_s * 1e6 / batch,
                     "solve_over_policy_call": solve_s / policy_s,
                     "constrained_fraction": info.num_constrained / info.num_problems,
+                    "enumerated_fraction": info.num_enumerated / max(info.num_constrained, 1),
                     "active_set_iterations": info.active_set_iterations,
                 }
+                if regime == "active":  # the same problems by PDAS alone (no small-set enumeration)
+                    pdas_s = median_time(lambda: pdas(chunk, hist), args.repeats)
+                    row[regime]["pdas_solve_over_policy_call"] = pdas_s / policy_s
+                    row[regime]["pdas_active_set_iterations"] = pdas.solve(chunk, hist)[1].active_set_iterations
             rows[batch] = row
             print(
                 f"batch {batch:4d}: policy {row['policy_call_us']:9.0f} us | "
@@ -128,6 +138,8 @@ def main(argv=None) -> dict:
                     f"ratio {row[r]['solve_over_policy_call']:.3f}"
                     for r in ("inactive", "active")
                 )
+                + f" (PDAS alone {row['active']['pdas_solve_over_policy_call']:.3f}; "
+                f"{100 * row['active']['enumerated_fraction']:.0f}% of the constrained problems enumerated)"
             )
             if args.profile and batch == HEADLINE_BATCH:
                 for regime, amplitude in (("inactive", 0.6), ("active", 1.0)):
@@ -140,6 +152,8 @@ def main(argv=None) -> dict:
         "solve_over_policy_call": round(head["solve_over_policy_call"], 4),
         "active_solve_over_policy_call": round(active["solve_over_policy_call"], 4),
         "active_constrained_fraction": round(active["constrained_fraction"], 4),
+        "active_pdas_solve_over_policy_call": round(active["pdas_solve_over_policy_call"], 4),
+        "active_enumerated_fraction": round(active["enumerated_fraction"], 4),
         "solve_us_per_chunk": round(head["solve_us_per_chunk"], 2),
         "headline_batch": HEADLINE_BATCH,
         "horizon": H,

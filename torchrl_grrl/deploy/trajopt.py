@@ -35,6 +35,14 @@ optimum when ``M`` couples time steps (it does whenever a smoothing weight is
 non-zero), so problems whose unconstrained solution leaves the box are solved
 by a batched primal-dual active-set method (Hintermüller, Ito & Kunisch 2002)
 that stops when the active set is stable, which certifies the KKT conditions.
+Near a bound most problems have one or two bound entries at their optimum, so
+every active set of at most ``max_enumerated`` entries is tried first, all at
+once: its equality-constrained optimum has a closed form in ``M^{-1}`` (a
+rank-one or rank-two update of the unconstrained one), and a candidate that is
+feasible with multipliers of the right signs is *the* optimum (the problem is
+strictly convex). That costs a few batched tensor operations and no
+factorisation; only problems none of whose small sets satisfies KKT go on to
+PDAS.
 PDAS can cycle on matrices that are not M-matrices (``Δ³ᵀΔ³`` is not one), so
 problems that do not settle within ``max_iter`` iterations continue with a
 primal active-set method (Nocedal & Wright, Alg. 16.3) from the projected PDAS
@@ -82,6 +90,8 @@ class TrajOptInfo:
         kkt_residual (float): max Jacobi-scaled projected-gradient residual
             ``|x - clip(x - (Mx - r) / diag(M))|`` over constrained problems, in
             action units (0 if none).
+        num_enumerated (int): constrained problems solved by trying their small
+            active sets (at most ``max_enumerated`` bound entries), without PDAS.
     """
 
     num_problems: int
@@ -89,6 +99,7 @@ class TrajOptInfo:
     active_set_iterations: int
     num_fallback: int
     kkt_residual: float
+    num_enumerated: int = 0
 
 
 def _difference_matrix(length: int, order: int) -> Tensor:
@@ -182,6 +193,9 @@ class TrajectoryOptimizer(nn.Module):
         tol (float): KKT tolerance in action units. Defaults to ``1e-6``.
         fallback_iter (int, optional): iterations of the primal active-set
             fallback. Defaults to ``8 * H + 20``.
+        max_enumerated (int): largest active set (``0``, ``1`` or ``2`` bound
+            entries) tried in closed form before PDAS; ``0`` sends every
+            constrained problem to PDAS. Defaults to ``2``.
 
     Examples:
         >>> import torch
@@ -210,6 +224,7 @@ class TrajectoryOptimizer(nn.Module):
         max_iter: int | None = None,
         tol: float = 1e-6,
         fallback_iter: int | None = None,
+        max_enumerated: int = 2,
     ) -> None:
         super().__init__()
         if not isinstance(horizon, int) or horizon < 1:
@@ -223,6 +238,9 @@ class TrajectoryOptimizer(nn.Module):
         self.max_iter = horizon if max_iter is None else int(max_iter)
         self.tol = float(tol)
         self.fallback_iter = 8 * horizon + 20 if fallback_iter is None else int(fallback_iter)
+        if max_enumerated not in (0, 1, 2):
+            raise ValueError(f"max_enumerated must be 0, 1 or 2, got {max_enumerated!r}.")
+        self.max_enumerated = int(max_enumerated)
 
         def per_dim(value, name, default):
             if value is None:
@@ -618,13 +636,14 @@ class TrajectoryOptimizer(nn.Module):
         low = self.low.to(a.device)[:, wi].T.clone()
         high = self.high.to(a.device)[:, wi].T.clone()
         low[:, 0], high[:, 0] = low0[ni, wi].to(f64), high0[ni, wi].to(f64)
-        xs, iters, nfb, res = self._box_qp(M, minv, r, low, high)
+        xs, iters, nfb, res, nenum = self._box_qp(M, minv, r, low, high)
         x = x.clone()
         x[ni, :, wi] = xs.to(a.dtype)
         info.num_constrained = int(ni.numel())
         info.active_set_iterations = iters
         info.num_fallback = nfb
         info.kkt_residual = res
+        info.num_enumerated = nenum
         return x, info
 
     @staticmethod
@@ -665,7 +684,8 @@ class TrajectoryOptimizer(nn.Module):
 
         ``M``/``minv`` [m, H, H] or a shared [H, H] (SPD and its inverse),
         ``r``/``low``/``high`` [m, H]. Returns the solution, PDAS iterations,
-        the number of fallback problems and the max KKT residual.
+        the number of fallback problems, the max KKT residual and the number of
+        problems solved by :meth:`_enumerate_small_sets`.
         """
         shared = M.ndim == 2
 
@@ -686,12 +706,25 @@ class TrajectoryOptimizer(nn.Module):
         # --- primal-dual active set: λ = r - Mx = μ_upper - μ_lower. Problems
         # whose sets stop moving are settled (same sets, same iterate) and
         # leave the working batch, so a few cycling ones do not keep all busy.
-        alt = fixed | (xu < low)
-        aut = ~alt & (xu > high)
+        eg = eps * diag
         out = xu.clone()
         todo = torch.arange(xu.shape[0], device=xu.device)
         mt, ut, lt, ht, ft, e = minv, xu, low, high, fixed, eps
-        eg = eps * diag
+        nenum = 0
+        if self.max_enumerated and xu.shape[0]:
+            xs, solved = self._enumerate_small_sets(minv, xu, low, high, fixed, eps, eg)
+            nenum = int(solved.sum())
+            if nenum:
+                out = torch.where(solved[:, None], xs, out)
+                if nenum < xu.shape[0]:
+                    left = ~solved
+                    todo = todo[left]
+                    mt = rows(mt, left)
+                    ut, lt, ht, ft, e, eg = (v[left] for v in (ut, lt, ht, ft, e, eg))
+                else:
+                    todo = todo[:0]
+        alt = ft | (ut < lt)
+        aut = ~alt & (ut > ht)
         iters = 0
         for _ in range(self.max_iter):
             if todo.numel() == 0:
@@ -728,7 +761,77 @@ class TrajectoryOptimizer(nn.Module):
                 f"not converge (KKT residual {res.max().item():.3g}); increase max_iter "
                 "/ fallback_iter or loosen tol."
             )
-        return out, iters, nfb, float(res.detach().max()) if res.numel() else 0.0
+        return out, iters, nfb, float(res.detach().max()) if res.numel() else 0.0, nenum
+
+    #: most candidate entries (problems x 4 x pairs x H) the two-entry enumeration builds at once
+    _PAIR_BUDGET = 1 << 21
+
+    def _enumerate_small_sets(
+        self, minv: Tensor, xu: Tensor, low: Tensor, high: Tensor, fixed: Tensor, eps: Tensor, eg: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """Try every active set of one (then two) bound entries, all at once.
+
+        With the entries ``B`` held at their bounds ``c``, the optimum is
+        ``x = xu - M^{-1}_{:B} S^{-1} (xu_B - c)``, ``S = M^{-1}_{BB}``, and the
+        multipliers are ``λ = S^{-1} (xu_B - c)`` (``r - Mx = E_Bᵀ λ``). A
+        candidate is accepted when it is feasible (to ``eps``) and every
+        multiplier has the sign of its bound (``λ <= eg`` at a lower,
+        ``>= -eg`` at an upper one, as PDAS keeps them): the KKT conditions, so
+        it is the optimum. Fixed entries (``low == high``) must be in ``B``.
+        Returns the solutions ``[m, H]`` and which problems were solved ``[m]``.
+        """
+        m, H = xu.shape
+        minv = minv.expand(m, H, H)
+        d = torch.diagonal(minv, dim1=-2, dim2=-1)  # [m, H]
+        bounds = torch.stack((low, high), 1)  # [m, 2, H]: side 0 lower, 1 upper
+        nfixed = fixed.sum(-1, keepdim=True)  # [m, 1]
+        lo, hi = (low - eps)[:, None, None], (high + eps)[:, None, None]
+        # one entry i at side s: x = xu - λ M^{-1}_{:i}, λ = (xu_i - c) / M^{-1}_ii
+        lam = (xu[:, None] - bounds) / d[:, None]  # [m, 2, H]
+        x1 = xu[:, None, None] - lam[..., None] * minv[:, None]  # [m, 2, H(i), H]; minv symmetric: row i = column i
+        sign_ok = torch.stack((lam[:, 0] <= eg, lam[:, 1] >= -eg), 1)
+        ok = sign_ok & ((x1 >= lo) & (x1 <= hi)).all(-1) & (nfixed - fixed.long() == 0)[:, None]
+        ok = ok.flatten(1)  # [m, 2H]
+        solved = ok.any(-1)
+        pick = ok.long().argmax(-1)  # the first accepted candidate
+        x = x1.flatten(1, 2)[torch.arange(m, device=xu.device), pick]
+        side, i = pick // H, pick % H
+        x = torch.where(torch.arange(H, device=xu.device) == i[:, None], bounds[torch.arange(m), side, i][:, None], x)
+        if self.max_enumerated < 2 or bool(solved.all()) or H < 2:
+            return x, solved
+        # two entries i < j (the problems one entry did not solve), while their candidates stay small in
+        # memory (4 sides x H(H-1)/2 pairs x H per problem); beyond that PDAS is the cheaper method anyway
+        rest = (~solved).nonzero().squeeze(-1)
+        if rest.numel() * 2 * H * H * (H - 1) > self._PAIR_BUDGET:
+            return x, solved
+        pi, pj = torch.triu_indices(H, H, 1, device=xu.device)  # [P]
+        mv, u, b, f, e, g = minv[rest], xu[rest], bounds[rest], fixed[rest], eps[rest], eg[rest]
+        q = rest.numel()
+        sides = torch.tensor([[0, 0], [0, 1], [1, 0], [1, 1]], device=xu.device)  # [4, 2]
+        ci = b[:, sides[:, 0]][:, :, pi]  # [q, 4, P]
+        cj = b[:, sides[:, 1]][:, :, pj]
+        sii, sjj, sij = mv[:, pi, pi][:, None], mv[:, pj, pj][:, None], mv[:, pi, pj][:, None]  # [q, 1, P]
+        ri, rj = u[:, pi][:, None] - ci, u[:, pj][:, None] - cj
+        det = sii * sjj - sij * sij  # > 0: a principal minor of an SPD matrix
+        li, lj = (sjj * ri - sij * rj) / det, (sii * rj - sij * ri) / det  # [q, 4, P]
+        x2 = u[:, None, None] - li[..., None] * mv[:, pi][:, None] - lj[..., None] * mv[:, pj][:, None]  # [q, 4, P, H]
+        lo2, hi2 = (b[:, 0] - e)[:, None, None], (b[:, 1] + e)[:, None, None]
+        low_i, low_j = (sides[:, 0] == 0)[None, :, None], (sides[:, 1] == 0)[None, :, None]
+        gi, gj = g[:, pi][:, None], g[:, pj][:, None]
+        sign2 = torch.where(low_i, li <= gi, li >= -gi) & torch.where(low_j, lj <= gj, lj >= -gj)
+        fixed_in = (f[:, pi].long() + f[:, pj].long())[:, None]  # fixed entries among i, j
+        ok2 = sign2 & ((x2 >= lo2) & (x2 <= hi2)).all(-1) & (f.sum(-1, keepdim=True)[:, None] - fixed_in == 0)
+        ok2 = ok2.flatten(1)  # [q, 4P]
+        solved2 = ok2.any(-1)
+        pick2 = ok2.long().argmax(-1)
+        xr = x2.flatten(1, 2)[torch.arange(q, device=xu.device), pick2]
+        s2, p2 = pick2 // pi.numel(), pick2 % pi.numel()
+        ar = torch.arange(q, device=xu.device)
+        at = torch.arange(H, device=xu.device)
+        xr = torch.where(at == pi[p2][:, None], b[ar, sides[s2, 0], pi[p2]][:, None], xr)
+        xr = torch.where(at == pj[p2][:, None], b[ar, sides[s2, 1], pj[p2]][:, None], xr)
+        x = x.index_put((rest,), torch.where(solved2[:, None], xr, x[rest]))
+        return x, solved.index_put((rest,), solved2)
 
     def _primal_active_set(
         self, minv: Tensor, xu: Tensor, x: Tensor, low: Tensor, high: Tensor,
