@@ -13,14 +13,14 @@ trained policy emits), in two regimes:
   solve is the cached-factor matrix product plus the feasibility check;
 * ``active``: the motion touches the bounds (amplitude 1.0), so about a third of the
   per-dimension problems is bound-constrained: most have one or two entries at a bound at their
-  optimum and are solved by trying those small active sets in closed form, the rest by PDAS. The
-  same problems are also timed with PDAS alone (``max_enumerated=0``, the solver before the
-  enumeration) as the in-run baseline.
+  optimum and are solved in closed form with those entries held (the most violated first), the
+  rest by PDAS. The same problems are also timed with PDAS alone (``max_closed_form=0``, the
+  solver before the closed-form step) as the in-run baseline.
 
 Headline (last line, JSON): ``solve_over_policy_call`` and
 ``solve_us_per_chunk`` for the inactive regime at batch 64,
 ``active_solve_over_policy_call`` (and its ``active_constrained_fraction``,
-``active_enumerated_fraction``, ``active_pdas_solve_over_policy_call``) for
+``active_closed_form_fraction``, ``active_pdas_solve_over_policy_call``) for
 the active one; every batch size and regime are in the same JSON object.
 
 ``--profile`` adds, at the headline batch and for both regimes, the operators the solve spends its
@@ -103,7 +103,7 @@ def main(argv=None) -> dict:
     )
     policy = FlowMatchingModel(net, H * A, num_steps=10)
     opt = TrajectoryOptimizer(H, A, jerk_weight=10.0, low=-1.0, high=1.0, max_joint_step=0.25)
-    pdas = TrajectoryOptimizer(H, A, jerk_weight=10.0, low=-1.0, high=1.0, max_joint_step=0.25, max_enumerated=0)
+    pdas = TrajectoryOptimizer(H, A, jerk_weight=10.0, low=-1.0, high=1.0, max_joint_step=0.25, max_closed_form=0)
 
     rows = {}
     with torch.no_grad():
@@ -121,10 +121,10 @@ def main(argv=None) -> dict:
                     "solve_us_per_chunk": solve_s * 1e6 / batch,
                     "solve_over_policy_call": solve_s / policy_s,
                     "constrained_fraction": info.num_constrained / info.num_problems,
-                    "enumerated_fraction": info.num_enumerated / max(info.num_constrained, 1),
+                    "closed_form_fraction": info.num_closed_form / max(info.num_constrained, 1),
                     "active_set_iterations": info.active_set_iterations,
                 }
-                if regime == "active":  # the same problems by PDAS alone (no small-set enumeration)
+                if regime == "active":  # the same problems by PDAS alone (no closed-form step)
                     pdas_s = median_time(lambda: pdas(chunk, hist), args.repeats)
                     row[regime]["pdas_solve_over_policy_call"] = pdas_s / policy_s
                     row[regime]["pdas_active_set_iterations"] = pdas.solve(chunk, hist)[1].active_set_iterations
@@ -139,7 +139,7 @@ def main(argv=None) -> dict:
                     for r in ("inactive", "active")
                 )
                 + f" (PDAS alone {row['active']['pdas_solve_over_policy_call']:.3f}; "
-                f"{100 * row['active']['enumerated_fraction']:.0f}% of the constrained problems enumerated)"
+                f"{100 * row['active']['closed_form_fraction']:.0f}% of the constrained problems in closed form)"
             )
             if args.profile and batch == HEADLINE_BATCH:
                 for regime, amplitude in (("inactive", 0.6), ("active", 1.0)):
@@ -153,7 +153,7 @@ def main(argv=None) -> dict:
         "active_solve_over_policy_call": round(active["solve_over_policy_call"], 4),
         "active_constrained_fraction": round(active["constrained_fraction"], 4),
         "active_pdas_solve_over_policy_call": round(active["pdas_solve_over_policy_call"], 4),
-        "active_enumerated_fraction": round(active["enumerated_fraction"], 4),
+        "active_closed_form_fraction": round(active["closed_form_fraction"], 4),
         "solve_us_per_chunk": round(head["solve_us_per_chunk"], 2),
         "headline_batch": HEADLINE_BATCH,
         "horizon": H,

@@ -63,6 +63,13 @@ def test_project_broadcasts_and_keeps_dtype():
     out = support.project(probs, torch.rand(2, 3), torch.rand(2, 3))
     assert out.shape == (2, 3, 5)
     assert out.dtype == torch.float32
+    # the other way round: one shift and scale per row of a larger batch of distributions (e.g. an ensemble)
+    probs = torch.rand(4, 2, 5).softmax(-1)
+    shift, scale = torch.rand(2), torch.rand(2)
+    out = support.project(probs, shift, scale)
+    assert out.shape == (4, 2, 5)
+    for e in range(4):
+        torch.testing.assert_close(out[e].double(), brute_force_project(probs[e], shift, scale, support), atol=1e-6, rtol=0)
 
 
 def test_hl_gauss_matches_erf_formula():

@@ -263,7 +263,7 @@ def test_fallback_path_is_exact():
     a = torch.randn(32, 16, 2, generator=g, dtype=torch.float64) * 1.5
     hist = torch.zeros(32, 3, 2, dtype=torch.float64)
     fast = TrajectoryOptimizer(16, 2, jerk_weight=1000.0, low=-1.0, high=1.0)
-    safe = TrajectoryOptimizer(16, 2, jerk_weight=1000.0, low=-1.0, high=1.0, max_iter=0, max_enumerated=0)
+    safe = TrajectoryOptimizer(16, 2, jerk_weight=1000.0, low=-1.0, high=1.0, max_iter=0, max_closed_form=0)
     x, info = safe.solve(a, hist)
     assert info.num_fallback == info.num_constrained > 0
     torch.testing.assert_close(x, fast(a, hist), atol=1e-8, rtol=0)
@@ -272,10 +272,10 @@ def test_fallback_path_is_exact():
 
 
 @pytest.mark.parametrize("amplitude", [1.05, 1.3, 2.0])
-def test_small_active_sets_pdas_and_fallback_give_the_same_optimum(amplitude):
-    """Every constrained problem solved three ways: its small active sets tried in closed form (the default,
+def test_closed_form_pdas_and_fallback_give_the_same_optimum(amplitude):
+    """Every constrained problem solved three ways: one or two bound entries held in closed form (the default,
     PDAS for the rest), PDAS alone, the primal fallback alone; all agree with the independent solver. The
-    amplitudes give optima with one or two bound entries (enumerated) and with more (PDAS)."""
+    amplitudes give optima with one or two bound entries (closed form) and with more (PDAS)."""
     g = torch.Generator().manual_seed(3)
     B, H, A = 24, 16, 3
     t = torch.arange(-3, H, dtype=torch.float64) / H
@@ -284,37 +284,37 @@ def test_small_active_sets_pdas_and_fallback_give_the_same_optimum(amplitude):
     hist, a = y[:, :3].clamp(-0.99, 0.99), y[:, 3:] + 0.02 * torch.randn(B, H, A, generator=g, dtype=torch.float64)
     kw = dict(jerk_weight=10.0, low=-1.0, high=1.0, max_joint_step=0.25)
     x, info = TrajectoryOptimizer(H, A, **kw).solve(a, hist)
-    x_pdas, info_pdas = TrajectoryOptimizer(H, A, max_enumerated=0, **kw).solve(a, hist)
-    x_fb, info_fb = TrajectoryOptimizer(H, A, max_enumerated=0, max_iter=0, **kw).solve(a, hist)
+    x_pdas, info_pdas = TrajectoryOptimizer(H, A, max_closed_form=0, **kw).solve(a, hist)
+    x_fb, info_fb = TrajectoryOptimizer(H, A, max_closed_form=0, max_iter=0, **kw).solve(a, hist)
     assert info.num_constrained == info_pdas.num_constrained == info_fb.num_fallback > 0
-    assert info.num_enumerated > 0 and info_pdas.num_enumerated == 0
+    assert info.num_closed_form > 0 and info_pdas.num_closed_form == 0
     torch.testing.assert_close(x, x_pdas, atol=1e-9, rtol=0)
     torch.testing.assert_close(x, x_fb, atol=1e-9, rtol=0)
     bound = ((x - 1).abs() < 1e-9) | ((x + 1).abs() < 1e-9)
     counts = bound.sum(1)  # bound entries per (element, dim) problem
     if amplitude == 2.0:
-        assert int(counts.max()) >= 3 and info.num_enumerated < info.num_constrained  # PDAS solved the rest
+        assert int(counts.max()) >= 3 and info.num_closed_form < info.num_constrained  # PDAS solved the rest
     for b in range(0, B, 3):
         for d in range(A):
             ref = reference_qp(a[b, :, d].numpy(), hist[b, :, d].numpy(), 3, {3: 10.0}, -1.0, 1.0, 0.25)
             np.testing.assert_allclose(x[b, :, d].numpy(), ref, atol=1e-9)
 
 
-def test_enumeration_keeps_fixed_entries_and_accepts_only_kkt_points():
+def test_closed_form_keeps_fixed_entries_and_accepts_only_kkt_points():
     """A pinned first action (max_joint_step=0: low == high at step 0) must be in every accepted set; with
-    one or two entries to choose, the accepted candidate is the independent solver's optimum."""
+    one or two entries held, the accepted candidate is the independent solver's optimum."""
     g = torch.Generator().manual_seed(5)
     B, H, A = 16, 8, 2
     a = torch.randn(B, H, A, generator=g, dtype=torch.float64) * 1.2
     hist = (torch.rand(B, 3, A, generator=g, dtype=torch.float64) - 0.5)
     opt = TrajectoryOptimizer(H, A, jerk_weight=5.0, low=-1.0, high=1.0, max_joint_step=0.0)
     x, info = opt.solve(a, hist)
-    assert info.num_enumerated > 0
+    assert info.num_closed_form > 0
     torch.testing.assert_close(x[:, 0], hist[:, -1])  # pinned
     for b in range(B):
         for d in range(A):
             # BVLS needs low < high: pinned to within 1e-10 (moves the optimum by about as much)
             ref = reference_qp(a[b, :, d].numpy(), hist[b, :, d].numpy(), 3, {3: 5.0}, -1.0, 1.0, 1e-10)
             np.testing.assert_allclose(x[b, :, d].numpy(), ref, atol=1e-9)
-    with pytest.raises(ValueError, match="max_enumerated must be 0, 1 or 2"):
-        TrajectoryOptimizer(H, A, max_enumerated=3)
+    with pytest.raises(ValueError, match="max_closed_form must be 0, 1 or 2"):
+        TrajectoryOptimizer(H, A, max_closed_form=3)

@@ -36,13 +36,13 @@ non-zero), so problems whose unconstrained solution leaves the box are solved
 by a batched primal-dual active-set method (Hintermüller, Ito & Kunisch 2002)
 that stops when the active set is stable, which certifies the KKT conditions.
 Near a bound most problems have one or two bound entries at their optimum, so
-every active set of at most ``max_enumerated`` entries is tried first, all at
-once: its equality-constrained optimum has a closed form in ``M^{-1}`` (a
-rank-one or rank-two update of the unconstrained one), and a candidate that is
+first the most violated entry is held at its bound, then also the most
+violated entry of that solution (``max_closed_form``): with one or two entries
+held, the equality-constrained optimum has a closed form in ``M^{-1}`` (a
+rank-one or rank-two update of the unconstrained one), and a point that is
 feasible with multipliers of the right signs is *the* optimum (the problem is
 strictly convex). That costs a few batched tensor operations and no
-factorisation; only problems none of whose small sets satisfies KKT go on to
-PDAS.
+factorisation; only the problems it does not settle go on to PDAS.
 PDAS can cycle on matrices that are not M-matrices (``Δ³ᵀΔ³`` is not one), so
 problems that do not settle within ``max_iter`` iterations continue with a
 primal active-set method (Nocedal & Wright, Alg. 16.3) from the projected PDAS
@@ -90,8 +90,8 @@ class TrajOptInfo:
         kkt_residual (float): max Jacobi-scaled projected-gradient residual
             ``|x - clip(x - (Mx - r) / diag(M))|`` over constrained problems, in
             action units (0 if none).
-        num_enumerated (int): constrained problems solved by trying their small
-            active sets (at most ``max_enumerated`` bound entries), without PDAS.
+        num_closed_form (int): constrained problems solved in closed form with
+            one or two bound entries (``max_closed_form``), without PDAS.
     """
 
     num_problems: int
@@ -99,7 +99,7 @@ class TrajOptInfo:
     active_set_iterations: int
     num_fallback: int
     kkt_residual: float
-    num_enumerated: int = 0
+    num_closed_form: int = 0
 
 
 def _difference_matrix(length: int, order: int) -> Tensor:
@@ -193,8 +193,9 @@ class TrajectoryOptimizer(nn.Module):
         tol (float): KKT tolerance in action units. Defaults to ``1e-6``.
         fallback_iter (int, optional): iterations of the primal active-set
             fallback. Defaults to ``8 * H + 20``.
-        max_enumerated (int): largest active set (``0``, ``1`` or ``2`` bound
-            entries) tried in closed form before PDAS; ``0`` sends every
+        max_closed_form (int): bound entries (``0``, ``1`` or ``2``) held
+            greedily and solved in closed form before PDAS: the most violated
+            entry, then the most violated one of that solution; ``0`` sends every
             constrained problem to PDAS. Defaults to ``2``.
 
     Examples:
@@ -224,7 +225,7 @@ class TrajectoryOptimizer(nn.Module):
         max_iter: int | None = None,
         tol: float = 1e-6,
         fallback_iter: int | None = None,
-        max_enumerated: int = 2,
+        max_closed_form: int = 2,
     ) -> None:
         super().__init__()
         if not isinstance(horizon, int) or horizon < 1:
@@ -238,9 +239,9 @@ class TrajectoryOptimizer(nn.Module):
         self.max_iter = horizon if max_iter is None else int(max_iter)
         self.tol = float(tol)
         self.fallback_iter = 8 * horizon + 20 if fallback_iter is None else int(fallback_iter)
-        if max_enumerated not in (0, 1, 2):
-            raise ValueError(f"max_enumerated must be 0, 1 or 2, got {max_enumerated!r}.")
-        self.max_enumerated = int(max_enumerated)
+        if max_closed_form not in (0, 1, 2):
+            raise ValueError(f"max_closed_form must be 0, 1 or 2, got {max_closed_form!r}.")
+        self.max_closed_form = int(max_closed_form)
 
         def per_dim(value, name, default):
             if value is None:
@@ -643,7 +644,7 @@ class TrajectoryOptimizer(nn.Module):
         info.active_set_iterations = iters
         info.num_fallback = nfb
         info.kkt_residual = res
-        info.num_enumerated = nenum
+        info.num_closed_form = nenum
         return x, info
 
     @staticmethod
@@ -685,7 +686,7 @@ class TrajectoryOptimizer(nn.Module):
         ``M``/``minv`` [m, H, H] or a shared [H, H] (SPD and its inverse),
         ``r``/``low``/``high`` [m, H]. Returns the solution, PDAS iterations,
         the number of fallback problems, the max KKT residual and the number of
-        problems solved by :meth:`_enumerate_small_sets`.
+        problems solved by :meth:`_greedy_small_sets`.
         """
         shared = M.ndim == 2
 
@@ -711,8 +712,8 @@ class TrajectoryOptimizer(nn.Module):
         todo = torch.arange(xu.shape[0], device=xu.device)
         mt, ut, lt, ht, ft, e = minv, xu, low, high, fixed, eps
         nenum = 0
-        if self.max_enumerated and xu.shape[0]:
-            xs, solved = self._enumerate_small_sets(minv, xu, low, high, fixed, eps, eg)
+        if self.max_closed_form and xu.shape[0]:
+            xs, solved = self._greedy_small_sets(minv, xu, low, high, fixed, eps, eg)
             nenum = int(solved.sum())
             if nenum:
                 out = torch.where(solved[:, None], xs, out)
@@ -763,75 +764,64 @@ class TrajectoryOptimizer(nn.Module):
             )
         return out, iters, nfb, float(res.detach().max()) if res.numel() else 0.0, nenum
 
-    #: most candidate entries (problems x 4 x pairs x H) the two-entry enumeration builds at once
-    _PAIR_BUDGET = 1 << 21
-
-    def _enumerate_small_sets(
+    def _greedy_small_sets(
         self, minv: Tensor, xu: Tensor, low: Tensor, high: Tensor, fixed: Tensor, eps: Tensor, eg: Tensor
     ) -> tuple[Tensor, Tensor]:
-        """Try every active set of one (then two) bound entries, all at once.
+        """Hold the most violated entry at its bound, then the most violated entry of that solution.
 
         With the entries ``B`` held at their bounds ``c``, the optimum is
-        ``x = xu - M^{-1}_{:B} S^{-1} (xu_B - c)``, ``S = M^{-1}_{BB}``, and the
-        multipliers are ``λ = S^{-1} (xu_B - c)`` (``r - Mx = E_Bᵀ λ``). A
-        candidate is accepted when it is feasible (to ``eps``) and every
-        multiplier has the sign of its bound (``λ <= eg`` at a lower,
-        ``>= -eg`` at an upper one, as PDAS keeps them): the KKT conditions, so
-        it is the optimum. Fixed entries (``low == high``) must be in ``B``.
-        Returns the solutions ``[m, H]`` and which problems were solved ``[m]``.
+        ``x = xu - M^{-1}_{:B} λ`` with ``S λ = xu_B - c``, ``S = M^{-1}_{BB}``
+        (``r - Mx = E_Bᵀ λ``): for one or two entries a closed form. A set is
+        accepted when its ``x`` is feasible (to ``eps``) and every multiplier has
+        the sign of its bound (``λ <= eg`` at a lower, ``>= -eg`` at an upper
+        one, as PDAS keeps them): the KKT conditions, so ``x`` is the optimum.
+        Fixed entries (``low == high``) are taken first. Returns the solutions
+        ``[m, H]`` and which problems were solved ``[m]``.
         """
         m, H = xu.shape
-        minv = minv.expand(m, H, H)
-        d = torch.diagonal(minv, dim1=-2, dim2=-1)  # [m, H]
-        bounds = torch.stack((low, high), 1)  # [m, 2, H]: side 0 lower, 1 upper
-        nfixed = fixed.sum(-1, keepdim=True)  # [m, 1]
-        lo, hi = (low - eps)[:, None, None], (high + eps)[:, None, None]
-        # one entry i at side s: x = xu - λ M^{-1}_{:i}, λ = (xu_i - c) / M^{-1}_ii
-        lam = (xu[:, None] - bounds) / d[:, None]  # [m, 2, H]
-        x1 = xu[:, None, None] - lam[..., None] * minv[:, None]  # [m, 2, H(i), H]; minv symmetric: row i = column i
-        sign_ok = torch.stack((lam[:, 0] <= eg, lam[:, 1] >= -eg), 1)
-        ok = sign_ok & ((x1 >= lo) & (x1 <= hi)).all(-1) & (nfixed - fixed.long() == 0)[:, None]
-        ok = ok.flatten(1)  # [m, 2H]
-        solved = ok.any(-1)
-        pick = ok.long().argmax(-1)  # the first accepted candidate
-        x = x1.flatten(1, 2)[torch.arange(m, device=xu.device), pick]
-        side, i = pick // H, pick % H
-        x = torch.where(torch.arange(H, device=xu.device) == i[:, None], bounds[torch.arange(m), side, i][:, None], x)
-        if self.max_enumerated < 2 or bool(solved.all()) or H < 2:
+        shared = minv.ndim == 2
+        lo_ok, hi_ok = low - eps, high + eps
+        nfixed = fixed.sum(-1)
+        # each problem's entries as one table, so that one gather reads all of them at an index
+        table = torch.stack((xu, low, high, eg, fixed.to(xu.dtype)), 1)  # [m, 5, H]
+
+        def entries(x, idx):  # the table and x at idx: [m, 6] = (xu, low, high, eg, fixed, x)
+            at = table.gather(2, idx[:, None, None].expand(m, 5, 1)).squeeze(-1)
+            return torch.cat((at, x.gather(1, idx[:, None])), 1)
+
+        def row(idx):  # row idx of M^{-1} (= its column: symmetric), per problem: [m, H]
+            return minv.index_select(0, idx) if shared else minv.gather(1, idx[:, None, None].expand(m, 1, H)).squeeze(1)
+
+        def held(idx, x):  # the most violated entry of x (fixed ones first), its bound, whether upper
+            viol = torch.maximum(low - x, x - high).masked_fill(fixed, math.inf)
+            i = viol.argmax(-1) if idx is None else idx
+            e = entries(x, i)
+            upper = e[:, 5] > e[:, 2]
+            return i, e, torch.where(upper, e[:, 2], e[:, 1]), upper
+
+        def sign_ok(lam, upper, e):
+            return torch.where(upper, lam >= -e[:, 3], lam <= e[:, 3])
+
+        i, ei, ci, ui = held(None, xu)
+        col_i = row(i)
+        sii = col_i.gather(1, i[:, None]).squeeze(1)
+        li = (ei[:, 0] - ci) / sii
+        on_i = torch.nn.functional.one_hot(i, H).bool()
+        x = torch.where(on_i, ci[:, None], xu - li[:, None] * col_i)
+        solved = ((x >= lo_ok) & (x <= hi_ok)).all(-1) & sign_ok(li, ui, ei) & (nfixed <= ei[:, 4])
+        if self.max_closed_form < 2 or bool(solved.all()):
             return x, solved
-        # two entries i < j (the problems one entry did not solve), while their candidates stay small in
-        # memory (4 sides x H(H-1)/2 pairs x H per problem); beyond that PDAS is the cheaper method anyway
-        rest = (~solved).nonzero().squeeze(-1)
-        if rest.numel() * 2 * H * H * (H - 1) > self._PAIR_BUDGET:
-            return x, solved
-        pi, pj = torch.triu_indices(H, H, 1, device=xu.device)  # [P]
-        mv, u, b, f, e, g = minv[rest], xu[rest], bounds[rest], fixed[rest], eps[rest], eg[rest]
-        q = rest.numel()
-        sides = torch.tensor([[0, 0], [0, 1], [1, 0], [1, 1]], device=xu.device)  # [4, 2]
-        ci = b[:, sides[:, 0]][:, :, pi]  # [q, 4, P]
-        cj = b[:, sides[:, 1]][:, :, pj]
-        sii, sjj, sij = mv[:, pi, pi][:, None], mv[:, pj, pj][:, None], mv[:, pi, pj][:, None]  # [q, 1, P]
-        ri, rj = u[:, pi][:, None] - ci, u[:, pj][:, None] - cj
-        det = sii * sjj - sij * sij  # > 0: a principal minor of an SPD matrix
-        li, lj = (sjj * ri - sij * rj) / det, (sii * rj - sij * ri) / det  # [q, 4, P]
-        x2 = u[:, None, None] - li[..., None] * mv[:, pi][:, None] - lj[..., None] * mv[:, pj][:, None]  # [q, 4, P, H]
-        lo2, hi2 = (b[:, 0] - e)[:, None, None], (b[:, 1] + e)[:, None, None]
-        low_i, low_j = (sides[:, 0] == 0)[None, :, None], (sides[:, 1] == 0)[None, :, None]
-        gi, gj = g[:, pi][:, None], g[:, pj][:, None]
-        sign2 = torch.where(low_i, li <= gi, li >= -gi) & torch.where(low_j, lj <= gj, lj >= -gj)
-        fixed_in = (f[:, pi].long() + f[:, pj].long())[:, None]  # fixed entries among i, j
-        ok2 = sign2 & ((x2 >= lo2) & (x2 <= hi2)).all(-1) & (f.sum(-1, keepdim=True)[:, None] - fixed_in == 0)
-        ok2 = ok2.flatten(1)  # [q, 4P]
-        solved2 = ok2.any(-1)
-        pick2 = ok2.long().argmax(-1)
-        xr = x2.flatten(1, 2)[torch.arange(q, device=xu.device), pick2]
-        s2, p2 = pick2 // pi.numel(), pick2 % pi.numel()
-        ar = torch.arange(q, device=xu.device)
-        at = torch.arange(H, device=xu.device)
-        xr = torch.where(at == pi[p2][:, None], b[ar, sides[s2, 0], pi[p2]][:, None], xr)
-        xr = torch.where(at == pj[p2][:, None], b[ar, sides[s2, 1], pj[p2]][:, None], xr)
-        x = x.index_put((rest,), torch.where(solved2[:, None], xr, x[rest]))
-        return x, solved.index_put((rest,), solved2)
+        j, ej, cj, uj = held(None, x)
+        col_j = row(j)
+        sjj, sij = col_j.gather(1, j[:, None]).squeeze(1), col_i.gather(1, j[:, None]).squeeze(1)
+        ri, rj = ei[:, 0] - ci, ej[:, 0] - cj
+        det = sii * sjj - sij * sij  # > 0 for i != j (a principal minor of an SPD matrix)
+        lij, lji = (sjj * ri - sij * rj) / det, (sii * rj - sij * ri) / det
+        x2 = xu - lij[:, None] * col_i - lji[:, None] * col_j
+        x2 = torch.where(on_i, ci[:, None], torch.where(torch.nn.functional.one_hot(j, H).bool(), cj[:, None], x2))
+        ok2 = (~solved & (i != j) & ((x2 >= lo_ok) & (x2 <= hi_ok)).all(-1)
+               & sign_ok(lij, ui, ei) & sign_ok(lji, uj, ej) & (nfixed <= ei[:, 4] + ej[:, 4]))
+        return torch.where(ok2[:, None], x2, x), solved | ok2
 
     def _primal_active_set(
         self, minv: Tensor, xu: Tensor, x: Tensor, low: Tensor, high: Tensor,
