@@ -174,6 +174,13 @@ class TeleopNoise:
         servo_gain (float): fraction of the observed sideways offset the command
             moves per step when servoing (the arm lags a few steps: small).
         servo_tol (float): offset (m) under which the servoed line-up is done.
+        miss_first_attempt (bool): a systematic misjudgement: the first insertion
+            attempt of every episode is aimed off, always straight above the ring
+            by ``miss_offset`` (then backed off and retried as any miss; later
+            attempts miss with ``miss_prob``). A random miss is one a policy
+            rarely copies (at a given state the operator mostly pushes straight)
+            and whose retry shows it how to recover; this one is what the
+            operator always does at that state, so BC copies it.
     """
 
     hesitation_prob: float = 0.25
@@ -191,6 +198,7 @@ class TeleopNoise:
     lineup_servo: bool = False
     servo_gain: float = 0.15
     servo_tol: float = 0.0015
+    miss_first_attempt: bool = False
 
     def __post_init__(self):
         if not 0 < self.servo_gain <= 1:
@@ -750,16 +758,19 @@ class ScriptedTeleoperator:
                     self._wait(5, label)
                     h = self.hands[arm]
                     self._move({arm: (h.pos - 0.8 * self._tip_lateral(e, c, n), yaw, 0.0)}, 0.25, label, hesitate=False)
+            # the random draw is made either way: a systematic first miss leaves the later draws as they were
             miss = self.noise.miss_prob > 0 and self.rng.uniform() < self.noise.miss_prob
+            systematic = self.noise.miss_first_attempt and attempt == 0
+            miss = miss or systematic
             aim = np.zeros(3)
             start = self.hands[arm].pos.copy()
             t0 = len(self._steps)
             if miss:
                 # aimed off before the push, above or beside-and-above the ring
                 # (the tip passes over its rim, clear of the neighbouring rings
-                # and the shoe), so that the attempt really misses
+                # and the shoe), so that the attempt really misses; straight above for the systematic one
                 side = np.cross(n, [0.0, 0.0, 1.0])
-                ang = self.rng.uniform(0.25 * np.pi, 0.75 * np.pi)
+                ang = 0.5 * np.pi if systematic else self.rng.uniform(0.25 * np.pi, 0.75 * np.pi)
                 aim = self.noise.miss_offset * (np.cos(ang) * side + np.sin(ang) * np.array([0, 0, 1.0]))
                 self._open_attempt = (t0, Label.MISSED_INSERTION)
                 self._move({arm: (start + aim, yaw, 0.0)}, 0.3, Label.MISSED_INSERTION, hesitate=False)

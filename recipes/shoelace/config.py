@@ -171,6 +171,7 @@ class TeleopSchema:
     lineup_servo: bool = False
     servo_gain: float = num(0.15, 0.0, 1.0, lo_open=True)
     servo_tol: float = num(0.0015, 0.0, lo_open=True)
+    miss_first_attempt: bool = False
 
 
 @dataclass

@@ -43,7 +43,8 @@ def teleop_noise(cfg):
                        miss_offset=n.miss_offset, drop_prob=n.drop_prob, fail_prob=n.fail_prob,
                        dart_std=n.dart_std, dart_corr=n.dart_corr,
                        lineup_error=n.lineup_error, lineup_servo=bool(n.lineup_servo),
-                       servo_gain=n.servo_gain, servo_tol=n.servo_tol)
+                       servo_gain=n.servo_gain, servo_tol=n.servo_tol,
+                       miss_first_attempt=bool(n.get("miss_first_attempt", False)))
 
 
 def env_kwargs(cfg) -> dict:

@@ -45,7 +45,7 @@ _ADDED_AT_DEFAULT = {"data.source": "teleop", "filter.model": "distributional", 
                      "model.goal_features": False, "teleop.lineup_error": 0.0,
                      "teleop.lineup_servo": False, "train_policy.cut_chunks": False, "teleop.servo_gain": 0.15, "teleop.servo_tol": 0.0015,
                      "warmup.realign_target": "td", "train_progress.reading": "mean",
-                     "model.critic_arch": "per_head"}
+                     "model.critic_arch": "per_head", "teleop.miss_first_attempt": False}
 # settings that change how fast a stage runs (or how much of it one invocation does), not what it produces
 _NEUTRAL = {"workers", "checkpoint_every", "device", "torch_threads", "time_limit_min"}
 

@@ -134,6 +134,26 @@ def test_labels_match_retries_with_forced_misses():
     _assert_failed_attempts_end_at_keyframes(td2, meta2)
 
 
+def test_a_systematic_first_miss_is_aimed_straight_above_the_ring_and_then_retried():
+    """miss_first_attempt: an otherwise clean operator misses the first insertion of the episode, always
+    straight above the ring by miss_offset, backs off, and threads on the retry."""
+    noise = TeleopNoise(hesitation_prob=0.0, speed_range=(1.0, 1.0), jitter=0.0, miss_prob=0.0, drop_prob=0.0,
+                        fail_prob=0.0, miss_first_attempt=True)
+    env = ShoeLacingEnv()
+    op = ScriptedTeleoperator(noise=noise, seed=2)
+    td, meta = op.run(env, seed=2)
+    spans = meta["failed_attempts"]
+    assert [c for _, _, c in spans] == [int(Label.MISSED_INSERTION)]
+    assert meta["success"] and len(meta["retry_keyframes"]) == 1
+    arm = env.sim.target_end
+    pos = td["action"][:, 7 * arm : 7 * arm + 3]
+    start = spans[0][0]
+    off = pos[start + round(op.tempo * 0.3 / 0.04) - 1] - pos[start - 1]
+    assert float(off[2]) == pytest.approx(noise.miss_offset, rel=0.05)  # straight up ...
+    assert float(off[:2].norm()) < 0.1 * noise.miss_offset  # ... not sideways
+    assert int(td["suboptimal_reason"][start - 1, 0]) == Label.OPTIMAL  # the first attempt, after the line-up
+
+
 @pytest.mark.parametrize("seed", [6, pytest.param(7, marks=pytest.mark.slow)])
 def test_failed_attempts_of_noisy_episodes(seed):
     """Human-like episodes with many misses and drops: grasps, drops and pushes that fail are

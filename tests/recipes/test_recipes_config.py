@@ -336,7 +336,7 @@ def test_every_teleop_setting_reaches_the_operator(tmp_path):
 
     over = dict(hesitation_prob=0.11, hesitation_steps=[3, 9], speed_range=[0.9, 1.1], jitter=0.0005,
                 miss_prob=0.2, miss_offset=0.01, drop_prob=0.03, fail_prob=0.04, dart_std=0.002, dart_corr=0.9,
-                lineup_error=0.005, lineup_servo=True, servo_gain=0.3, servo_tol=0.002)
+                lineup_error=0.005, lineup_servo=True, servo_gain=0.3, servo_tol=0.002, miss_first_attempt=True)
     assert set(over) == {f.name for f in dataclasses.fields(TeleopSchema)}  # a new field: add it here
     args = [f"run.root={tmp_path}"] + [f"teleop.{k}={v}".replace(" ", "") for k, v in over.items()]
     noise = teleop_noise(validate(load_config(args)))

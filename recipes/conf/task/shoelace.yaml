@@ -27,3 +27,4 @@ teleop:
   lineup_servo: false   # at the eyelet the operator servos on the observed tip every step (true) instead of waiting 5 steps to look before each of 3 corrections
   servo_gain: 0.15      # fraction of the tip's sideways offset the servoing command moves per step
   servo_tol: 0.0015     # offset (m) under which the servoed line-up is done
+  miss_first_attempt: false  # a systematic misjudgement: every episode's first insertion is aimed straight above the ring (a mistake BC copies)
