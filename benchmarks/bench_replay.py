@@ -10,7 +10,7 @@
    TorchRL ``TensorDictReplayBuffer`` holding the same transitions, both with
    ``SliceSampler(output_layout="batch_time", span=True)`` + ``MarkSliceEnds``
    + ``ActionChunkTransform``:
-   the ratio of their sampling times (goal <= 1.5).
+   the ratio of their sampling times (goal <= 1.25).
 
 Ends with one JSON line holding ``dual_over_single_sample`` and
 ``progress_transitions_per_s``. ``--profile`` adds where each sampling call
@@ -186,7 +186,7 @@ def main(argv=None) -> dict:
                                            args.reps)
     ratio = t_dual / t_single
     print(f"replay sampling ({args.slices} slices x {args.slice_len} steps, chunk {H}, {len(single)} transitions): "
-          f"single {t_single * 1e3:.2f} ms, dual {t_dual * 1e3:.2f} ms, dual / single = {ratio:.2f} (goal <= 1.5)")
+          f"single {t_single * 1e3:.2f} ms, dual {t_dual * 1e3:.2f} ms, dual / single = {ratio:.2f} (goal <= 1.25)")
     if args.profile:
         profile_calls("single buffer + transforms", lambda: prepare(single.sample()), args.reps)
         profile_calls("DualReplayBuffer.sample", lambda: dual.sample(args.slices), args.reps)

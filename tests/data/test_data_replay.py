@@ -172,3 +172,28 @@ def test_every_step_is_sampled_equally_often():
     # span=True: the terminal step (the reward) is drawn as often as a middle step
     assert counts.min() > 0.8 * counts.mean() and counts.max() < 1.2 * counts.mean()
     assert ((s["episode"] == s["episode"][:, :1]) | ~valid).all()
+
+
+@pytest.mark.parametrize("on_policy_data", [True, False])
+def test_a_sample_is_exactly_what_the_member_buffers_own_sample_calls_give(on_policy_data):
+    """sample() draws from the members' samplers and storages directly (no per-member buffer bookkeeping):
+    the same slices, keys, shapes and dtypes as concatenating the members' own ``sample``, seed for seed."""
+
+    def filled(seed):
+        torch.manual_seed(0)  # the same episodes
+        rb = buffer(transform=ActionChunkTransform(3), generator=torch.Generator().manual_seed(seed))
+        rb.warm_start(episodes([9, 12, 7, 15]), policy_version=0)
+        if on_policy_data:
+            rb.extend(episodes([10, 8], tag=1.0), policy_version=1)
+            rb.extend(episodes([11], tag=2.0), policy_version=2)
+        return rb
+
+    fast, reference = filled(5), filled(5)
+    reference._draw = lambda member, n: member.sample(n)  # the members' full sample path
+    for _ in range(3):
+        got, want = fast.sample(6), reference.sample(6)
+        assert set(got.keys(True, True)) == set(want.keys(True, True))
+        for key in want.keys(True, True):
+            a, b = got.get(key), want.get(key)
+            assert a.shape == b.shape and a.dtype == b.dtype and torch.equal(a, b), key
+        assert bool(got["on_policy"][:, 0].any()) == on_policy_data

@@ -23,7 +23,9 @@ Why not :class:`~torchrl.data.ReplayBufferEnsemble`: in torchrl 0.15 its
 slice samplers (``RuntimeError: the Tensor mask has shape [2, B, T] which is
 incompatible with the batch-size [2, B, T, 1]``), and its stacked ``[2, B/2,
 T]`` output would need a reshape anyway; two member buffers and one
-``torch.cat`` are the same thing without the extra bookkeeping.
+``torch.cat`` are the same thing without the extra bookkeeping. A sample calls the members' samplers and
+storages directly (what their own ``sample`` does, without its per-call locking and info handling): the
+same slices, at about one single buffer's cost plus one more slice draw.
 """
 from __future__ import annotations
 
@@ -381,7 +383,7 @@ class DualReplayBuffer:
                     f"DualReplayBuffer.sample: num_slices must be even to split evenly, got {num_slices}."
                 )
             half = num_slices // 2
-            parts = [self.off_policy.sample(half * T), self.on_policy.sample(half * T)]
+            parts = [self._draw(self.off_policy, half * T), self._draw(self.on_policy, half * T)]
             flags = [False, True]
         else:
             if require_both:
@@ -389,19 +391,30 @@ class DualReplayBuffer:
                     "DualReplayBuffer.sample: the "
                     f"{'off' if not ready[0] else 'on'}-policy buffer is empty (require_both=True)."
                 )
-            parts = [(self.off_policy if ready[0] else self.on_policy).sample(num_slices * T)]
+            parts = [self._draw(self.off_policy if ready[0] else self.on_policy, num_slices * T)]
             flags = [not ready[0]]
         out = torch.cat(parts, 0) if len(parts) > 1 else parts[0]
-        on_policy = torch.zeros(out.shape, dtype=torch.bool)
-        start = 0
-        for part, flag in zip(parts, flags):
-            on_policy[start : start + part.shape[0]] = flag
-            start += part.shape[0]
+        if len(parts) > 1:
+            on_policy = (torch.arange(out.shape[0]) >= parts[0].shape[0])[:, None].expand(out.shape)
+        else:
+            on_policy = torch.full(out.shape, flags[0], dtype=torch.bool)
         out.set(ON_POLICY_KEY, on_policy)
         out = self._mark_ends(out)
         if self.transform is not None:
             out = self.transform(out)
         return out
+
+    @staticmethod
+    def _draw(member: TensorDictReplayBuffer, num_steps: int) -> TensorDictBase:
+        """``member.sample(num_steps)`` without the buffer's per-call bookkeeping: its sampler draws the slices
+        (the same call and random stream), its storage gathers them, and the sampler's infos (the slice mask
+        and ends) and the index are set as the buffer sets them; the members have no transforms."""
+        index, info = member.sampler.sample(member.storage, num_steps)
+        data = member.storage.get(index)
+        for key, val in info.items():
+            data.set(key, val)
+        data.set("index", torch.stack(index, -1) if isinstance(index, tuple) else index)
+        return data
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(off_policy={len(self.off_policy)}, on_policy="
