@@ -724,9 +724,10 @@ class TrajectoryOptimizer(nn.Module):
                     ut, lt, ht, ft, e, eg = (v[left] for v in (ut, lt, ht, ft, e, eg))
                 else:
                     todo = todo[:0]
-        alt = ft | (ut < lt)
-        aut = ~alt & (ut > ht)
         iters = 0
+        if todo.numel():
+            alt = ft | (ut < lt)
+            aut = ~alt & (ut > ht)
         for _ in range(self.max_iter):
             if todo.numel() == 0:
                 break
@@ -780,47 +781,48 @@ class TrajectoryOptimizer(nn.Module):
         """
         m, H = xu.shape
         shared = minv.ndim == 2
-        lo_ok, hi_ok = low - eps, high + eps
+        at = torch.arange(H, device=xu.device)
         nfixed = fixed.sum(-1)
         # each problem's entries as one table, so that one gather reads all of them at an index
         table = torch.stack((xu, low, high, eg, fixed.to(xu.dtype)), 1)  # [m, 5, H]
 
         def entries(x, idx):  # the table and x at idx: [m, 6] = (xu, low, high, eg, fixed, x)
-            at = table.gather(2, idx[:, None, None].expand(m, 5, 1)).squeeze(-1)
-            return torch.cat((at, x.gather(1, idx[:, None])), 1)
+            got = table.gather(2, idx[:, None, None].expand(m, 5, 1)).squeeze(-1)
+            return torch.cat((got, x.gather(1, idx[:, None])), 1)
 
         def row(idx):  # row idx of M^{-1} (= its column: symmetric), per problem: [m, H]
             return minv.index_select(0, idx) if shared else minv.gather(1, idx[:, None, None].expand(m, 1, H)).squeeze(1)
 
-        def held(idx, x):  # the most violated entry of x (fixed ones first), its bound, whether upper
-            viol = torch.maximum(low - x, x - high).masked_fill(fixed, math.inf)
-            i = viol.argmax(-1) if idx is None else idx
+        def held(score, x):  # the entry of highest score, its entries, bound and side
+            i = score.argmax(-1)
             e = entries(x, i)
             upper = e[:, 5] > e[:, 2]
-            return i, e, torch.where(upper, e[:, 2], e[:, 1]), upper
+            # side: +1 at an upper bound, -1 at a lower one; a multiplier has the right sign when side * λ >= -eg
+            return i, e, torch.where(upper, e[:, 2], e[:, 1]), upper.to(xu.dtype) * 2 - 1
 
-        def sign_ok(lam, upper, e):
-            return torch.where(upper, lam >= -e[:, 3], lam <= e[:, 3])
+        def violation(x):  # how far each entry lies outside its bounds (<= 0 inside)
+            return torch.maximum(low - x, x - high)
 
-        i, ei, ci, ui = held(None, xu)
+        i, ei, ci, side_i = held(violation(xu).masked_fill(fixed, math.inf), xu)  # fixed entries first
         col_i = row(i)
         sii = col_i.gather(1, i[:, None]).squeeze(1)
         li = (ei[:, 0] - ci) / sii
-        on_i = torch.nn.functional.one_hot(i, H).bool()
+        on_i = at == i[:, None]
         x = torch.where(on_i, ci[:, None], xu - li[:, None] * col_i)
-        solved = ((x >= lo_ok) & (x <= hi_ok)).all(-1) & sign_ok(li, ui, ei) & (nfixed <= ei[:, 4])
+        viol = violation(x)
+        solved = (viol.amax(-1, keepdim=True) <= eps).squeeze(-1) & (side_i * li >= -ei[:, 3]) & (nfixed <= ei[:, 4])
         if self.max_closed_form < 2 or bool(solved.all()):
             return x, solved
-        j, ej, cj, uj = held(None, x)
+        j, ej, cj, side_j = held(viol.masked_fill(fixed, math.inf).masked_fill(on_i, -math.inf), x)  # not i again
         col_j = row(j)
         sjj, sij = col_j.gather(1, j[:, None]).squeeze(1), col_i.gather(1, j[:, None]).squeeze(1)
         ri, rj = ei[:, 0] - ci, ej[:, 0] - cj
         det = sii * sjj - sij * sij  # > 0 for i != j (a principal minor of an SPD matrix)
         lij, lji = (sjj * ri - sij * rj) / det, (sii * rj - sij * ri) / det
         x2 = xu - lij[:, None] * col_i - lji[:, None] * col_j
-        x2 = torch.where(on_i, ci[:, None], torch.where(torch.nn.functional.one_hot(j, H).bool(), cj[:, None], x2))
-        ok2 = (~solved & (i != j) & ((x2 >= lo_ok) & (x2 <= hi_ok)).all(-1)
-               & sign_ok(lij, ui, ei) & sign_ok(lji, uj, ej) & (nfixed <= ei[:, 4] + ej[:, 4]))
+        x2 = torch.where(on_i, ci[:, None], torch.where(at == j[:, None], cj[:, None], x2))
+        ok2 = (~solved & (i != j) & (violation(x2).amax(-1, keepdim=True) <= eps).squeeze(-1)
+               & (side_i * lij >= -ei[:, 3]) & (side_j * lji >= -ej[:, 3]) & (nfixed <= ei[:, 4] + ej[:, 4]))
         return torch.where(ok2[:, None], x2, x), solved | ok2
 
     def _primal_active_set(
