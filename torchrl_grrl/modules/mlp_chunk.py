@@ -21,6 +21,14 @@ __all__ = ["MaskedChunkCritic", "MLPChunkActor", "MLPChunkCritic", "MLPChunkFlow
            "ScalarChunkCritic"]
 
 
+def _check_chunk(owner: nn.Module, chunk: Tensor) -> None:
+    """A chunk critic's input must be ``[..., H, A]``: a clear error naming the critic otherwise."""
+    if chunk.shape[-2:] != (owner.horizon, owner.action_dim):
+        raise ValueError(
+            f"{type(owner).__name__}: chunk must be [..., {owner.horizon}, {owner.action_dim}], got {list(chunk.shape)}."
+        )
+
+
 class MLPChunkCritic(nn.Module):
     """Causal chunk critic: head ``j`` reads the state and actions ``0..j`` only.
 
@@ -79,10 +87,7 @@ class MLPChunkCritic(nn.Module):
         self.register_buffer("head_code", torch.eye(horizon), persistent=False)
 
     def forward(self, observation: Tensor, chunk: Tensor) -> Tensor:
-        if chunk.shape[-2:] != (self.horizon, self.action_dim):
-            raise ValueError(
-                f"MLPChunkCritic: chunk must be [..., {self.horizon}, {self.action_dim}], got {list(chunk.shape)}."
-            )
+        _check_chunk(self, chunk)
         batch = torch.broadcast_shapes(observation.shape[:-1], chunk.shape[:-2])
         if only_full_chunk_head_requested():
             # the last head alone (its causal mask is all ones): one MLP pass instead of H
@@ -199,10 +204,7 @@ class MaskedChunkCritic(nn.Module):
                     self.out.bias[rows] = block.bias
 
     def forward(self, observation: Tensor, chunk: Tensor) -> Tensor:
-        if chunk.shape[-2:] != (self.horizon, self.action_dim):
-            raise ValueError(
-                f"MaskedChunkCritic: chunk must be [..., {self.horizon}, {self.action_dim}], got {list(chunk.shape)}."
-            )
+        _check_chunk(self, chunk)
         batch = torch.broadcast_shapes(observation.shape[:-1], chunk.shape[:-2])
         x = torch.cat([observation.expand(*batch, self.obs_dim),
                        chunk.flatten(-2).expand(*batch, self.horizon * self.action_dim)], -1)
@@ -355,8 +357,5 @@ class ScalarChunkCritic(nn.Module):
         self.net = MLP(in_features=obs_dim + horizon * action_dim, out_features=1, num_cells=list(hidden))
 
     def forward(self, observation: torch.Tensor, chunk: torch.Tensor) -> torch.Tensor:
-        if chunk.shape[-2:] != (self.horizon, self.action_dim):
-            raise ValueError(
-                f"ScalarChunkCritic: chunk must be [..., {self.horizon}, {self.action_dim}], got {list(chunk.shape)}."
-            )
+        _check_chunk(self, chunk)
         return self.net(torch.cat([observation, chunk.flatten(-2)], -1))
