@@ -712,22 +712,19 @@ class TrajectoryOptimizer(nn.Module):
         todo = torch.arange(xu.shape[0], device=xu.device)
         mt, ut, lt, ht, ft, e = minv, xu, low, high, fixed, eps
         nenum = 0
+        alt = fixed | (xu < low)  # PDAS's usual start: the bounds the unconstrained optimum violates
+        aut = ~alt & (xu > high)
         if self.max_closed_form and xu.shape[0]:
-            xs, solved = self._greedy_small_sets(minv, xu, low, high, fixed, eps, eg)
+            xs, solved, alt, aut = self._greedy_small_sets(minv, xu, low, high, fixed, eps, eg)
             nenum = int(solved.sum())
             if nenum:
                 out = torch.where(solved[:, None], xs, out)
-                if nenum < xu.shape[0]:
-                    left = ~solved
-                    todo = todo[left]
+                left = ~solved
+                todo = todo[left]
+                if todo.numel():
                     mt = rows(mt, left)
-                    ut, lt, ht, ft, e, eg = (v[left] for v in (ut, lt, ht, ft, e, eg))
-                else:
-                    todo = todo[:0]
+                    ut, lt, ht, ft, e, eg, alt, aut = (v[left] for v in (ut, lt, ht, ft, e, eg, alt, aut))
         iters = 0
-        if todo.numel():
-            alt = ft | (ut < lt)
-            aut = ~alt & (ut > ht)
         for _ in range(self.max_iter):
             if todo.numel() == 0:
                 break
@@ -777,7 +774,9 @@ class TrajectoryOptimizer(nn.Module):
         the sign of its bound (``λ <= eg`` at a lower, ``>= -eg`` at an upper
         one, as PDAS keeps them): the KKT conditions, so ``x`` is the optimum.
         Fixed entries (``low == high``) are taken first. Returns the solutions
-        ``[m, H]`` and which problems were solved ``[m]``.
+        ``[m, H]``, which problems were solved ``[m]``, and PDAS's start for the
+        others: the lower and upper sets ``[m, H]`` of the last candidate (its
+        held entries and the bounds it violates).
         """
         m, H = xu.shape
         shared = minv.ndim == 2
@@ -811,8 +810,15 @@ class TrajectoryOptimizer(nn.Module):
         x = torch.where(on_i, ci[:, None], xu - li[:, None] * col_i)
         viol = violation(x)
         solved = (viol.amax(-1, keepdim=True) <= eps).squeeze(-1) & (side_i * li >= -ei[:, 3]) & (nfixed <= ei[:, 4])
+
+        def start_sets(x, *held):  # PDAS's start for what stays unsolved: the held entries and x's violations
+            at_low, at_high = fixed | (x < low - eps), x > high + eps
+            for on, side in held:
+                at_low, at_high = at_low | (on & (side < 0)[:, None]), at_high | (on & (side > 0)[:, None])
+            return at_low, at_high & ~at_low
+
         if self.max_closed_form < 2 or bool(solved.all()):
-            return x, solved
+            return (x, solved, *start_sets(x, (on_i, side_i)))
         j, ej, cj, side_j = held(viol.masked_fill(fixed, math.inf).masked_fill(on_i, -math.inf), x)  # not i again
         col_j = row(j)
         sjj, sij = col_j.gather(1, j[:, None]).squeeze(1), col_i.gather(1, j[:, None]).squeeze(1)
@@ -823,7 +829,8 @@ class TrajectoryOptimizer(nn.Module):
         x2 = torch.where(on_i, ci[:, None], torch.where(at == j[:, None], cj[:, None], x2))
         ok2 = (~solved & (i != j) & (violation(x2).amax(-1, keepdim=True) <= eps).squeeze(-1)
                & (side_i * lij >= -ei[:, 3]) & (side_j * lji >= -ej[:, 3]) & (nfixed <= ei[:, 4] + ej[:, 4]))
-        return torch.where(ok2[:, None], x2, x), solved | ok2
+        on_j = at == j[:, None]
+        return (torch.where(ok2[:, None], x2, x), solved | ok2, *start_sets(x2, (on_i, side_i), (on_j, side_j)))
 
     def _primal_active_set(
         self, minv: Tensor, xu: Tensor, x: Tensor, low: Tensor, high: Tensor,
