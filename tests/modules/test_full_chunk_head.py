@@ -4,7 +4,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from torchrl_grrl.modules import MLPChunkCritic, full_chunk_head_only, only_full_chunk_head_requested
+from torchrl_grrl.modules import MaskedChunkCritic, MLPChunkCritic, full_chunk_head_only, only_full_chunk_head_requested
 from torchrl_grrl.objectives import CategoricalTD3BCLoss
 
 from tests.objectives.loss_fixtures import ACT, OBS, make_actor, make_slices
@@ -26,9 +26,10 @@ def test_the_hint_is_scoped_nested_and_off_by_default():
     assert not only_full_chunk_head_requested()  # reset even when the block raises
 
 
-def test_mlp_chunk_critic_computes_only_the_last_head_with_the_same_value_and_gradients():
+@pytest.mark.parametrize("critic_cls", [MLPChunkCritic, MaskedChunkCritic])
+def test_chunk_critics_compute_only_the_last_head_with_the_same_value_and_gradients(critic_cls):
     torch.manual_seed(0)
-    critic = MLPChunkCritic(OBS, ACT, H, num_atoms=ATOMS, hidden=(32, 32))
+    critic = critic_cls(OBS, ACT, H, num_atoms=ATOMS, hidden=(32, 32))
     obs = torch.randn(6, OBS)
     chunk = torch.randn(6, H, ACT, requires_grad=True)
     full = critic(obs, chunk)

@@ -1,9 +1,11 @@
-"""MaskedChunkCritic: every head in one pass, with MLPChunkCritic's exact causality; it trains in the loss."""
+"""MaskedChunkCritic: every head in one pass, with MLPChunkCritic's exact causality; it trains in the loss.
+
+Its full-chunk-head path is tested with the per-head critic's in tests/modules/test_full_chunk_head.py."""
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
 
-from torchrl_grrl.modules import MaskedChunkCritic, MLPChunkCritic, full_chunk_head_only
+from torchrl_grrl.modules import MaskedChunkCritic, MLPChunkCritic
 from torchrl_grrl.objectives import CategoricalTD3BCLoss
 from torchrl_grrl.value import CategoricalSupport
 
@@ -28,24 +30,6 @@ def test_head_j_depends_on_the_state_and_actions_0_to_j_only():
     assert torch.all(norms[~later] > 0)  # and every allowed one is used
     obs_grad = torch.autograd.functional.jacobian(lambda o: critic(o, chunk), obs)  # [H, N, OBS]
     assert torch.all(obs_grad.abs().sum((1, 2)) > 0)  # every head reads the state
-
-
-def test_the_full_chunk_head_alone_is_the_last_head_of_a_full_pass_with_the_same_gradients():
-    torch.manual_seed(0)
-    critic = MaskedChunkCritic(OBS, ACT, H, num_atoms=ATOMS, hidden=(16, 16))
-    obs = torch.randn(6, OBS)
-    chunk = torch.randn(6, H, ACT, requires_grad=True)
-    full = critic(obs, chunk)
-    assert full.shape == (6, H, ATOMS)
-    params = [chunk, *critic.parameters()]
-    g_full = torch.autograd.grad(full[..., -1, :].logsumexp(-1).sum(), params)
-    with full_chunk_head_only():
-        last = critic(obs, chunk)
-        assert critic(torch.randn(OBS), torch.randn(3, H, ACT)).shape == (3, 1, ATOMS)  # a shared observation
-    assert last.shape == (6, 1, ATOMS)
-    torch.testing.assert_close(last[..., -1, :], full[..., -1, :])
-    for a, b in zip(torch.autograd.grad(last[..., -1, :].logsumexp(-1).sum(), params), g_full):
-        torch.testing.assert_close(a, b)
 
 
 def test_init_value_starts_every_head_where_the_per_head_critic_starts():
