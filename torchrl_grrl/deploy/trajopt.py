@@ -637,14 +637,14 @@ class TrajectoryOptimizer(nn.Module):
         low = self.low.to(a.device)[:, wi].T.clone()
         high = self.high.to(a.device)[:, wi].T.clone()
         low[:, 0], high[:, 0] = low0[ni, wi].to(f64), high0[ni, wi].to(f64)
-        xs, iters, nfb, res, nenum = self._box_qp(M, minv, r, low, high)
+        xs, iters, nfb, res, nclosed = self._box_qp(M, minv, r, low, high)
         x = x.clone()
         x[ni, :, wi] = xs.to(a.dtype)
         info.num_constrained = int(ni.numel())
         info.active_set_iterations = iters
         info.num_fallback = nfb
         info.kkt_residual = res
-        info.num_closed_form = nenum
+        info.num_closed_form = nclosed
         return x, info
 
     @staticmethod
@@ -711,19 +711,20 @@ class TrajectoryOptimizer(nn.Module):
         out = xu.clone()
         todo = torch.arange(xu.shape[0], device=xu.device)
         mt, ut, lt, ht, ft, e = minv, xu, low, high, fixed, eps
-        nenum = 0
-        alt = fixed | (xu < low)  # PDAS's usual start: the bounds the unconstrained optimum violates
-        aut = ~alt & (xu > high)
+        nclosed = 0
         if self.max_closed_form and xu.shape[0]:
             xs, solved, alt, aut = self._greedy_small_sets(minv, xu, low, high, fixed, eps, eg)
-            nenum = int(solved.sum())
-            if nenum:
+            nclosed = int(solved.sum())
+            if nclosed:
                 out = torch.where(solved[:, None], xs, out)
                 left = ~solved
                 todo = todo[left]
                 if todo.numel():
                     mt = rows(mt, left)
                     ut, lt, ht, ft, e, eg, alt, aut = (v[left] for v in (ut, lt, ht, ft, e, eg, alt, aut))
+        else:  # PDAS's usual start: the bounds the unconstrained optimum violates
+            alt = fixed | (xu < low)
+            aut = ~alt & (xu > high)
         iters = 0
         for _ in range(self.max_iter):
             if todo.numel() == 0:
@@ -760,7 +761,7 @@ class TrajectoryOptimizer(nn.Module):
                 f"not converge (KKT residual {res.max().item():.3g}); increase max_iter "
                 "/ fallback_iter or loosen tol."
             )
-        return out, iters, nfb, float(res.detach().max()) if res.numel() else 0.0, nenum
+        return out, iters, nfb, float(res.detach().max()) if res.numel() else 0.0, nclosed
 
     def _greedy_small_sets(
         self, minv: Tensor, xu: Tensor, low: Tensor, high: Tensor, fixed: Tensor, eps: Tensor, eg: Tensor
