@@ -145,19 +145,17 @@ class CategoricalSupport(nn.Module):
         batch = torch.broadcast_shapes(probs.shape[:-1], shift.shape, scale.shape)
         probs = probs.expand(*batch, self.num_atoms)
         atoms = self.atoms_like(probs)
-        # b = (shift + scale z - v_min) / Δz, the affine parts taken per row before broadcasting to the atoms
-        offset = ((shift.to(probs) - self.v_min) / self.delta).unsqueeze(-1)
-        slope = (scale.to(probs) / self.delta).unsqueeze(-1)
-        b = torch.addcmul(offset, slope, atoms).clamp_(0, self.num_atoms - 1).expand(*batch, self.num_atoms)
+        moved = shift.unsqueeze(-1).to(probs) + scale.unsqueeze(-1).to(probs) * atoms
+        # expanded to the distributions' batch: shift and scale may be shared by several rows (e.g. an ensemble)
+        b = ((moved - self.v_min) / self.delta).clamp(0, self.num_atoms - 1).expand(*batch, self.num_atoms)
         lower = b.floor()
-        # u = l + 1 gets the fraction b - l, l the rest; when b is integral the fraction is 0 and all of the
-        # mass stays on l (u is clamped onto the last atom, where its share is 0)
+        upper = b.ceil()
+        # When b is integral, (u - b) + (b - l) = 0: put the mass on l instead.
+        w_lower = probs * (upper - b + (upper == lower).to(probs))
         w_upper = probs * (b - lower)
-        w_lower = probs - w_upper
-        lower = lower.long()
         out = torch.zeros_like(probs)
-        out.scatter_add_(-1, lower, w_lower)
-        out.scatter_add_(-1, (lower + 1).clamp_max_(self.num_atoms - 1), w_upper)
+        out.scatter_add_(-1, lower.long(), w_lower)
+        out.scatter_add_(-1, upper.long(), w_upper)
         return out
 
     def hl_gauss(self, target: Tensor, sigma_ratio: float = 0.75) -> Tensor:

@@ -128,9 +128,10 @@ class MaskedChunkCritic(nn.Module):
     rows are computed (``[..., 1, num_atoms]``).
 
     A pass costs about one :class:`MLPChunkCritic` head plus the wider output
-    layer (``H * num_atoms`` logits), so an ``H``-head update costs little more
-    than a one-head one; in exchange head ``j`` has ``(j + 1) / H`` of each
-    hidden layer (the early heads are the smaller networks).
+    layer (``H * num_atoms`` logits): in ``benchmarks/bench_losses.py`` an H=8
+    TD3+BC update costs 1.6x the H=1 one, against 3.6x with the per-head
+    critic. In exchange head ``j`` has ``(j + 1) / H`` of each hidden layer
+    (the early heads are the smaller networks).
 
     Args:
         obs_dim (int): observation size.
