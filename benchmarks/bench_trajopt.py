@@ -139,7 +139,7 @@ def main(argv=None) -> dict:
                     for r in ("inactive", "active")
                 )
                 + f" (PDAS alone {row['active']['pdas_solve_over_policy_call']:.3f}; "
-                f"{100 * row['active']['closed_form_fraction']:.0f}% of the constrained problems in closed form)"
+                f"{100 * row['active']['closed_form_fraction']:.1f}% of the constrained problems in closed form)"
             )
             if args.profile and batch == HEADLINE_BATCH:
                 for regime, amplitude in (("inactive", 0.6), ("active", 1.0)):
