@@ -24,7 +24,10 @@ Reads the stages' outputs and writes into ``<run>/report/``:
   at ε = 0 (the headline pass); ``episodes`` is the number of evaluation layouts per seed; a row,
   test or figure the run did not produce is ``null`` (never a made-up number);
 * ``videos/<row>_success.gif``, ``videos/<row>_failure.gif``: head-camera replays of an evaluation
-  episode (the layout re-created from its seed, the recorded actions replayed; state-only policies too).
+  episode (the layout re-created from its seed, the recorded actions replayed; state-only policies too);
+* ``records.json``: every row's per-layout outcomes (:func:`build_records`), with the run's demo seed,
+  layouts and settings -- what :mod:`recipes.shoelace.demo_sets` pools over demo sets, small enough to
+  commit with the report (the run directory need not be kept).
 
 Only the run's own outputs are stated. Inputs other helpers' stages write and a run may lack
 (``warmup``, ``steer``, ``train_progress/progress_check.json``, ``filter_quality.json``'s
@@ -270,6 +273,52 @@ def build_summary(cfg, rows: dict, headline: str, fq: dict | None, check: dict |
     return {"rows": out_rows, "paired_p": paired_p, "paired_p_seed_level": seed_p, "filter": filt}
 
 
+#: settings that name a run or say how it was invoked, not what it measured (left out of records.json's
+#: ``settings``, which demo_sets compares between demo sets); ``seed`` is recorded as ``demo_seed``
+RECORD_UNSETTINGS = ("seed",)
+
+
+def build_records(cfg, rows: dict, evaluation: dict, summary: dict, done: dict) -> dict:
+    """``records.json``: per row and pass, per training seed, the 0/1 outcome of every stage flag on every
+    layout (layout order), plus what is needed to pool this run with other demo sets::
+
+        {"format": 1, "demo_seed": cfg.seed, "preset": name, "layout_seed": evaluate.seed,
+         "env_seeds": [the episode start of layout j], "settings": {"section.field": value},
+         "rows": {row: {"seeds": [...], "passes": {noise: {flag: [[0|1 per layout] per seed]}}}},
+         "steer_start": {"variant", "seed"}, "summary": summary.json's content,
+         "demos": collect_demos' summary, "wall_s": {stage: s}, "commands": [...]}
+    """
+    from recipes.shoelace.rundir import fingerprint, flat_keys
+
+    first = next(iter(rows.values()))["passes"]
+    first_records = next(iter(first.values()))["records"][0]
+    env_seeds = [r.get("env_seed") for r in sorted(first_records, key=lambda r: int(r["layout"]))]
+    out_rows = {}
+    for name, row in rows.items():
+        passes = {}
+        for noise, ps in row["passes"].items():
+            passes[noise] = {flag: stats.success_matrix(ps["records"], flag).astype(int).tolist()
+                             for flag in STAGE_FLAG_NAMES}
+            for recs in ps["records"]:  # the layouts' starts must be the run's, row by row
+                starts = [r.get("env_seed") for r in sorted(recs, key=lambda r: int(r["layout"]))]
+                if starts != env_seeds:
+                    raise ValueError(f"report: row {name!r} ({noise}) was evaluated on other layouts than the "
+                                     f"run's first row; records.json would pair different episode starts.")
+        out_rows[name] = {"seeds": list(row["seeds"]), "passes": passes}
+    variant, seed = steer_start(cfg)
+    settings = {k: v for k, v in flat_keys(fingerprint(cfg, "report")).items() if k not in RECORD_UNSETTINGS}
+    commands = []
+    for d in done.values():
+        for c in [i["command"] for i in (d or {}).get("invocations", [])] or [(d or {}).get("command")]:
+            if c and c not in commands:
+                commands.append(c)
+    return {"format": 1, "demo_seed": int(cfg.seed), "preset": str(cfg.preset_name),
+            "layout_seed": int(evaluation["seed"]), "env_seeds": env_seeds, "settings": settings,
+            "rows": out_rows, "steer_start": {"variant": variant, "seed": seed}, "summary": summary,
+            "demos": done["collect_demos"]["summary"], "wall_s": {s: d["wall_s"] for s, d in done.items() if d},
+            "commands": commands}
+
+
 # ----------------------------------------------------------------------------- videos
 def make_videos(cfg, rows: dict, out: Path, *, image_size: int = 128, every: int = 4) -> dict:
     """Per row, a head-camera GIF of one success and one failure (the first found, headline pass and first
@@ -322,7 +371,7 @@ def paired_with_start(rows: dict, cfg) -> tuple[str, dict] | None:
     return f"{variant} seed {seed}", stats.paired_test(ps["matrix"][i: i + 1], rows["steered"]["passes"]["zero"]["matrix"])
 
 
-def build_report(cfg) -> tuple[str, dict, dict]:
+def build_report(cfg) -> tuple[str, dict, dict, dict]:
     out = stage_dir(cfg, "report")
     run = run_dir(cfg)
     done = {s: read_done(cfg, s) for s in STAGES}
@@ -609,7 +658,8 @@ def build_report(cfg) -> tuple[str, dict, dict]:
             L.append(f"| {s} | | not run |")
     L.append(f"| **total** | **{total:.0f}** ({total / 60:.1f} min) | sum of the stage wall times |")
     L.append("")
-    return "\n".join(L) + "\n", summary, videos
+    records = build_records(cfg, rows, evaluation, summary, done)
+    return "\n".join(L) + "\n", summary, videos, records
 
 
 #: stages the report cannot do without; warm-up and steering are reported as "not run" when missing
@@ -619,9 +669,10 @@ REQUIRED = ("collect_demos", "train_progress", "filter", "train_policy", "evalua
 def run(cfg) -> dict:
     for s in REQUIRED:
         require_done(cfg, s, "report")
-    text, summary, videos = build_report(cfg)
+    text, summary, videos, records = build_report(cfg)
     out = stage_dir(cfg, "report")
     write_json_atomic(out / "summary.json", summary)
+    write_json_atomic(out / "records.json", records)
     path = out / "report.md"
     write_text_atomic(path, text)
     parts = ", ".join(f"{k} {_pct(r['success'])}%" for k, r in summary["rows"].items() if r["success"] is not None)

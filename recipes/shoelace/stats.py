@@ -20,6 +20,22 @@ same layouts, so column ``j`` means the same layout in every row). Plain numpy; 
 * :func:`seed_permutation_test`: the training-seed-level counterpart -- the per-seed rates of the two
   rows pooled, every split into groups of the two rows' sizes enumerated (two-sided, exact). It
   counts the seed-to-seed spread; with 3 + 3 seeds its smallest possible p is 2 / C(6, 3) = 0.1.
+
+Over several demo sets (the same protocol repeated with independent demonstrations, ``seed=k``; every
+set evaluated on the same layouts), a row is a list of such matrices, one per set:
+
+* :func:`hierarchical_bootstrap_ci`: resample the sets, then the seeds within each drawn set, then the
+  layouts (one resample shared by every set and seed); the statistic is the mean over the drawn sets
+  of each set's mean, so every set weighs the same whatever its seed count.
+* :func:`paired_test_over_sets`: per layout, the difference of the rows averaged over each set's seeds
+  and then over the sets; the sign-flip test of :func:`paired_test` on those differences (the sets and
+  the trained policies held fixed).
+* :func:`stratified_seed_permutation_test`: the seed-level test with the rows' labels permuted within
+  each set only (the set is a block: a demo set that is easy for both rows does not count as a row
+  effect); statistic the mean over sets of each set's difference of mean per-seed rates.
+* :func:`set_sign_test`: the demo-set-level test -- an exact sign-flip test of the per-set
+  differences; with K sets its smallest p is 2 / 2**K (0.5 for two sets: it can show that sets
+  disagree, never confirm an effect).
 """
 from __future__ import annotations
 
@@ -89,7 +105,14 @@ def paired_test(a: np.ndarray, b: np.ndarray, *, n_perm: int = 100_000, seed: in
     a, b = np.atleast_2d(np.asarray(a, dtype=float)), np.atleast_2d(np.asarray(b, dtype=float))
     if a.shape[1] != b.shape[1]:
         raise ValueError(f"paired_test: the rows cover different numbers of layouts ({a.shape[1]} vs {b.shape[1]}).")
-    d = b.mean(axis=0) - a.mean(axis=0)
+    return sign_flip_test(b.mean(axis=0) - a.mean(axis=0), n_perm=n_perm, seed=seed)
+
+
+def sign_flip_test(d, *, n_perm: int = 100_000, seed: int = 0) -> dict:
+    """Two-sided sign-flip permutation test of ``mean(d) = 0`` for paired differences ``d`` (one per layout).
+
+    Returns the dict of :func:`paired_test` (``"layouts"`` is ``len(d)``)."""
+    d = np.asarray(d, dtype=float).ravel()
     n = d.size
     observed = abs(d.sum())
     nz = d[np.abs(d) > 1e-12]
@@ -150,3 +173,127 @@ def mcnemar_exact(discordant_b: int, discordant_c: int) -> float:
     if n == 0:
         return 1.0
     return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n)
+
+
+def _check_sets(name: str, sets) -> list[np.ndarray]:
+    out = [np.atleast_2d(np.asarray(m, dtype=float)) for m in sets]
+    if not out:
+        raise ValueError(f"{name}: no demo sets.")
+    widths = {m.shape[1] for m in out}
+    if len(widths) != 1 or any(m.size == 0 for m in out):
+        raise ValueError(f"{name}: every set must be a non-empty [seeds, layouts] array over the same layouts, "
+                         f"got shapes {[m.shape for m in out]}.")
+    return out
+
+
+def hierarchical_bootstrap_ci(sets, *, n_boot: int = 10_000, level: float = 0.95, seed: int = 0) -> tuple[float, float]:
+    """Percentile interval of the mean over demo sets of each set's mean success (see the module doc).
+
+    Args:
+        sets: one ``[seeds, layouts]`` array per demo set (seed counts may differ, layouts may not).
+    """
+    sets = _check_sets("hierarchical_bootstrap_ci", sets)
+    K, n = len(sets), sets[0].shape[1]
+    rng = np.random.default_rng(seed)
+    stats_ = np.empty(n_boot)
+    chunk = max(1, 2_000_000 // (K * max(m.shape[0] for m in sets) * n))
+    for start in range(0, n_boot, chunk):
+        b = min(chunk, n_boot - start)
+        ki = rng.integers(0, K, size=(b, K))
+        lj = rng.integers(0, n, size=(b, n))
+        total = np.zeros(b)
+        for k, m in enumerate(sets):
+            si = rng.integers(0, m.shape[0], size=(b, m.shape[0]))
+            means = m[si[:, :, None], lj[:, None, :]].mean(axis=(1, 2))  # [b]: set k's resampled mean
+            total += means * (ki == k).sum(axis=1)  # how often set k was drawn in each bootstrap sample
+        stats_[start: start + b] = total / K
+    alpha = (1.0 - level) / 2
+    lo, hi = np.quantile(stats_, [alpha, 1.0 - alpha])
+    return float(lo), float(hi)
+
+
+def paired_test_over_sets(pairs, *, n_perm: int = 100_000, seed: int = 0) -> dict:
+    """Layout-paired test of row ``b`` against row ``a`` pooled over demo sets.
+
+    Args:
+        pairs: one ``(a, b)`` per demo set, each a ``[seeds, layouts]`` array, every set on the same layouts.
+
+    Returns :func:`sign_flip_test`'s dict on ``d_j = mean_k (mean_s b_k[s, j] - mean_s a_k[s, j])``, with
+    ``"sets"`` (K) added.
+    """
+    pairs = list(pairs)
+    a_sets = _check_sets("paired_test_over_sets", [a for a, _ in pairs])
+    b_sets = _check_sets("paired_test_over_sets", [b for _, b in pairs])
+    if a_sets[0].shape[1] != b_sets[0].shape[1]:
+        raise ValueError(f"paired_test_over_sets: the rows cover different numbers of layouts "
+                         f"({a_sets[0].shape[1]} vs {b_sets[0].shape[1]}).")
+    d = np.mean([b.mean(axis=0) - a.mean(axis=0) for a, b in zip(a_sets, b_sets)], axis=0)
+    return {**sign_flip_test(d, n_perm=n_perm, seed=seed), "sets": len(pairs)}
+
+
+#: the most within-set label assignments enumerated exactly by :func:`stratified_seed_permutation_test`
+STRATIFIED_EXACT_MAX = 200_000
+
+
+def stratified_seed_permutation_test(pairs, *, n_perm: int = 100_000, seed: int = 0) -> dict:
+    """Seed-level permutation test of row ``b`` against row ``a``, the labels permuted within each demo set.
+
+    Args:
+        pairs: one ``(a, b)`` per demo set, each a ``[seeds, layouts]`` array.
+
+    Returns ``{"p", "diff" (mean over sets of mean(b's seed rates) - mean(a's)), "sets", "assignments"
+    (enumerated or drawn), "method" ("exact" or "monte_carlo"), "min_p" (exact: the smallest p any data
+    could give)}``.
+    """
+    blocks, equal = [], []
+    for a, b in pairs:
+        ra = np.atleast_2d(np.asarray(a, dtype=float)).mean(axis=1)
+        rb = np.atleast_2d(np.asarray(b, dtype=float)).mean(axis=1)
+        equal.append(ra.size == rb.size)
+        pooled = np.concatenate([ra, rb])
+        # every way to pick which of the pooled seeds carry row b's label: the set's difference under each
+        splits = []
+        for idx in itertools.combinations(range(pooled.size), rb.size):
+            mask = np.zeros(pooled.size, dtype=bool)
+            mask[list(idx)] = True
+            splits.append(pooled[mask].mean() - pooled[~mask].mean())
+        blocks.append((float(rb.mean() - ra.mean()), np.asarray(splits)))
+    if not blocks:
+        raise ValueError("stratified_seed_permutation_test: no demo sets.")
+    K = len(blocks)
+    observed = abs(sum(o for o, _ in blocks) / K)
+    tol = 1e-9 * max(1.0, observed)
+    total = math.prod(len(s) for _, s in blocks)
+    if total <= STRATIFIED_EXACT_MAX:
+        sums = np.zeros(1)
+        for _, s in blocks:  # every combination of the sets' splits (outer sum)
+            sums = (sums[:, None] + s[None, :]).ravel()
+        stat = np.abs(sums / K)
+        p, method, draws = float(np.mean(stat >= observed - tol)), "exact", total
+        # the observed assignment always counts, and so does its mirror image (every set's labels swapped)
+        # when every set has as many seeds on each side: the smallest p any data can give
+        min_p = (2 if all(eq for eq in equal) else 1) / total
+    else:
+        rng = np.random.default_rng(seed)
+        draws_ = np.zeros(n_perm)
+        for _, s in blocks:
+            draws_ += s[rng.integers(0, len(s), size=n_perm)]
+        hits = int(np.sum(np.abs(draws_ / K) >= observed - tol))
+        p, method, draws, min_p = (1 + hits) / (1 + n_perm), "monte_carlo", n_perm, 1 / (1 + n_perm)
+    return {"p": float(min(1.0, p)), "diff": float(sum(o for o, _ in blocks) / K), "sets": K,
+            "assignments": int(draws), "method": method, "min_p": float(min_p)}
+
+
+def set_sign_test(diffs) -> dict:
+    """Exact two-sided sign-flip test of the per-demo-set differences ``diffs`` (one per set).
+
+    Returns ``{"p", "diff" (their mean), "sets", "agree" (sets whose difference has the mean's sign),
+    "min_p" (2 / 2**K: the smallest p K sets can give)}``."""
+    d = np.asarray(diffs, dtype=float).ravel()
+    if d.size == 0:
+        raise ValueError("set_sign_test: no demo sets.")
+    K = d.size
+    t = sign_flip_test(d)
+    sign = np.sign(d.mean())
+    agree = int(np.sum(np.sign(d) == sign)) if sign != 0 else 0
+    return {"p": t["p"], "diff": float(d.mean()), "sets": int(K), "agree": agree, "min_p": float(2 / 2 ** K)}

@@ -10,7 +10,7 @@ from tensordict import TensorDict
 
 from recipes.shoelace.config import load_config, validate
 
-from recipes_helpers import check_summary_schema, tiny
+from recipes_helpers import check_summary_schema, layout_records, write_json_file, synthetic_run, tiny
 
 
 def _fake_dataset(with_column: bool):
@@ -114,78 +114,6 @@ def test_gif_clips_stay_under_the_size_limit(tmp_path):
 
 
 # ----------------------------------------------------------------------------- the report on a synthetic run
-def _write(path, obj):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(obj))
-
-
-def _records(successes):
-    return [{"layout": j, "env_seed": 100 + j, "picked": True, "threaded": bool(s), "handed_over": bool(s),
-             "pulled_tight": bool(s), "success": bool(s), "length": 50, "finished": True, "failure": "none",
-             "situation": f"start {j % 3}"} for j, s in enumerate(successes)]
-
-
-def _summary(recs):
-    from recipes.shoelace.rollouts import summarize_records
-
-    return summarize_records(recs)
-
-
-def synthetic_run(root, *, optional: bool, outcomes: dict, steered=None):
-    """A run directory with the files the report reads; ``outcomes[variant][seed][noise]`` = successes per layout."""
-    from recipes.shoelace.config import STAGES
-
-    run = root / "tiny"
-    done = {"wall_s": 1.0, "line": "x", "command": "python -m recipes.shoelace.pipeline", "versions": {}}
-    demos = {"demos": 3, "demo_success": 1.0, "demo_steps": 300, "retry_keyframes": 1, "suboptimal_fraction": 0.1,
-             "hindsight_failures": 1, "demo_stage_rates": {k: 1.0 for k in ("picked", "threaded", "handed_over",
-                                                                             "pulled_tight", "put_down")}}
-    for s in STAGES[:5]:
-        _write(run / s / "done.json", {**done, "stage": s, "summary": {"kept_fraction": 0.9} if s == "filter" else
-                                       demos if s == "collect_demos" else {}})
-    policies = {}
-    for v, per_seed in outcomes.items():
-        policies[v] = {"seeds": {}}
-        for seed, passes in per_seed.items():
-            entry = policies[v]["seeds"][str(seed)] = {"policy": f"train_policy/{v}/seed_{seed}/policy_model.pt",
-                                                       "noise": {}}
-            for noise, succ in passes.items():
-                rel = f"evaluate/{v}/seed_{seed}_{noise}.json"
-                recs = _records(succ)
-                _write(run / rel, {"summary": _summary(recs), "episodes": recs,
-                                   "clips": {"success": None, "failure": None}})
-                entry["noise"][noise] = {"file": rel, "success": sum(succ) / len(succ)}
-    noises = list(next(iter(next(iter(outcomes.values())).values())))
-    _write(run / "evaluate" / "results.json", {"best": "all", "episodes": 10, "seed": 1000, "noise": noises,
-                                               "seeds": [0, 1], "policies": policies})
-    fq = {"models": {m: {"precision": 0.5, "recall": 0.4, "f1": 0.44, "auroc": 0.6, "steps": 300, "positives": 30,
-                         "flagged": 20} for m in ("distributional", "scalar", "regression")}}
-    if optional:
-        fq["models_failed_attempt"] = {m: {**fq["models"][m], "auroc": a, "f1": f}
-                                       for m, a, f in (("distributional", 0.81, 0.61), ("scalar", 0.7, 0.5),
-                                                       ("regression", 0.6, 0.4))}
-        _write(run / "train_progress" / "progress_check.json",
-               {"mae_heldout": 0.042, "threshold": 0.05, "passed": True, "episodes": 5, "gamma": 0.998,
-                "reading": "given_success"})
-        # the TD loss fell, but against the rollouts' own return (the fixed target) the critic got worse
-        _write(run / "warmup" / "realign_check.json", {"heldout_loss_before": 3.5, "heldout_loss_after": 2.25,
-                                                       "heldout_return_loss_before": 2.0, "heldout_return_loss_after": 2.5,
-                                                       "heldout_value_mae_before": 0.3, "heldout_value_mae_after": 0.35,
-                                                       "updates": 20, "realign_target": "td", "heldout_episodes": 4,
-                                                       "heldout_successes": 1})
-        _write(run / "steer" / "online_curve.json", {"round": [1, 2], "env_steps": [500, 1000], "episodes": [2, 4],
-                                                     "success": [0.5, 1.0], "eval_success": [None, 0.75]})
-    _write(run / "filter" / "filter_quality.json", fq)
-    if steered is not None:
-        recs = _records(steered)
-        _write(run / "steer" / "done.json", {**done, "stage": "steer",
-                                             "summary": {"start_from": "filtered_mirror", "start_seed": 1}})
-        _write(run / "steer" / "final.json", {"summary": _summary(recs), "episodes": recs,
-                                              "clips": {"success": None, "failure": None}})
-        _write(run / "steer" / "online.json", {"episodes": recs[:4], "evals": [], "episodes_per_round": 2})
-    return run
-
-
 def _check_schema(summary):
     check_summary_schema(summary)
 
@@ -215,7 +143,7 @@ def test_the_report_states_its_own_figures_and_summary_json_follows_the_schema(t
     assert summary["paired_p"]["filtered_vs_all"] == pytest.approx(2 / 2 ** 10)
     # at the seed level: rates (0, .5) vs (.5, 1); of the C(4, 2) = 6 splits 4 are as extreme: p = 2/3
     assert summary["paired_p_seed_level"]["filtered_vs_all"] == pytest.approx(2 / 3)
-    m_fm, m_st = stats.success_matrix([_records(ones)] * 2), stats.success_matrix([_records(half)])
+    m_fm, m_st = stats.success_matrix([layout_records(ones)] * 2), stats.success_matrix([layout_records(half)])
     assert summary["paired_p"]["steered_vs_filtered_mirror"] == pytest.approx(stats.paired_test(m_fm, m_st)["p"])
     assert summary["filter"]["auroc_failed_attempt"]["distributional"] == 0.81
     assert summary["filter"]["f1_failed_attempt"]["regression"] == 0.4
@@ -335,7 +263,7 @@ def test_a_realignment_record_from_before_the_return_check_is_reported_by_its_td
 
     outcomes = {v: {0: {"zero": [1, 0, 0, 1]}} for v in ("all", "filtered", "filtered_mirror")}
     run = synthetic_run(tmp_path, optional=False, outcomes=outcomes, steered=None)
-    _write(run / "warmup" / "realign_check.json", {"heldout_loss_before": 4.24, "heldout_loss_after": 4.3})
+    write_json_file(run / "warmup" / "realign_check.json", {"heldout_loss_before": 4.24, "heldout_loss_after": 4.3})
     report.run(validate(load_config(tiny(tmp_path))))
     text = (run / "report" / "report.md").read_text()
     assert "Critic re-alignment on held-out warm-up rollouts: loss 4.24 before, 4.3 after (did **not** go down)." in text

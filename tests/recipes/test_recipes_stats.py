@@ -109,3 +109,78 @@ def test_seed_permutation_test_enumerates_the_splits_of_the_seed_rates():
     # unequal sizes: C(5, 2) = 10 splits, the smallest p is 1 / 10
     t2 = stats.seed_permutation_test(a[:2], b)
     assert t2["splits"] == 10 and t2["min_p"] == pytest.approx(0.1)
+
+
+# ----------------------------------------------------------------------------- over demo sets
+def test_paired_test_over_one_set_is_the_paired_test_and_over_two_it_averages_the_sets_differences():
+    rng = np.random.default_rng(3)
+    a1, b1 = (rng.random((3, 20)) < 0.3).astype(float), (rng.random((3, 20)) < 0.6).astype(float)
+    a2, b2 = (rng.random((2, 20)) < 0.1).astype(float), (rng.random((4, 20)) < 0.2).astype(float)
+    one = stats.paired_test_over_sets([(a1, b1)])
+    ref = stats.paired_test(a1, b1)
+    assert {k: one[k] for k in ref} == ref and one["sets"] == 1
+    two = stats.paired_test_over_sets([(a1, b1), (a2, b2)])
+    d = ((b1.mean(0) - a1.mean(0)) + (b2.mean(0) - a2.mean(0))) / 2
+    assert two["diff"] == pytest.approx(d.mean()) and two["nonzero"] == int(np.sum(np.abs(d) > 1e-12))
+    assert two["p"] == stats.sign_flip_test(d)["p"] and two["sets"] == 2
+    with pytest.raises(ValueError, match="same layouts"):
+        stats.paired_test_over_sets([(a1, b1), (a2[:, :5], b2[:, :5])])
+
+
+def test_stratified_seed_test_permutes_within_sets_only():
+    # one seed a side in each of two sets: 2 x 2 assignments; b better by 1 in both sets -> |stat| 1 for
+    # (keep, keep) and (swap, swap), 0 for the mixed two: p = 2 / 4, the smallest 1 + 1 seeds in 2 sets give
+    pairs = [(np.zeros((1, 4)), np.ones((1, 4))), (np.zeros((1, 4)), np.ones((1, 4)))]
+    t = stats.stratified_seed_permutation_test(pairs)
+    assert t["p"] == pytest.approx(0.5) and t["min_p"] == pytest.approx(0.5) and t["assignments"] == 4
+    assert t["diff"] == pytest.approx(1.0) and t["method"] == "exact"
+    # one set: the unstratified exact test
+    rng = np.random.default_rng(1)
+    a, b = (rng.random((3, 30)) < 0.3).astype(float), (rng.random((3, 30)) < 0.5).astype(float)
+    ref = stats.seed_permutation_test(a, b)
+    one = stats.stratified_seed_permutation_test([(a, b)])
+    assert one["p"] == pytest.approx(ref["p"]) and one["min_p"] == pytest.approx(ref["min_p"])
+    # a set that is easy for both rows is a block, not a row effect: rates a = (0.9, 0.1), b = (1.0, 0.2)
+    # per set; pooled over sets without blocks the split would be dominated by the set's level
+    hi_a, hi_b = np.full((3, 10), 0.9), np.full((3, 10), 1.0)
+    lo_a, lo_b = np.full((3, 10), 0.1), np.full((3, 10), 0.2)
+    blocked = stats.stratified_seed_permutation_test([(hi_a, hi_b), (lo_a, lo_b)])
+    # every seed of b above every seed of a in each set: only the observed assignment and its mirror reach it
+    assert blocked["p"] == pytest.approx(2 / 20 ** 2) == pytest.approx(blocked["min_p"])
+    unblocked = stats.seed_permutation_test(np.vstack([hi_a, lo_a]), np.vstack([hi_b, lo_b]))
+    assert unblocked["p"] > 0.3  # the set levels swamp the difference when the sets are not blocks
+
+
+def test_stratified_seed_test_monte_carlo_beyond_the_exact_limit(monkeypatch):
+    monkeypatch.setattr(stats, "STRATIFIED_EXACT_MAX", 10)
+    pairs = [(np.full((3, 5), 0.1 * k), np.full((3, 5), 0.1 * k + 0.2)) for k in range(2)]
+    t = stats.stratified_seed_permutation_test(pairs, n_perm=4000)
+    assert t["method"] == "monte_carlo" and t["assignments"] == 4000
+    # an exact p of 2 / 400: the Monte Carlo estimate near it
+    assert t["p"] < 0.03
+
+
+def test_set_sign_test_two_sets_never_below_one_half():
+    t = stats.set_sign_test([0.1, 0.2])
+    assert t["p"] == pytest.approx(0.5) and t["min_p"] == pytest.approx(0.5) and t["agree"] == 2
+    t = stats.set_sign_test([0.1, -0.2])  # every sign pattern reaches |sum| >= 0.1
+    assert t["p"] == pytest.approx(1.0) and t["agree"] == 1 and t["diff"] == pytest.approx(-0.05)
+    assert stats.set_sign_test([0.1] * 5)["p"] == pytest.approx(2 / 32)
+
+
+def test_hierarchical_bootstrap_resamples_sets_and_weighs_them_equally():
+    # set A always succeeds (1 seed), set B never (5 seeds): the mean over sets is 0.5 whatever the seed
+    # counts; resampling the two sets gives 0, 0.5 or 1 with probabilities 1/4, 1/2, 1/4
+    A, B = np.ones((1, 8)), np.zeros((5, 8))
+    lo, hi = stats.hierarchical_bootstrap_ci([A, B], n_boot=4000)
+    assert (lo, hi) == (0.0, 1.0)
+    lo, hi = stats.hierarchical_bootstrap_ci([A, B], n_boot=4000, level=0.4)  # the middle 40%: 0.5 only
+    assert lo == hi == 0.5
+    # identical sets: the set draw changes nothing, so the interval is the one-set bootstrap's
+    rng = np.random.default_rng(2)
+    m = (rng.random((3, 50)) < 0.3).astype(float)
+    lo, hi = stats.hierarchical_bootstrap_ci([m, m], n_boot=4000)
+    ref_lo, ref_hi = stats.bootstrap_ci(m, n_boot=4000)
+    assert abs(lo - ref_lo) < 0.03 and abs(hi - ref_hi) < 0.03 and lo < m.mean() < hi
+    with pytest.raises(ValueError, match="same layouts"):
+        stats.hierarchical_bootstrap_ci([m, m[:, :10]])
