@@ -12,6 +12,9 @@
 #   part 3: python -m recipes.shoelace.pipeline preset=study stages=[evaluate,warmup,steer,report]
 #           (the rest of the sampled-ε passes, warm-up, steering, its final evaluation, the report and its videos)
 # evaluate.time_limit_min changes how much one invocation does, not what it produces (not in the fingerprint).
+# Over demo sets: the same parts with seed=k run.name=study_seed<k> for each set (its own demos), then
+#   python -m recipes.shoelace.demo_sets runs/study_seed0 runs/study_seed1 --out runs/study_sets
+# pools them (docs/sweeps.md): a row of one run carries its demo set's variance, which its 3 seeds do not see.
 # Budget measured 2026-12-17/18 at difficulty 0.2 (docs/reports/study/README.md; load 2-3 throughout): part 1
 # 29.5 min (collect_demos 352 s, train_progress 193 s, filter 45 s, 12 BC trainings 911 s); evaluation in the
 # process pool ~4.1 min per policy and 100 layouts at load ~3 (~2.5 min near idle, the last sampled passes;
