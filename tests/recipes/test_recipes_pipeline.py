@@ -175,6 +175,12 @@ def test_the_whole_pipeline_end_to_end(tmp_path):
     assert summary["rows"]["oracle_filtered"]["success"] is not None
     assert summary["paired_p"]["filtered_vs_all"] is not None
     assert summary["paired_p"]["steered_vs_filtered_mirror"] is not None
+    # records.json: the same outcomes as the rows' rates, on the run's layouts (what demo_sets pools)
+    records = json.loads((run / "report" / "records.json").read_text())
+    assert records["summary"] == summary and len(records["env_seeds"]) == cfg.evaluate.episodes
+    for name in (*cfg.train_policy.variants, "steered"):
+        m = records["rows"][name]["passes"]["zero"]["success"]
+        assert sum(map(sum, m)) / sum(map(len, m)) == pytest.approx(summary["rows"][name]["success"])
     # the report parses: its sections, one results-table row per row of the issue, every image it links exists
     text = (run / "report" / "report.md").read_text()
     for heading in ("## Results", "### Paired tests between consecutive rows", "## Online steering",
