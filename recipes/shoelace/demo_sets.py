@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -191,7 +192,9 @@ def markdown(pooled: dict, out: Path | str = "FOLDER") -> str:
              "each run's own `report.md`.\n")
     for i, (src, cmds) in enumerate(zip(pooled["sources"], pooled["commands"])):
         wall = pooled["wall_s"][i]
-        L.append(f"- demo set {seeds[i]} (`{src}`, stage wall time {wall / 60:.1f} min): "
+        own = records_path(Path(src)).parent / "report.md"
+        link = f" ([its report]({os.path.relpath(own, out)}))" if own.is_file() else ""
+        L.append(f"- demo set {seeds[i]} (`{src}`{link}, stage wall time {wall / 60:.1f} min): "
                  + "; then ".join(f"`{c}`" for c in cmds))
     L.append("")
     L.append("## Results\n")

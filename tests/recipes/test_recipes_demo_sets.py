@@ -62,6 +62,7 @@ def test_records_json_holds_every_rows_outcomes_and_two_sets_pool_with_the_set_a
     text = (out / "report.md").read_text()
     assert "the study over 2 demo sets" in text and "| BC on filtered demos vs BC on all demos |" in text
     assert "### sampled ε" in text and "45.7" in text and "sets that agree" in text
+    assert "([its report](../set1/tiny/report/report.md))" in text  # linked relative to the pooled report
     assert "[demo_sets] 2 demo sets pooled" in capsys.readouterr().out
 
 
