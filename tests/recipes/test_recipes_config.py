@@ -97,9 +97,9 @@ def test_the_study_preset_has_the_protocols_power_and_quick_stays_small():
     quick = validate(load_config([]))
     assert list(quick.train_policy.seeds) == [0] and quick.evaluate.episodes <= 20
     assert list(quick.evaluate.noise) == ["zero"]
-    # the study gates its filter on the held-out progress check (it passed there, session 16); quick still
-    # reports it and filters on; the default refuses a failed one
-    assert study.filter.require_progress_check is True and quick.filter.require_progress_check is False
+    # both presets gate their filter on the held-out progress check, as the default does (it passed on both
+    # committed runs, read given success)
+    assert study.filter.require_progress_check is True and quick.filter.require_progress_check is True
     assert validate(load_config(["preset=full"])).filter.require_progress_check is True
     # a study part's time limit is not part of what evaluate produces: changing it never invalidates a run
     from recipes.shoelace.rundir import fingerprint
