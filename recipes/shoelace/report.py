@@ -273,9 +273,20 @@ def build_summary(cfg, rows: dict, headline: str, fq: dict | None, check: dict |
     return {"rows": out_rows, "paired_p": paired_p, "paired_p_seed_level": seed_p, "filter": filt}
 
 
-#: settings that name a run or say how it was invoked, not what it measured (left out of records.json's
-#: ``settings``, which demo_sets compares between demo sets); ``seed`` is recorded as ``demo_seed``
+#: fingerprint keys left out of records.json's ``settings`` (which demo_sets compares between demo sets):
+#: the seed is what differs between them, recorded as ``demo_seed``
 RECORD_UNSETTINGS = ("seed",)
+
+
+def stage_commands(done: dict) -> list[str]:
+    """The commands that made the stages, in stage order: every invocation of a stage that paused, then the
+    one that finished it (each command once)."""
+    commands = []
+    for d in done.values():
+        for c in [i["command"] for i in (d or {}).get("invocations", [])] or [(d or {}).get("command")]:
+            if c and c not in commands:
+                commands.append(c)
+    return commands
 
 
 def build_records(cfg, rows: dict, evaluation: dict, summary: dict, done: dict) -> dict:
@@ -307,16 +318,11 @@ def build_records(cfg, rows: dict, evaluation: dict, summary: dict, done: dict) 
         out_rows[name] = {"seeds": list(row["seeds"]), "passes": passes}
     variant, seed = steer_start(cfg)
     settings = {k: v for k, v in flat_keys(fingerprint(cfg, "report")).items() if k not in RECORD_UNSETTINGS}
-    commands = []
-    for d in done.values():
-        for c in [i["command"] for i in (d or {}).get("invocations", [])] or [(d or {}).get("command")]:
-            if c and c not in commands:
-                commands.append(c)
     return {"format": 1, "demo_seed": int(cfg.seed), "preset": str(cfg.preset_name),
             "layout_seed": int(evaluation["seed"]), "env_seeds": env_seeds, "settings": settings,
             "rows": out_rows, "steer_start": {"variant": variant, "seed": seed}, "summary": summary,
             "demos": done["collect_demos"]["summary"], "wall_s": {s: d["wall_s"] for s, d in done.items() if d},
-            "commands": commands}
+            "commands": stage_commands(done)}
 
 
 # ----------------------------------------------------------------------------- videos
@@ -410,11 +416,7 @@ def build_report(cfg) -> tuple[str, dict, dict, dict]:
     L = []
     L.append(f"# GR-RL on ByteMini-v2 shoe lacing: `{cfg.preset_name}` run `{cfg.run.name}`\n")
     total = sum(d["wall_s"] for d in done.values() if d)
-    commands = []
-    for d in done.values():  # every invocation of a stage that paused, then the one that finished it
-        for c in [i["command"] for i in (d or {}).get("invocations", [])] or [(d or {}).get("command")]:
-            if c and c not in commands:
-                commands.append(c)
+    commands = stage_commands(done)
     if commands:
         L.append("Produced by: " + "; then ".join(f"`{c}`" for c in commands) + f", {_versions_text(done)}.  ")
     L.append(f"Model: `{cfg.model.kind}`, observations: "
