@@ -190,6 +190,8 @@ def test_a_sample_is_exactly_what_the_member_buffers_own_sample_calls_give(on_po
 
     fast, reference = filled(5), filled(5)
     reference._draw = lambda member, n: member.sample(n)  # the members' full sample path
+    reference._draw_both = lambda n: torch.cat([member.sample(n) for member in (reference.off_policy,
+                                                                                reference.on_policy)])
     for _ in range(3):
         got, want = fast.sample(6), reference.sample(6)
         assert set(got.keys(True, True)) == set(want.keys(True, True))
@@ -197,3 +199,74 @@ def test_a_sample_is_exactly_what_the_member_buffers_own_sample_calls_give(on_po
             a, b = got.get(key), want.get(key)
             assert a.shape == b.shape and a.dtype == b.dtype and torch.equal(a, b), key
         assert bool(got["on_policy"][:, 0].any()) == on_policy_data
+
+
+@pytest.mark.parametrize("storage", ["tensor", "memmap"])
+@pytest.mark.parametrize("text", [False, True])
+def test_the_one_pass_gather_of_both_members_equals_their_separate_gathers(tmp_path, storage, text):
+    """Both members' slices are indexed straight into one output (memory-mapped storages and string
+    leaves included): the same tensordict as gathering each member and concatenating."""
+    from torchrl.data import LazyMemmapStorage
+
+    dirs = iter(range(100))
+
+    def filled():
+        torch.manual_seed(0)
+        kw = {}
+        if storage == "memmap":
+            kw["storage_factory"] = lambda n: LazyMemmapStorage(n, scratch_dir=tmp_path / str(next(dirs)))
+        rb = buffer(generator=torch.Generator().manual_seed(2), **kw)
+        data = [episodes([9, 12, 7]), episodes([10, 8], tag=1.0)]
+        if text:
+            for d in data:
+                d["language_instruction"] = ["lace the shoe"] * d.shape[0]
+        rb.warm_start(data[0], policy_version=0)
+        rb.extend(data[1], policy_version=1)
+        return rb
+
+    fast, reference = filled(), filled()
+    generic = reference._assemble
+    fast._assemble = None  # the one-pass gather must not fall back
+    reference._draw_both = lambda n: torch.cat([
+        generic(m, *m.sampler.sample(m.storage, n)) for m in (reference.off_policy, reference.on_policy)])
+    got, want = fast.sample(8), reference.sample(8)
+    assert set(got.keys(True, True)) == set(want.keys(True, True))
+    for key in want.keys(True, True):
+        a, b = got.get(key), want.get(key)
+        if text and key == "language_instruction":
+            assert a.tolist() == b.tolist()
+            continue
+        assert type(a) is torch.Tensor and a.dtype == b.dtype and torch.equal(a, b), key
+
+
+def test_members_with_different_entries_are_refused_by_name():
+    rb = buffer()
+    rb.warm_start(episodes([9, 12]), policy_version=0)
+    on = episodes([10, 8], tag=1.0)
+    on["extra"] = torch.ones(on.shape[0])
+    rb.extend(on, policy_version=1)
+    with pytest.raises(KeyError, match=r"only off-policy: \[\], only on-policy: \['extra'\]"):
+        rb.sample(4)
+
+
+def test_cached_slice_boundaries_follow_every_write():
+    """The samplers keep the episode boundaries between samples; a write (extend, a storage set, empty)
+    must make the next sample see the new episodes."""
+    rb = buffer(slice_len=3)
+    rb.warm_start(episodes([5, 5]), policy_version=0)
+    rb.extend(episodes([6], tag=10.0), policy_version=1)
+    before = rb.sample(400)
+    assert int(before["episode"].max()) == 2
+    rb.extend(episodes([4, 4], tag=20.0), policy_version=2)
+    after = rb.sample(400)
+    assert set(after["episode"][after["on_policy"]].unique().tolist()) == {2, 3, 4}
+    # a direct storage write that splits episode 3 in two: slices must no longer cross the new boundary
+    store = rb.on_policy.storage
+    rows = contents(rb.on_policy)
+    split = (rows["episode"] == 3).nonzero()[:2, 0]
+    store.set(split, rows[split].set("episode", torch.full((2,), 7)))
+    s = rb.sample(400)
+    on = s[s["on_policy"][:, 0]]
+    valid = on.get(("collector", "mask")).reshape(on.shape)
+    assert (on["episode"] == 7).any()
+    assert ((on["episode"] == on["episode"][:, :1]) | ~valid).all()

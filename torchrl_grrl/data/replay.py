@@ -24,8 +24,10 @@ slice samplers (``RuntimeError: the Tensor mask has shape [2, B, T] which is
 incompatible with the batch-size [2, B, T, 1]``), and its stacked ``[2, B/2,
 T]`` output would need a reshape anyway; two member buffers and one
 ``torch.cat`` are the same thing without the extra bookkeeping. A sample calls the members' samplers and
-storages directly (what their own ``sample`` does, without its per-call locking and info handling): the
-same slices, at about one single buffer's cost plus one more slice draw.
+storages directly (what their own ``sample`` does, without its per-call locking and info handling), the
+samplers keep their episode boundaries until their storage changes, and both members' slices are indexed
+in one pass straight into the output: the same slices as the members' own ``sample`` calls concatenated,
+at about one single buffer's cost.
 """
 from __future__ import annotations
 
@@ -100,6 +102,26 @@ class MarkSliceEnds(Transform):
         return tensordict
 
     _call = forward
+
+
+class _BoundaryCachingSliceSampler(SliceSampler):
+    """A :class:`~torchrl.data.SliceSampler` that keeps its trajectory boundaries until the storage changes.
+
+    With ``traj_key`` the stock sampler re-reads the whole episode column (``storage[:][traj_key]``, a
+    tensordict pass over every key) on each call before it finds its boundaries in TorchRL's cache; here
+    the boundaries are reused for as long as the storage's mutation revision and length are those they
+    were computed at (every write, ``empty`` and ``loads`` bump the revision), so a sample costs the slice
+    draw alone.
+    """
+
+    def _get_stop_and_length(self, storage, fallback=True):
+        stamp = (id(storage), storage._mutation_revision, len(storage))
+        cached = self._cache.get("grrl-boundaries")
+        if cached is not None and cached[0] == stamp:
+            return cached[1]
+        vals = super()._get_stop_and_length(storage, fallback)
+        self._cache["grrl-boundaries"] = (stamp, vals)
+        return vals
 
 
 class DualReplayBuffer:
@@ -199,7 +221,7 @@ class DualReplayBuffer:
         def member(capacity):
             return TensorDictReplayBuffer(
                 storage=storage_factory(int(capacity)),
-                sampler=SliceSampler(
+                sampler=_BoundaryCachingSliceSampler(
                     slice_len=self.slice_len, traj_key=EPISODE_KEY, cache_values=True,
                     output_layout="batch_time", strict_length=strict_length, span=span,
                 ),
@@ -383,21 +405,17 @@ class DualReplayBuffer:
                     f"DualReplayBuffer.sample: num_slices must be even to split evenly, got {num_slices}."
                 )
             half = num_slices // 2
-            parts = [self._draw(self.off_policy, half * T), self._draw(self.on_policy, half * T)]
-            flags = [False, True]
+            out = self._draw_both(half * T)
+            # the first half of the rows came off-policy
+            on_policy = (torch.arange(out.shape[0]) >= out.shape[0] // 2)[:, None].expand(out.shape)
         else:
             if require_both:
                 raise RuntimeError(
                     "DualReplayBuffer.sample: the "
                     f"{'off' if not ready[0] else 'on'}-policy buffer is empty (require_both=True)."
                 )
-            parts = [self._draw(self.off_policy if ready[0] else self.on_policy, num_slices * T)]
-            flags = [not ready[0]]
-        out = torch.cat(parts, 0) if len(parts) > 1 else parts[0]
-        if len(parts) > 1:
-            on_policy = (torch.arange(out.shape[0]) >= parts[0].shape[0])[:, None].expand(out.shape)
-        else:
-            on_policy = torch.full(out.shape, flags[0], dtype=torch.bool)
+            out = self._draw(self.off_policy if ready[0] else self.on_policy, num_slices * T)
+            on_policy = torch.full(out.shape, not ready[0], dtype=torch.bool)
         out.set(ON_POLICY_KEY, on_policy)
         out = self._mark_ends(out)
         if self.transform is not None:
@@ -409,7 +427,50 @@ class DualReplayBuffer:
         """``member.sample(num_steps)`` without the buffer's per-call bookkeeping: its sampler draws the slices
         (the same call and random stream), its storage gathers them, and the sampler's infos (the slice mask
         and ends) and the index are set as the buffer sets them; the members have no transforms."""
-        index, info = member.sampler.sample(member.storage, num_steps)
+        return DualReplayBuffer._assemble(member, *member.sampler.sample(member.storage, num_steps))
+
+    def _draw_both(self, num_steps: int) -> TensorDictBase:
+        """Half the steps from each member, gathered in one pass over their storages.
+
+        The same slices as two :meth:`_draw` calls followed by ``torch.cat`` (the samplers draw in the same
+        order from the same random stream), but each stored leaf is indexed straight into its place in the
+        output: no per-member tensordict, no slicing of the storages to their length first (the sampled
+        indices lie below it), no second copy by the concatenation. Members whose storages are not flat
+        tensordicts (multi-dimensional storages) go the generic way.
+        """
+        members = (self.off_policy, self.on_policy)
+        drawn = [m.sampler.sample(m.storage, num_steps) for m in members]
+        stores = [getattr(m.storage, "_storage", None) for m in members]
+        # a flat storage's slice index is a 1-tuple (one index per storage dimension)
+        indices = [index[0] if isinstance(index, tuple) and len(index) == 1 else index for index, _ in drawn]
+        if any(not isinstance(st, TensorDictBase) or st.batch_dims != 1 for st in stores) or any(
+            isinstance(index, tuple) for index in indices
+        ):
+            return torch.cat([self._assemble(m, *d) for m, d in zip(members, drawn)], 0)
+        keys = [set(st.keys(True, True)) for st in stores]
+        if keys[0] != keys[1]:
+            raise KeyError(
+                "DualReplayBuffer.sample: the off- and on-policy data hold different entries "
+                f"(only off-policy: {sorted(map(str, keys[0] - keys[1]))}, only on-policy: "
+                f"{sorted(map(str, keys[1] - keys[0]))}); extend both with the same keys."
+            )
+        i0, i1 = indices
+        shape = (i0.shape[0] + i1.shape[0], *i0.shape[1:])
+
+        def gather(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+            out = x.new_empty((*shape, *x.shape[1:]))
+            torch.index_select(x, 0, i0.reshape(-1), out=out[: i0.shape[0]].view(-1, *x.shape[1:]))
+            torch.index_select(y, 0, i1.reshape(-1), out=out[i0.shape[0]:].view(-1, *x.shape[1:]))
+            return out
+
+        out = stores[0].apply(gather, stores[1], batch_size=shape)
+        for key in drawn[0][1]:
+            out.set(key, torch.cat((drawn[0][1][key], drawn[1][1][key])))
+        out.set("index", torch.cat([torch.stack(index, -1) for index, _ in drawn]))
+        return out
+
+    @staticmethod
+    def _assemble(member: TensorDictReplayBuffer, index, info) -> TensorDictBase:
         data = member.storage.get(index)
         for key, val in info.items():
             data.set(key, val)
