@@ -70,7 +70,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
 from torch import nn, Tensor
@@ -564,7 +564,8 @@ class TrajectoryOptimizer(nn.Module):
         buf = self._buffers_as(a)
         # unconstrained optimum x = M_n^{-1} a + Q_n h = Op_n @ [h; a]
         y = torch.cat((h, a), 1) if K else a
-        if not torch.isfinite(y).all():
+        # one sum is finite iff every entry is (short of an overflow, which the exact test then clears)
+        if not math.isfinite(float(y.sum())) and not bool(torch.isfinite(y).all()):
             raise ValueError(
                 "non-finite values in the chunk or in the valid entries of the history."
             )
@@ -608,36 +609,40 @@ class TrajectoryOptimizer(nn.Module):
                     f"history) do not intersect at batch element {b}, step 0, working "
                     f"dim {w} (low={low0[b, w].item():.6g} > high={high0[b, w].item():.6g})."
                 )
-        outside = ((x < box_low) | (x > box_high)).any(1) | (x[:, 0] < low0) | (x[:, 0] > high0)
+        # every problem's bounds [N, H, W]: the continuity bounds on x_0, the box on the rest
+        lo = torch.cat((low0[:, None], box_low[1:].expand(N, H - 1, W)), 1)
+        hi = torch.cat((high0[:, None], box_high[1:].expand(N, H - 1, W)), 1)
+        clipped = x.clamp(lo, hi)
         sep = buf["_separable"]
         if self._has_sep:
             # no coupling between steps: the clipped value is the exact optimum
-            lo = torch.cat((low0[:, None], box_low[1:].expand(N, H - 1, W)), 1)
-            hi = torch.cat((high0[:, None], box_high[1:].expand(N, H - 1, W)), 1)
-            x = torch.where(sep, x.clamp(lo, hi), x)
-            outside = outside & ~sep
+            x = torch.where(sep, clipped, x)
+            outside = ((clipped != x) & ~sep).any(1)
+        else:
+            outside = (clipped != x).any(1)
         if not outside.any():
             return x, info
         ni, wi = outside.nonzero(as_tuple=True)
         # the active-set steps run in float64: with float32 their round-off
         # (~ cond(M) * 1e-7) would exceed the KKT tolerance
         f64 = torch.float64
-        r = a[ni, :, wi].to(f64)
+        low, high = lo[ni, :, wi].to(f64), hi[ni, :, wi].to(f64)
+        xu = None
         if self._uniform and full:
-            # one matrix for every problem: no per-problem copies of M
+            # one matrix for every problem: no per-problem copies of M; the unconstrained optimum and r
+            # straight from the joined sequence y = [h; a] (x = Op y, r = a - G h = R y)
             M, minv = self._m[K, 0].to(a.device), self._minv[K, 0].to(a.device)
-            if K:
-                r = r - h[ni, :, wi].to(f64) @ self._g[K, 0].to(a.device).T
+            ys = y[ni, :, wi].to(f64)
+            op64, rop64 = self._f64_operators(a.device)
+            xu, r = ys @ op64.T, ys @ rop64.T
         else:
+            r = a[ni, :, wi].to(f64)
             M = self._m[n[ni], wi].to(a.device)  # [m, H, H]
             minv = self._minv[n[ni], wi].to(a.device)
             if K:
                 g = self._g[n[ni], wi].to(a.device)
                 r = r - torch.einsum("mhk,mk->mh", g, h[ni, :, wi].to(f64))
-        low = self.low.to(a.device)[:, wi].T.clone()
-        high = self.high.to(a.device)[:, wi].T.clone()
-        low[:, 0], high[:, 0] = low0[ni, wi].to(f64), high0[ni, wi].to(f64)
-        xs, iters, nfb, res, nclosed = self._box_qp(M, minv, r, low, high)
+        xs, iters, nfb, res, nclosed = self._box_qp(M, minv, r, low, high, xu)
         x = x.clone()
         x[ni, :, wi] = xs.to(a.dtype)
         info.num_constrained = int(ni.numel())
@@ -647,44 +652,47 @@ class TrajectoryOptimizer(nn.Module):
         info.num_closed_form = nclosed
         return x, info
 
+    def _f64_operators(self, device: torch.device) -> tuple[Tensor, Tensor]:
+        """``[Q_K | M_K^{-1}]`` and ``[-G_K | I]`` of working dim 0 in float64 (the uniform, full-history case)."""
+        key = ("f64", device)
+        cached = self._cast_cache.get(key)
+        if cached is None:
+            K, H = self.history_length, self.horizon
+            op = self._op[K, 0].to(device)
+            rop = torch.cat((-self._g[K, 0], torch.eye(H, dtype=torch.float64)), 1).to(device)
+            cached = self._cast_cache[key] = (op, rop)
+        return cached
+
     @staticmethod
     def _eqp(minv: Tensor, xu: Tensor, bound: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
         """Minimise ``½xᵀMx - rᵀx`` s.t. ``x = c`` on the ``bound`` mask.
 
         Uses only ``M^{-1}`` and the unconstrained optimum ``xu = M^{-1} r``:
         with ``E`` selecting the bound entries, the multipliers solve
-        ``(E M^{-1} Eᵀ) λ = E xu - c`` (a ``k x k`` system, ``k`` the largest
-        bound count, padded with identity) and ``x = xu - M^{-1} Eᵀ λ``.
+        ``(E M^{-1} Eᵀ) λ = E xu - c`` and ``x = xu - M^{-1} Eᵀ λ``. The system
+        is kept at full size ``H`` whatever the bound count, with the identity
+        on the free entries (``S = M^{-1}`` on bound x bound, ``δ_ij``
+        elsewhere, right-hand side 0 on free entries, so their ``λ`` is 0): no
+        gathers into per-problem ``k x k`` systems, one batched Cholesky.
         Returns ``x`` and ``r - Mx = Eᵀλ`` (zero on free entries).
         """
-        m, H = xu.shape
-        minv = minv.expand(m, H, H)  # a shared [H, H] inverse is not copied
-        count = bound.sum(-1)
-        k = int(count.max()) if m else 0
-        if k == 0:
-            return xu.clone(), torch.zeros_like(xu)
-        # bound entries first (stable: ascending index), then free ones as padding
-        order = torch.argsort((~bound).to(torch.int8), dim=-1, stable=True)[:, :k]
-        valid = torch.arange(k, device=xu.device) < count[:, None]
-        cols = minv.gather(2, order[:, None, :].expand(m, H, k))  # M^{-1} Eᵀ
-        S = cols.gather(1, order[:, :, None].expand(m, k, k))
-        eye = torch.eye(k, dtype=xu.dtype, device=xu.device)
-        S = torch.where(valid[:, :, None] & valid[:, None, :], S, eye)
-        rhs = torch.where(valid, xu.gather(1, order) - c.gather(1, order), 0)
+        H = xu.shape[-1]
+        eye = torch.eye(H, dtype=xu.dtype, device=xu.device)
+        S = torch.where(bound[:, :, None] & bound[:, None, :], minv, eye)
+        rhs = torch.where(bound, xu - c, 0)
         chol, _ = torch.linalg.cholesky_ex(S)
-        lam_k = torch.cholesky_solve(rhs[..., None], chol)  # padding rows are 0
-        x = xu - (cols @ lam_k).squeeze(-1)
-        x = torch.where(bound, c, x)
-        lam = torch.zeros_like(xu).scatter(1, order, lam_k.squeeze(-1))
-        return x, lam
+        lam = torch.cholesky_solve(rhs[..., None], chol).squeeze(-1)
+        step = lam @ minv if minv.ndim == 2 else (minv @ lam[..., None]).squeeze(-1)  # M^{-1} is symmetric
+        return torch.where(bound, c, xu - step), lam
 
     def _box_qp(
-        self, M: Tensor, minv: Tensor, r: Tensor, low: Tensor, high: Tensor
+        self, M: Tensor, minv: Tensor, r: Tensor, low: Tensor, high: Tensor, xu: Tensor | None = None
     ) -> tuple[Tensor, int, int, float]:
         """Batched ``min ½xᵀMx - rᵀx`` s.t. ``low <= x <= high``.
 
         ``M``/``minv`` [m, H, H] or a shared [H, H] (SPD and its inverse),
-        ``r``/``low``/``high`` [m, H]. Returns the solution, PDAS iterations,
+        ``r``/``low``/``high`` [m, H], ``xu`` the unconstrained optimum ``M^{-1} r``
+        if the caller has it. Returns the solution, PDAS iterations,
         the number of fallback problems, the max KKT residual and the number of
         problems solved by :meth:`_greedy_small_sets`.
         """
@@ -696,52 +704,64 @@ class TrajectoryOptimizer(nn.Module):
         def rows(A: Tensor, index: Tensor) -> Tensor:
             return A if shared else A[index]
 
-        xu = matvec(minv, r)
+        if xu is None:
+            xu = matvec(minv, r)
         # primal tolerance in action units; dual tolerances are scaled by the
         # diagonal of M (the gradient change of moving one x_i by eps)
         eps = max(self.tol, 64 * torch.finfo(xu.dtype).eps) * (
             1 + xu.abs().amax(-1, keepdim=True)
         )
-        diag = torch.diagonal(M, dim1=-2, dim2=-1).expand_as(xu)
+        diag_m = torch.diagonal(M, dim1=-2, dim2=-1)  # [H] shared, else [m, H]
+        diag = diag_m.expand_as(xu)
         fixed = low == high
         # --- primal-dual active set: λ = r - Mx = μ_upper - μ_lower. Problems
         # whose sets stop moving are settled (same sets, same iterate) and
         # leave the working batch, so a few cycling ones do not keep all busy.
-        eg = eps * diag
-        out = xu.clone()
         todo = torch.arange(xu.shape[0], device=xu.device)
-        mt, ut, lt, ht, ft, e = minv, xu, low, high, fixed, eps
+        mt = minv
         nclosed = 0
         if self.max_closed_form and xu.shape[0]:
-            xs, solved, alt, aut = self._greedy_small_sets(minv, xu, low, high, fixed, eps, eg)
+            out, solved, start = self._greedy_small_sets(minv, xu, low, high, fixed, eps, diag_m)
             nclosed = int(solved.sum())
-            if nclosed:
-                out = torch.where(solved[:, None], xs, out)
-                left = ~solved
-                todo = todo[left]
-                if todo.numel():
-                    mt = rows(mt, left)
-                    ut, lt, ht, ft, e, eg, alt, aut = (v[left] for v in (ut, lt, ht, ft, e, eg, alt, aut))
+            if nclosed == xu.shape[0]:
+                todo = todo[:0]
+            else:
+                alt, aut = start()
         else:  # PDAS's usual start: the bounds the unconstrained optimum violates
+            out = xu.clone()
             alt = fixed | (xu < low)
             aut = ~alt & (xu > high)
+        if todo.numel():
+            eg = eps * diag
+            # the working problems' data in two packed tensors, so that dropping settled problems is two
+            # gathers: floats (xu, low, high, low - eps, high + eps, eps diag(M), -eps diag(M)), masks
+            state = torch.stack((xu, low, high, low - eps, high + eps, eg, -eg), 1)
+            sets = torch.stack((fixed, alt, aut), 1)
+            if nclosed:
+                left = ~solved
+                todo, mt, state, sets = todo[left], rows(mt, left), state[left], sets[left]
         iters = 0
         for _ in range(self.max_iter):
             if todo.numel() == 0:
                 break
             iters += 1
-            c = torch.where(alt, lt, torch.where(aut, ht, torch.zeros_like(lt)))
-            xt, lam = self._eqp(mt, ut, alt | aut, c)
+            ut, lt, ht, lte, hte, eg, neg_eg = state.unbind(1)
+            ft, alt, aut = sets.unbind(1)
+            # c matters on the bound entries only
+            xt, lam = self._eqp(mt, ut, alt | aut, torch.where(alt, lt, ht))
             # hysteresis: leave the active set only with a clearly wrong multiplier
-            new_al = ft | torch.where(alt, lam < eg, xt < lt - e)
-            new_au = ~new_al & torch.where(aut, lam > -eg, xt > ht + e)
-            moved = (new_al != alt).any(-1) | (new_au != aut).any(-1)
-            alt, aut = new_al, new_au
+            new_al = ft | torch.where(alt, lam < eg, xt < lte)
+            new_au = ~new_al & torch.where(aut, lam > neg_eg, xt > hte)
+            new_sets = torch.stack((ft, new_al, new_au), 1)
+            moved = (new_sets != sets).flatten(1).any(-1)
+            sets = new_sets
             if not moved.all():
+                if not moved.any():  # all settled at once: nothing to gather
+                    out[todo] = xt
+                    todo = todo[:0]
+                    break
                 out[todo[~moved]] = xt[~moved]
-                mt = rows(mt, moved)
-                ut, lt, ht, ft, e, eg = (v[moved] for v in (ut, lt, ht, ft, e, eg))
-                alt, aut, xt, todo = alt[moved], aut[moved], xt[moved], todo[moved]
+                todo, mt, state, sets, xt = todo[moved], rows(mt, moved), state[moved], sets[moved], xt[moved]
         if todo.numel() and iters:
             out[todo] = xt  # unsettled: the fallback starts from the last iterate
         nfb = int(todo.numel())
@@ -754,84 +774,99 @@ class TrajectoryOptimizer(nn.Module):
         # Jacobi-scaled projected-gradient residual: zero iff x satisfies KKT
         g = matvec(M, out) - r
         res = (out - (out - g / diag).clamp(low, high)).abs()
-        bad = (res > 10 * eps).any(-1)
-        if bad.any():
+        if not res.numel():
+            return out, iters, nfb, 0.0, nclosed
+        worst, scaled = torch.stack((res.amax(), (res / eps).amax())).tolist()  # one sync for both
+        if scaled > 10:
             raise RuntimeError(
-                f"TrajectoryOptimizer: {int(bad.sum())} bound-constrained problems did "
-                f"not converge (KKT residual {res.max().item():.3g}); increase max_iter "
+                f"TrajectoryOptimizer: {int((res > 10 * eps).any(-1).sum())} bound-constrained problems did "
+                f"not converge (KKT residual {worst:.3g}); increase max_iter "
                 "/ fallback_iter or loosen tol."
             )
-        return out, iters, nfb, float(res.detach().max()) if res.numel() else 0.0, nclosed
+        return out, iters, nfb, worst, nclosed
 
     def _greedy_small_sets(
-        self, minv: Tensor, xu: Tensor, low: Tensor, high: Tensor, fixed: Tensor, eps: Tensor, eg: Tensor
-    ) -> tuple[Tensor, Tensor]:
+        self, minv: Tensor, xu: Tensor, low: Tensor, high: Tensor, fixed: Tensor, eps: Tensor, diag: Tensor
+    ) -> tuple[Tensor, Tensor, Callable[[], tuple[Tensor, Tensor]]]:
         """Hold the most violated entry at its bound, then the most violated entry of that solution.
 
         With the entries ``B`` held at their bounds ``c``, the optimum is
         ``x = xu - M^{-1}_{:B} λ`` with ``S λ = xu_B - c``, ``S = M^{-1}_{BB}``
         (``r - Mx = E_Bᵀ λ``): for one or two entries a closed form. A set is
         accepted when its ``x`` is feasible (to ``eps``) and every multiplier has
-        the sign of its bound (``λ <= eg`` at a lower, ``>= -eg`` at an upper
-        one, as PDAS keeps them): the KKT conditions, so ``x`` is the optimum.
-        Fixed entries (``low == high``) are taken first. Returns the solutions
-        ``[m, H]``, which problems were solved ``[m]``, and PDAS's start for the
-        others: the lower and upper sets ``[m, H]`` of the last candidate (its
-        held entries and the bounds it violates).
+        the sign of its bound (``λ >= -eg`` at an upper, ``<= eg`` at a lower
+        one, ``eg = eps * diag(M)``, as PDAS keeps them): the KKT conditions, so
+        ``x`` is the optimum. The first held entry is the most violated one of
+        ``xu``, so its multiplier has the right sign by construction. Fixed
+        entries (``low == high``) are taken first. Returns the solutions
+        ``[m, H]``, which problems were solved ``[m]``, and a function giving
+        PDAS's start for the others: the lower and upper sets ``[m, H]`` of the
+        last candidate (its held entries and the bounds it violates).
+
+        Written for few operator calls (the solve is dispatch-bound at these
+        sizes): each entry's signed distance past its bound is one tensor, the
+        held entries' values are gathered from it, and the held entry's own
+        value is left as the closed form computes it (its bound, to round-off;
+        the caller's final clamp removes any overshoot).
         """
-        m, H = xu.shape
         shared = minv.ndim == 2
-        at = torch.arange(H, device=xu.device)
-        nfixed = fixed.sum(-1)
-        # each problem's entries as one table, so that one gather reads all of them at an index
-        table = torch.stack((xu, low, high, eg, fixed.to(xu.dtype)), 1)  # [m, 5, H]
+        diag_minv = torch.diagonal(minv, dim1=-2, dim2=-1)  # S_ii for every entry: [H] or [m, H]
+        has_fixed = bool(fixed.any())  # rare (a pinned first action): the bookkeeping only then
 
-        def entries(x, idx):  # the table and x at idx: [m, 6] = (xu, low, high, eg, fixed, x)
-            got = table.gather(2, idx[:, None, None].expand(m, 5, 1)).squeeze(-1)
-            return torch.cat((got, x.gather(1, idx[:, None])), 1)
+        def row(idx):  # row idx [m, 1] of M^{-1} (= its column: symmetric), per problem: [m, H]
+            return minv[idx[:, 0]] if shared else minv.gather(1, idx[..., None].expand(-1, 1, minv.shape[-1]))[:, 0]
 
-        def row(idx):  # row idx of M^{-1} (= its column: symmetric), per problem: [m, H]
-            return minv.index_select(0, idx) if shared else minv.gather(1, idx[:, None, None].expand(m, 1, H)).squeeze(1)
+        def at(values, idx):  # values [H] (shared) or [m, H] at idx [m, 1]: [m, 1]
+            return values[idx] if values.ndim == 1 else values.gather(1, idx)
 
-        def held(score, x):  # the entry of highest score, its entries, bound and side
-            i = score.argmax(-1)
-            e = entries(x, i)
-            upper = e[:, 5] > e[:, 2]
-            # side: +1 at an upper bound, -1 at a lower one; a multiplier has the right sign when side * λ >= -eg
-            return i, e, torch.where(upper, e[:, 2], e[:, 1]), upper.to(xu.dtype) * 2 - 1
+        def most_violated(x, exclude=None):
+            """The entry outside its bounds the most, and ``x - c`` at every entry (``c`` the nearer
+            violated bound: the upper one where ``x`` lies above the box's middle)."""
+            below, above = low - x, x - high
+            past = torch.where(above > below, above, -below)
+            viol = torch.maximum(below, above)
+            if has_fixed:
+                viol = viol.masked_fill(fixed, math.inf)
+            if exclude is not None:
+                viol = viol.scatter(1, exclude, -math.inf)
+            return viol.argmax(-1, keepdim=True), past
 
-        def violation(x):  # how far each entry lies outside its bounds (<= 0 inside)
-            return torch.maximum(low - x, x - high)
+        low_e, high_e = low - eps, high + eps
 
-        i, ei, ci, side_i = held(violation(xu).masked_fill(fixed, math.inf), xu)  # fixed entries first
-        col_i = row(i)
-        sii = col_i.gather(1, i[:, None]).squeeze(1)
-        li = (ei[:, 0] - ci) / sii
-        on_i = at == i[:, None]
-        x = torch.where(on_i, ci[:, None], xu - li[:, None] * col_i)
-        viol = violation(x)
-        solved = (viol.amax(-1, keepdim=True) <= eps).squeeze(-1) & (side_i * li >= -ei[:, 3]) & (nfixed <= ei[:, 4])
+        def feasible(x):
+            return (x.clamp(low_e, high_e) == x).all(-1)
 
-        def start_sets(x, *held):  # PDAS's start for what stays unsolved: the held entries and x's violations
-            at_low, at_high = fixed | (x < low - eps), x > high + eps
-            for on, side in held:
-                at_low, at_high = at_low | (on & (side < 0)[:, None]), at_high | (on & (side > 0)[:, None])
-            return at_low, at_high & ~at_low
+        i, past = most_violated(xu)
+        di = past.gather(1, i)  # xu_i - c_i
+        col_i, sii = row(i), at(diag_minv, i)
+        li = di / sii
+        x = torch.addcmul(xu, li, col_i, value=-1.0)
+        solved = feasible(x)
+        nfixed = fixed.sum(-1, keepdim=True) if has_fixed else None
+        if has_fixed:  # every fixed entry must be held
+            solved = solved & (nfixed <= fixed.gather(1, i))[:, 0]
+
+        def start_sets(x, idx, dist):  # PDAS's start: the held entries at their bounds and x's violations
+            side = torch.zeros_like(x).scatter(1, idx, dist)  # x - c at the held entries: > 0 at an upper bound
+            at_low = fixed | (x < low_e) | (side < 0)
+            return at_low, ((x > high_e) | (side > 0)) & ~at_low
 
         if self.max_closed_form < 2 or bool(solved.all()):
-            return (x, solved, *start_sets(x, (on_i, side_i)))
-        j, ej, cj, side_j = held(viol.masked_fill(fixed, math.inf).masked_fill(on_i, -math.inf), x)  # not i again
-        col_j = row(j)
-        sjj, sij = col_j.gather(1, j[:, None]).squeeze(1), col_i.gather(1, j[:, None]).squeeze(1)
-        ri, rj = ei[:, 0] - ci, ej[:, 0] - cj
+            return x, solved, lambda: start_sets(x, i, di)
+        # the second entry: not i again (its own distance is round-off only, and excluded outright)
+        j, past2 = most_violated(x, exclude=i)
+        col_j, sjj = row(j), at(diag_minv, j)
+        sij = col_i.gather(1, j)
+        dj = past2.gather(1, j) + li * sij  # xu_j - c_j = (x_j - c_j) + (xu_j - x_j)
         det = sii * sjj - sij * sij  # > 0 for i != j (a principal minor of an SPD matrix)
-        lij, lji = (sjj * ri - sij * rj) / det, (sii * rj - sij * ri) / det
-        x2 = xu - lij[:, None] * col_i - lji[:, None] * col_j
-        x2 = torch.where(on_i, ci[:, None], torch.where(at == j[:, None], cj[:, None], x2))
-        ok2 = (~solved & (i != j) & (violation(x2).amax(-1, keepdim=True) <= eps).squeeze(-1)
-               & (side_i * lij >= -ei[:, 3]) & (side_j * lji >= -ej[:, 3]) & (nfixed <= ei[:, 4] + ej[:, 4]))
-        on_j = at == j[:, None]
-        return (torch.where(ok2[:, None], x2, x), solved | ok2, *start_sets(x2, (on_i, side_i), (on_j, side_j)))
+        lij, lji = (sjj * di - sij * dj) / det, (sii * dj - sij * di) / det
+        x2 = torch.addcmul(torch.addcmul(xu, lij, col_i, value=-1.0), lji, col_j, value=-1.0)
+        # multipliers' signs: side * λ >= -eps * diag(M) at both held entries (side = sign of x - c)
+        signs = torch.cat((di, dj), 1).sign() * torch.cat((lij, lji), 1) + eps * at(diag, torch.cat((i, j), 1)) >= 0
+        ok2 = ~solved & feasible(x2) & signs.all(-1)
+        if has_fixed:
+            ok2 = ok2 & (nfixed <= fixed.gather(1, i) + fixed.gather(1, j))[:, 0]
+        return (torch.where(ok2[:, None], x2, x), solved | ok2, lambda: start_sets(x2, torch.cat((i, j), 1), torch.cat((di, dj), 1)))
 
     def _primal_active_set(
         self, minv: Tensor, xu: Tensor, x: Tensor, low: Tensor, high: Tensor,
