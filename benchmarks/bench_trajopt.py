@@ -23,8 +23,9 @@ Headline (last line, JSON): ``solve_over_policy_call`` and
 ``active_closed_form_fraction``, ``active_pdas_solve_over_policy_call``) for
 the active one; every batch size and regime are in the same JSON object.
 
-``--profile`` adds, at the headline batch and for both regimes, the operators the solve spends its
-time in (PyTorch profiler, self CPU time) and how many it dispatches per solve.
+``--profile`` adds, at the headline batch and for both regimes, where a solve spends its time: the
+host (NumPy) solve of the bound-constrained problems by part, the PyTorch part, and the PyTorch
+operators (profiler, self CPU time) with how many it dispatches per solve.
 
 Usage: ``python benchmarks/bench_trajopt.py [--repeats 30] [--batches 1 16 64 256] [--profile]``
 """
@@ -69,20 +70,61 @@ def smooth_chunks(batch: int, amplitude: float, generator: torch.Generator):
 
 
 def profile_solve(opt, chunk, hist, repeats: int, top: int = 10) -> None:
-    """Print the operators one solve spends its time in and how many it dispatches."""
+    """Print where one solve spends its time: the bound-constrained problems' host solve by part
+    (``box_qp``: closed form, PDAS's equality-constrained steps, the rest), then the PyTorch operators
+    of the whole solve and how many it dispatches."""
+    import functools
+
     from torch.profiler import ProfilerActivity, profile
 
+    from torchrl_grrl.deploy import box_qp, trajopt
+
+    spent = {"host box-QP solve (total)": 0.0, "  closed form (one or two bound entries)": 0.0,
+             "  equality-constrained steps (PDAS / fallback)": 0.0, "  primal active-set fallback": 0.0}
+    names = {"host box-QP solve (total)": (trajopt, "solve_box_qp"),
+             "  closed form (one or two bound entries)": (box_qp, "_closed_form"),
+             "  equality-constrained steps (PDAS / fallback)": (box_qp, "_eqp"),
+             "  primal active-set fallback": (box_qp, "_primal_active_set")}
+    originals = {part: getattr(mod, name) for part, (mod, name) in names.items()}
+
+    def timed(part, fn):
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                spent[part] += time.perf_counter() - t0
+        return wrapper
+
+    total = 0.0
+    try:
+        for part, (mod, name) in names.items():
+            setattr(mod, name, timed(part, originals[part]))
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            opt(chunk, hist)
+            total += time.perf_counter() - t0
+    finally:
+        for part, (mod, name) in names.items():
+            setattr(mod, name, originals[part])
+    print(f"  {total / repeats * 1e6:8.0f} us per solve; by part:")
+    for part, sec in spent.items():
+        print(f"    {part:48s} {sec / repeats * 1e6:8.0f} us {sec / total:6.1%}")
+    host = spent["host box-QP solve (total)"]
+    print(f"    {'PyTorch (the batch: products, bounds, gathers)':48s} {(total - host) / repeats * 1e6:8.0f} us "
+          f"{(total - host) / total:6.1%}")
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         for _ in range(repeats):
             opt(chunk, hist)
     events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
-    total = sum(e.self_cpu_time_total for e in events)
+    op_total = sum(e.self_cpu_time_total for e in events)
     # views (as_strided, view, select, ...) cost almost nothing each; count the rest as dispatched work
     calls = sum(e.count for e in events if e.self_cpu_time_total / max(e.count, 1) > 1.0)
-    print(f"  {total / repeats:8.0f} us of operator time per solve, {calls / repeats:.0f} operator calls "
+    print(f"  {op_total / repeats:8.0f} us of PyTorch operator time per solve, {calls / repeats:.0f} operator calls "
           f"of > 1 us each; top operators:")
     for e in events[:top]:
-        print(f"    {e.key:36s} {e.self_cpu_time_total / repeats:8.0f} us {e.self_cpu_time_total / total:6.1%} "
+        print(f"    {e.key:36s} {e.self_cpu_time_total / repeats:8.0f} us {e.self_cpu_time_total / op_total:6.1%} "
               f"{e.count / repeats:6.1f} calls")
 
 

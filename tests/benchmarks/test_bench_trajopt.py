@@ -18,6 +18,9 @@ def test_the_json_line_holds_both_regimes_headlines_and_profile_lists_operators(
     assert out["solve_over_policy_call"] == pytest.approx(head["inactive_solve_over_policy_call"], abs=1e-4)
     assert 0.1 < out["active_constrained_fraction"] < 0.6 and head["inactive_constrained_fraction"] == 0
     assert sum("operator calls" in line for line in lines) == 2  # one profile per regime
+    # the per-part breakdown: the host solve of the constrained problems (only the active regime has any)
+    host = [float(line.split()[-3]) for line in lines if "host box-QP solve (total)" in line]
+    assert len(host) == 2 and host[0] == 0 and host[1] > 0
     # the in-run baseline (PDAS alone) on the same problems, and how many the closed-form step solved
     assert out["active_pdas_solve_over_policy_call"] == pytest.approx(head["active_pdas_solve_over_policy_call"],
                                                                       abs=1e-4)

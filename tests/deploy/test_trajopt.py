@@ -318,3 +318,49 @@ def test_closed_form_keeps_fixed_entries_and_accepts_only_kkt_points():
             np.testing.assert_allclose(x[b, :, d].numpy(), ref, atol=1e-9)
     with pytest.raises(ValueError, match="max_closed_form must be 0, 1 or 2"):
         TrajectoryOptimizer(H, A, max_closed_form=3)
+
+
+@pytest.mark.parametrize("shared", [True, False])
+@pytest.mark.parametrize("max_closed_form", [0, 1, 2])
+def test_box_qp_solver_matches_bounded_least_squares(shared, max_closed_form):
+    """``solve_box_qp`` on random SPD problems (shared and per-problem matrices, some entries fixed)
+    against scipy's BVLS on the equivalent least squares ``||Lᵀx - L⁻¹r||²`` (``M = LLᵀ``)."""
+    from torchrl_grrl.deploy.box_qp import solve_box_qp
+
+    rng = np.random.default_rng(3)
+    m, H = 40, 7
+    mats = []
+    for _ in range(1 if shared else m):
+        q = rng.standard_normal((H, H))
+        mats.append(np.eye(H) + q @ q.T)
+    M = mats[0] if shared else np.stack(mats)
+    minv = np.linalg.inv(M)
+    r = rng.standard_normal((m, H)) * 3
+    low, high = np.full((m, H), -1.0), np.full((m, H), 1.0)
+    high[:, 2] = np.inf  # an entry without an upper bound
+    low[::5, 4] = high[::5, 4] = 0.3  # fixed entries
+    out = solve_box_qp(M, minv, r, low, high, max_closed_form=max_closed_form)
+    assert 0 < out.num_closed_form < m if max_closed_form else out.num_closed_form == 0
+    for k in range(m):
+        Mk = M if shared else M[k]
+        # fixed entries substituted, the free ones by BVLS on the reduced problem
+        free, fix = low[k] < high[k], low[k] == high[k]
+        ref = low[k].copy()
+        L = np.linalg.cholesky(Mk[np.ix_(free, free)])
+        rf = r[k][free] - Mk[np.ix_(free, fix)] @ low[k][fix]
+        ref[free] = lsq_linear(L.T, np.linalg.solve(L, rf), bounds=(low[k][free], high[k][free]),
+                               method="bvls", tol=1e-14).x
+        np.testing.assert_allclose(out.x[k], ref, atol=1e-7)
+    assert out.kkt_residual < 1e-9
+
+
+def test_bound_constrained_solves_refuse_gradients():
+    opt = TrajectoryOptimizer(8, 2, jerk_weight=10.0, low=-0.5, high=0.5)
+    chunk = torch.linspace(-1, 1, 8)[:, None].expand(8, 2).clone().requires_grad_(True)
+    with pytest.raises(RuntimeError, match="not differentiable"):
+        opt(chunk[None])
+    with torch.no_grad():
+        assert (opt(chunk[None]).abs() <= 0.5).all()
+    inside = (0.1 * chunk).detach().requires_grad_(True)  # no bound active: the matrix product, differentiable
+    opt(inside[None]).sum().backward()
+    assert inside.grad is not None

@@ -49,7 +49,12 @@ primal active-set method (Nocedal & Wright, Alg. 16.3) from the projected PDAS
 iterate; it decreases the objective monotonically and terminates finitely.
 Every solution is checked against the KKT conditions (projected-gradient
 residual) and a problem that fails the check raises. Dimensions with all
-smoothing weights zero are separable, where clipping *is* exact.
+smoothing weights zero are separable, where clipping *is* exact. The
+bound-constrained problems are few and tiny, so their solve is dispatch-bound:
+it runs on the host in NumPy, in float64 (:mod:`torchrl_grrl.deploy.box_qp`),
+whatever the device of the chunks, and is not differentiable (a call that
+needs gradients through an active bound raises; the unconstrained path is a
+matrix product and stays differentiable).
 
 **Rotations.** Euclidean smoothing of rotation vectors breaks at the
 ``|θ| = π`` wrap, and smoothing quaternion components breaks at sign flips
@@ -70,10 +75,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Sequence
 
 import torch
 from torch import nn, Tensor
+
+from torchrl_grrl.deploy.box_qp import solve_box_qp
 
 __all__ = ["TrajectoryOptimizer", "TrajOptInfo"]
 
@@ -376,6 +383,7 @@ class TrajectoryOptimizer(nn.Module):
             or self._has_step or self._has_dv
         )
         self._cast_cache: dict = {}
+        self._host_cache: tuple | None = None
 
     @property
     def history_length(self) -> int:
@@ -400,6 +408,7 @@ class TrajectoryOptimizer(nn.Module):
 
     def _apply(self, fn, recurse=True):
         self._cast_cache = {}
+        self._host_cache = None
         return super()._apply(fn, recurse)
 
     # ----------------------------------------------------------- interface
@@ -565,7 +574,7 @@ class TrajectoryOptimizer(nn.Module):
         # unconstrained optimum x = M_n^{-1} a + Q_n h = Op_n @ [h; a]
         y = torch.cat((h, a), 1) if K else a
         # one sum is finite iff every entry is (short of an overflow, which the exact test then clears)
-        if not math.isfinite(float(y.sum())) and not bool(torch.isfinite(y).all()):
+        if not math.isfinite(float(y.detach().sum())) and not bool(torch.isfinite(y).all()):
             raise ValueError(
                 "non-finite values in the chunk or in the valid entries of the history."
             )
@@ -623,304 +632,50 @@ class TrajectoryOptimizer(nn.Module):
         if not outside.any():
             return x, info
         ni, wi = outside.nonzero(as_tuple=True)
-        # the active-set steps run in float64: with float32 their round-off
-        # (~ cond(M) * 1e-7) would exceed the KKT tolerance
-        f64 = torch.float64
-        low, high = lo[ni, :, wi].to(f64), hi[ni, :, wi].to(f64)
+        if torch.is_grad_enabled() and (a.requires_grad or h.requires_grad):
+            raise RuntimeError(
+                "TrajectoryOptimizer: the bound-constrained solve is not differentiable (it runs in NumPy); "
+                "call the optimizer under torch.no_grad() or pass detached chunks."
+            )
+        # the few constrained problems go to the host, in float64 (see box_qp.py for why)
+        low = lo[ni, :, wi].to("cpu", torch.float64).numpy()
+        high = hi[ni, :, wi].to("cpu", torch.float64).numpy()
         xu = None
         if self._uniform and full:
             # one matrix for every problem: no per-problem copies of M; the unconstrained optimum and r
             # straight from the joined sequence y = [h; a] (x = Op y, r = a - G h = R y)
-            M, minv = self._m[K, 0].to(a.device), self._minv[K, 0].to(a.device)
-            ys = y[ni, :, wi].to(f64)
-            op64, rop64 = self._f64_operators(a.device)
-            xu, r = ys @ op64.T, ys @ rop64.T
+            M, minv, op, rop = self._host_operators()
+            ys = y[ni, :, wi].to("cpu", torch.float64).numpy()
+            xu, r = ys @ op.T, ys @ rop.T
         else:
-            r = a[ni, :, wi].to(f64)
-            M = self._m[n[ni], wi].to(a.device)  # [m, H, H]
-            minv = self._minv[n[ni], wi].to(a.device)
+            nc, wc = n[ni].cpu(), wi.cpu()
+            r = a[ni, :, wi].to("cpu", torch.float64)
+            M, minv = self._m[nc, wc].cpu().numpy(), self._minv[nc, wc].cpu().numpy()  # [m, H, H]
             if K:
-                g = self._g[n[ni], wi].to(a.device)
-                r = r - torch.einsum("mhk,mk->mh", g, h[ni, :, wi].to(f64))
-        xs, iters, nfb, res, nclosed = self._box_qp(M, minv, r, low, high, xu)
+                g = self._g[nc, wc].cpu()
+                r = r - torch.einsum("mhk,mk->mh", g, h[ni, :, wi].to("cpu", torch.float64))
+            r = r.numpy()
+        sol = solve_box_qp(
+            M, minv, r, low, high, xu, tol=self.tol, max_iter=self.max_iter,
+            fallback_iter=self.fallback_iter, max_closed_form=self.max_closed_form,
+        )
         x = x.clone()
-        x[ni, :, wi] = xs.to(a.dtype)
+        x[ni, :, wi] = torch.from_numpy(sol.x).to(x)
         info.num_constrained = int(ni.numel())
-        info.active_set_iterations = iters
-        info.num_fallback = nfb
-        info.kkt_residual = res
-        info.num_closed_form = nclosed
+        info.active_set_iterations = sol.pdas_iterations
+        info.num_fallback = sol.num_fallback
+        info.kkt_residual = sol.kkt_residual
+        info.num_closed_form = sol.num_closed_form
         return x, info
 
-    def _f64_operators(self, device: torch.device) -> tuple[Tensor, Tensor]:
-        """``[Q_K | M_K^{-1}]`` and ``[-G_K | I]`` of working dim 0 in float64 (the uniform, full-history case)."""
-        key = ("f64", device)
-        cached = self._cast_cache.get(key)
+    def _host_operators(self) -> tuple:
+        """``M_K``, ``M_K^{-1}``, ``[Q_K | M_K^{-1}]`` and ``[-G_K | I]`` of working dim 0 as float64 NumPy
+        arrays (the uniform, full-history case)."""
+        cached = self._host_cache
         if cached is None:
             K, H = self.history_length, self.horizon
-            op = self._op[K, 0].to(device)
-            rop = torch.cat((-self._g[K, 0], torch.eye(H, dtype=torch.float64)), 1).to(device)
-            cached = self._cast_cache[key] = (op, rop)
+            rop = torch.cat((-self._g[K, 0].cpu(), torch.eye(H, dtype=torch.float64)), 1)
+            cached = self._host_cache = tuple(
+                t.cpu().numpy() for t in (self._m[K, 0], self._minv[K, 0], self._op[K, 0], rop)
+            )
         return cached
-
-    @staticmethod
-    def _eqp(minv: Tensor, xu: Tensor, bound: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
-        """Minimise ``½xᵀMx - rᵀx`` s.t. ``x = c`` on the ``bound`` mask.
-
-        Uses only ``M^{-1}`` and the unconstrained optimum ``xu = M^{-1} r``:
-        with ``E`` selecting the bound entries, the multipliers solve
-        ``(E M^{-1} Eᵀ) λ = E xu - c`` and ``x = xu - M^{-1} Eᵀ λ``. The system
-        is kept at full size ``H`` whatever the bound count, with the identity
-        on the free entries (``S = M^{-1}`` on bound x bound, ``δ_ij``
-        elsewhere, right-hand side 0 on free entries, so their ``λ`` is 0): no
-        gathers into per-problem ``k x k`` systems, one batched Cholesky.
-        Returns ``x`` and ``r - Mx = Eᵀλ`` (zero on free entries).
-        """
-        H = xu.shape[-1]
-        eye = torch.eye(H, dtype=xu.dtype, device=xu.device)
-        S = torch.where(bound[:, :, None] & bound[:, None, :], minv, eye)
-        rhs = torch.where(bound, xu - c, 0)
-        chol, _ = torch.linalg.cholesky_ex(S)
-        lam = torch.cholesky_solve(rhs[..., None], chol).squeeze(-1)
-        step = lam @ minv if minv.ndim == 2 else (minv @ lam[..., None]).squeeze(-1)  # M^{-1} is symmetric
-        return torch.where(bound, c, xu - step), lam
-
-    def _box_qp(
-        self, M: Tensor, minv: Tensor, r: Tensor, low: Tensor, high: Tensor, xu: Tensor | None = None
-    ) -> tuple[Tensor, int, int, float]:
-        """Batched ``min ½xᵀMx - rᵀx`` s.t. ``low <= x <= high``.
-
-        ``M``/``minv`` [m, H, H] or a shared [H, H] (SPD and its inverse),
-        ``r``/``low``/``high`` [m, H], ``xu`` the unconstrained optimum ``M^{-1} r``
-        if the caller has it. Returns the solution, PDAS iterations,
-        the number of fallback problems, the max KKT residual and the number of
-        problems solved by :meth:`_greedy_small_sets`.
-        """
-        shared = M.ndim == 2
-
-        def matvec(A: Tensor, v: Tensor) -> Tensor:
-            return v @ A.T if A.ndim == 2 else (A @ v[..., None]).squeeze(-1)
-
-        def rows(A: Tensor, index: Tensor) -> Tensor:
-            return A if shared else A[index]
-
-        if xu is None:
-            xu = matvec(minv, r)
-        # primal tolerance in action units; dual tolerances are scaled by the
-        # diagonal of M (the gradient change of moving one x_i by eps)
-        eps = max(self.tol, 64 * torch.finfo(xu.dtype).eps) * (
-            1 + xu.abs().amax(-1, keepdim=True)
-        )
-        diag_m = torch.diagonal(M, dim1=-2, dim2=-1)  # [H] shared, else [m, H]
-        diag = diag_m.expand_as(xu)
-        fixed = low == high
-        # --- primal-dual active set: λ = r - Mx = μ_upper - μ_lower. Problems
-        # whose sets stop moving are settled (same sets, same iterate) and
-        # leave the working batch, so a few cycling ones do not keep all busy.
-        todo = torch.arange(xu.shape[0], device=xu.device)
-        mt = minv
-        nclosed = 0
-        if self.max_closed_form and xu.shape[0]:
-            out, solved, start = self._greedy_small_sets(minv, xu, low, high, fixed, eps, diag_m)
-            nclosed = int(solved.sum())
-            if nclosed == xu.shape[0]:
-                todo = todo[:0]
-            else:
-                alt, aut = start()
-        else:  # PDAS's usual start: the bounds the unconstrained optimum violates
-            out = xu.clone()
-            alt = fixed | (xu < low)
-            aut = ~alt & (xu > high)
-        if todo.numel():
-            eg = eps * diag
-            # the working problems' data in two packed tensors, so that dropping settled problems is two
-            # gathers: floats (xu, low, high, low - eps, high + eps, eps diag(M), -eps diag(M)), masks
-            state = torch.stack((xu, low, high, low - eps, high + eps, eg, -eg), 1)
-            sets = torch.stack((fixed, alt, aut), 1)
-            if nclosed:
-                left = ~solved
-                todo, mt, state, sets = todo[left], rows(mt, left), state[left], sets[left]
-        iters = 0
-        for _ in range(self.max_iter):
-            if todo.numel() == 0:
-                break
-            iters += 1
-            ut, lt, ht, lte, hte, eg, neg_eg = state.unbind(1)
-            ft, alt, aut = sets.unbind(1)
-            # c matters on the bound entries only
-            xt, lam = self._eqp(mt, ut, alt | aut, torch.where(alt, lt, ht))
-            # hysteresis: leave the active set only with a clearly wrong multiplier
-            new_al = ft | torch.where(alt, lam < eg, xt < lte)
-            new_au = ~new_al & torch.where(aut, lam > neg_eg, xt > hte)
-            new_sets = torch.stack((ft, new_al, new_au), 1)
-            moved = (new_sets != sets).flatten(1).any(-1)
-            sets = new_sets
-            if not moved.all():
-                if not moved.any():  # all settled at once: nothing to gather
-                    out[todo] = xt
-                    todo = todo[:0]
-                    break
-                out[todo[~moved]] = xt[~moved]
-                todo, mt, state, sets, xt = todo[moved], rows(mt, moved), state[moved], sets[moved], xt[moved]
-        if todo.numel() and iters:
-            out[todo] = xt  # unsettled: the fallback starts from the last iterate
-        nfb = int(todo.numel())
-        if nfb:
-            out[todo] = self._primal_active_set(
-                rows(minv, todo), xu[todo], out[todo], low[todo], high[todo], fixed[todo],
-                eps[todo], diag[todo],
-            )
-        out = out.clamp(low, high)  # removes round-off only: iterates are feasible
-        # Jacobi-scaled projected-gradient residual: zero iff x satisfies KKT
-        g = matvec(M, out) - r
-        res = (out - (out - g / diag).clamp(low, high)).abs()
-        if not res.numel():
-            return out, iters, nfb, 0.0, nclosed
-        worst, scaled = torch.stack((res.amax(), (res / eps).amax())).tolist()  # one sync for both
-        if scaled > 10:
-            raise RuntimeError(
-                f"TrajectoryOptimizer: {int((res > 10 * eps).any(-1).sum())} bound-constrained problems did "
-                f"not converge (KKT residual {worst:.3g}); increase max_iter "
-                "/ fallback_iter or loosen tol."
-            )
-        return out, iters, nfb, worst, nclosed
-
-    def _greedy_small_sets(
-        self, minv: Tensor, xu: Tensor, low: Tensor, high: Tensor, fixed: Tensor, eps: Tensor, diag: Tensor
-    ) -> tuple[Tensor, Tensor, Callable[[], tuple[Tensor, Tensor]]]:
-        """Hold the most violated entry at its bound, then the most violated entry of that solution.
-
-        With the entries ``B`` held at their bounds ``c``, the optimum is
-        ``x = xu - M^{-1}_{:B} λ`` with ``S λ = xu_B - c``, ``S = M^{-1}_{BB}``
-        (``r - Mx = E_Bᵀ λ``): for one or two entries a closed form. A set is
-        accepted when its ``x`` is feasible (to ``eps``) and every multiplier has
-        the sign of its bound (``λ >= -eg`` at an upper, ``<= eg`` at a lower
-        one, ``eg = eps * diag(M)``, as PDAS keeps them): the KKT conditions, so
-        ``x`` is the optimum. The first held entry is the most violated one of
-        ``xu``, so its multiplier has the right sign by construction. Fixed
-        entries (``low == high``) are taken first. Returns the solutions
-        ``[m, H]``, which problems were solved ``[m]``, and a function giving
-        PDAS's start for the others: the lower and upper sets ``[m, H]`` of the
-        last candidate (its held entries and the bounds it violates).
-
-        Written for few operator calls (the solve is dispatch-bound at these
-        sizes): each entry's signed distance past its bound is one tensor, the
-        held entries' values are gathered from it, and the held entry's own
-        value is left as the closed form computes it (its bound, to round-off;
-        the caller's final clamp removes any overshoot).
-        """
-        shared = minv.ndim == 2
-        diag_minv = torch.diagonal(minv, dim1=-2, dim2=-1)  # S_ii for every entry: [H] or [m, H]
-        has_fixed = bool(fixed.any())  # rare (a pinned first action): the bookkeeping only then
-
-        def row(idx):  # row idx [m, 1] of M^{-1} (= its column: symmetric), per problem: [m, H]
-            return minv[idx[:, 0]] if shared else minv.gather(1, idx[..., None].expand(-1, 1, minv.shape[-1]))[:, 0]
-
-        def at(values, idx):  # values [H] (shared) or [m, H] at idx [m, 1]: [m, 1]
-            return values[idx] if values.ndim == 1 else values.gather(1, idx)
-
-        def most_violated(x, exclude=None):
-            """The entry outside its bounds the most, and ``x - c`` at every entry (``c`` the nearer
-            violated bound: the upper one where ``x`` lies above the box's middle)."""
-            below, above = low - x, x - high
-            past = torch.where(above > below, above, -below)
-            viol = torch.maximum(below, above)
-            if has_fixed:
-                viol = viol.masked_fill(fixed, math.inf)
-            if exclude is not None:
-                viol = viol.scatter(1, exclude, -math.inf)
-            return viol.argmax(-1, keepdim=True), past
-
-        low_e, high_e = low - eps, high + eps
-
-        def feasible(x):
-            return (x.clamp(low_e, high_e) == x).all(-1)
-
-        i, past = most_violated(xu)
-        di = past.gather(1, i)  # xu_i - c_i
-        col_i, sii = row(i), at(diag_minv, i)
-        li = di / sii
-        x = torch.addcmul(xu, li, col_i, value=-1.0)
-        solved = feasible(x)
-        nfixed = fixed.sum(-1, keepdim=True) if has_fixed else None
-        if has_fixed:  # every fixed entry must be held
-            solved = solved & (nfixed <= fixed.gather(1, i))[:, 0]
-
-        def start_sets(x, idx, dist):  # PDAS's start: the held entries at their bounds and x's violations
-            side = torch.zeros_like(x).scatter(1, idx, dist)  # x - c at the held entries: > 0 at an upper bound
-            at_low = fixed | (x < low_e) | (side < 0)
-            return at_low, ((x > high_e) | (side > 0)) & ~at_low
-
-        if self.max_closed_form < 2 or bool(solved.all()):
-            return x, solved, lambda: start_sets(x, i, di)
-        # the second entry: not i again (its own distance is round-off only, and excluded outright)
-        j, past2 = most_violated(x, exclude=i)
-        col_j, sjj = row(j), at(diag_minv, j)
-        sij = col_i.gather(1, j)
-        dj = past2.gather(1, j) + li * sij  # xu_j - c_j = (x_j - c_j) + (xu_j - x_j)
-        det = sii * sjj - sij * sij  # > 0 for i != j (a principal minor of an SPD matrix)
-        lij, lji = (sjj * di - sij * dj) / det, (sii * dj - sij * di) / det
-        x2 = torch.addcmul(torch.addcmul(xu, lij, col_i, value=-1.0), lji, col_j, value=-1.0)
-        # multipliers' signs: side * λ >= -eps * diag(M) at both held entries (side = sign of x - c)
-        signs = torch.cat((di, dj), 1).sign() * torch.cat((lij, lji), 1) + eps * at(diag, torch.cat((i, j), 1)) >= 0
-        ok2 = ~solved & feasible(x2) & signs.all(-1)
-        if has_fixed:
-            ok2 = ok2 & (nfixed <= fixed.gather(1, i) + fixed.gather(1, j))[:, 0]
-        return (torch.where(ok2[:, None], x2, x), solved | ok2, lambda: start_sets(x2, torch.cat((i, j), 1), torch.cat((di, dj), 1)))
-
-    def _primal_active_set(
-        self, minv: Tensor, xu: Tensor, x: Tensor, low: Tensor, high: Tensor,
-        fixed: Tensor, eps: Tensor, diag: Tensor,
-    ) -> Tensor:
-        """Primal active-set method (monotone, finite), batched with masks.
-
-        Each iteration either steps towards the minimiser on the current
-        working set (adding the first blocking bound) or, at that minimiser,
-        drops the bound with the most wrong-signed multiplier; a problem stops
-        when every multiplier has the right sign. Finished problems leave the
-        batch.
-        """
-        result = x.clamp(low, high)
-        x = result.clone()
-        wl = fixed | (x <= low)
-        wu = ~wl & (x >= high)
-        todo = torch.arange(x.shape[0], device=x.device)
-        for _ in range(self.fallback_iter):
-            if todo.numel() == 0:
-                break
-            inf = torch.full_like(x, math.inf)
-            free = ~(wl | wu)
-            xe, lam = self._eqp(minv, xu, wl | wu, x)
-            p = torch.where(free, xe - x, torch.zeros_like(x))
-            still = (p.abs() <= eps).all(-1)
-            # at a working-set minimiser: drop the worst multiplier, or stop
-            lam = lam / diag
-            wrong = torch.where(wl & ~fixed, lam, -inf)
-            wrong = torch.maximum(wrong, torch.where(wu, -lam, -inf))
-            worst, j = wrong.max(-1)
-            optimal = still & (worst <= eps.squeeze(-1))
-            drop = still & ~optimal
-            x = torch.where(still[:, None], xe.clamp(low, high), x)
-            onehot = torch.nn.functional.one_hot(j, x.shape[-1]).bool() & drop[:, None]
-            wl, wu = wl & ~onehot, wu & ~onehot
-            # otherwise step towards the EQP solution until a bound blocks
-            move = ~still
-            to_low = torch.where(free & (p < 0), (low - x) / p.where(p < 0, -1), inf)
-            to_high = torch.where(free & (p > 0), (high - x) / p.where(p > 0, 1), inf)
-            alpha, k = torch.minimum(to_low, to_high).clamp_min(0).min(-1)
-            block = move & (alpha < 1)
-            step = torch.where(block, alpha, torch.ones_like(alpha))
-            x = torch.where(move[:, None], x + step[:, None] * p, x)
-            hit = torch.nn.functional.one_hot(k, x.shape[-1]).bool() & block[:, None]
-            hit_low = hit & (to_low <= to_high)
-            x = torch.where(hit_low, low, torch.where(hit & ~hit_low, high, x))
-            wl, wu = wl | hit_low, wu | (hit & ~hit_low)
-            result[todo] = x
-            if optimal.any():
-                keep = ~optimal
-                if minv.ndim == 3:
-                    minv = minv[keep]
-                xu, x, low, high, fixed, eps, diag, wl, wu, todo = (
-                    v[keep] for v in (xu, x, low, high, fixed, eps, diag, wl, wu, todo)
-                )
-        return result
