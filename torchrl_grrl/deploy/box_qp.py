@@ -64,7 +64,7 @@ def _eqp(minv: np.ndarray, xu: np.ndarray, bound: np.ndarray, c: np.ndarray) -> 
     """
     H = xu.shape[-1]
     S = np.where(bound[:, :, None] & bound[:, None, :], minv, np.eye(H))
-    rhs = np.where(bound, xu - np.where(bound, c, 0.0), 0.0)
+    rhs = np.where(bound, xu - c, 0.0)
     lam = np.linalg.solve(S, rhs[..., None])[..., 0]
     return np.where(bound, c, xu - _matvec(minv, lam)), lam
 
@@ -146,7 +146,6 @@ def _primal_active_set(minv, xu, x, low, high, fixed, eps, diag, max_iter):
     wl = fixed | (x <= low)
     wu = ~wl & (x >= high)
     todo = np.arange(x.shape[0])
-    rows = np.arange(x.shape[0])
     for _ in range(max_iter):
         if not todo.size:
             break
@@ -157,8 +156,7 @@ def _primal_active_set(minv, xu, x, low, high, fixed, eps, diag, max_iter):
         # at a working-set minimiser: drop the worst multiplier, or stop
         lam = lam / diag
         wrong = np.maximum(np.where(wl & ~fixed, lam, -np.inf), np.where(wu, -lam, -np.inf))
-        j = wrong.argmax(-1)
-        worst = wrong[rows[: len(j)], j]
+        j, worst = wrong.argmax(-1), wrong.max(-1)
         optimal = still & (worst <= eps[:, 0])
         drop = still & ~optimal
         x = np.where(still[:, None], np.clip(xe, low, high), x)
@@ -170,8 +168,7 @@ def _primal_active_set(minv, xu, x, low, high, fixed, eps, diag, max_iter):
             to_low = np.where(free & (p < 0), (low - x) / np.where(p < 0, p, -1.0), np.inf)
             to_high = np.where(free & (p > 0), (high - x) / np.where(p > 0, p, 1.0), np.inf)
         ratio = np.maximum(np.minimum(to_low, to_high), 0.0)
-        k = ratio.argmin(-1)
-        alpha = ratio[rows[: len(k)], k]
+        k, alpha = ratio.argmin(-1), ratio.min(-1)
         block = move & (alpha < 1)
         step = np.where(block, alpha, 1.0)
         x = np.where(move[:, None], x + step[:, None] * p, x)
@@ -199,8 +196,8 @@ def solve_box_qp(
     xu: np.ndarray | None = None,
     *,
     tol: float = 1e-6,
-    max_iter: int = 16,
-    fallback_iter: int = 148,
+    max_iter: int | None = None,
+    fallback_iter: int | None = None,
     max_closed_form: int = 2,
 ) -> BoxQPResult:
     """Solve ``m`` box-constrained QPs ``min ½xᵀMx - rᵀx`` s.t. ``low <= x <= high`` (float64).
@@ -215,8 +212,8 @@ def solve_box_qp(
 
     Keyword Args:
         tol (float): primal tolerance in the problem's units (scaled by ``1 + max|xu|``).
-        max_iter (int): PDAS iterations before the primal active-set fallback.
-        fallback_iter (int): iterations of the fallback.
+        max_iter (int, optional): PDAS iterations before the primal active-set fallback. Defaults to ``H``.
+        fallback_iter (int, optional): iterations of the fallback. Defaults to ``8 * H + 20``.
         max_closed_form (int): bound entries (0, 1 or 2) tried in closed form before PDAS.
 
     Returns:
@@ -233,7 +230,9 @@ def solve_box_qp(
         >>> out.x.round(6).tolist(), out.num_closed_form
         ([[0.5, 1.0]], 1)
     """
-    m = r.shape[0]
+    m, H = r.shape
+    max_iter = H if max_iter is None else int(max_iter)
+    fallback_iter = 8 * H + 20 if fallback_iter is None else int(fallback_iter)
     if xu is None:
         xu = _matvec(minv, r)
     # primal tolerance in problem units; dual tolerances are scaled by diag(M) (the gradient change of
