@@ -24,7 +24,9 @@ study's schema, pooled, plus ``"demo_sets"``, per-set figures and the set-level 
      "rows": {row: {"success", "ci95", "episodes" (layouts), "seeds" (training runs over all sets),
                     "per_set": [rate per set]}},
      "paired_p": {key: p}, "paired_p_seed_level": {key: p}, "paired_p_set_level": {key: p},
-     "paired_diff": {key: {"pooled": d, "per_set": [d, ...], "per_set_p": [p, ...], "sets_agree": k}},
+     "paired_diff": {key: {"pooled": d, "per_set": [d, ...], "per_set_p": [p, ...], "sets_agree": k,
+                           "sets_needed": n (stats.sets_needed)}},
+     "variance": {row: stats.variance_components of its per-set matrices},
      "filter": {"auroc_failed_attempt": {model: mean over sets}, "f1_failed_attempt": {...},
                 "progress_mae_heldout": mean over sets, "per_set": [each set's summary "filter"]}}
 
@@ -120,7 +122,8 @@ def pool(sets: list[dict], *, n_boot: int = 10_000) -> dict:
                          "episodes": int(ms[0].shape[1]), "seeds": int(sum(m.shape[0] for m in ms)),
                          "per_set": per_set, "per_set_ci95": [list(stats.bootstrap_ci(m, n_boot=n_boot)) for m in ms],
                          "per_set_seeds": [stats.per_seed_rates(m) for m in ms],
-                         "stages": {f: [float(_matrix(s, row, noise, f).mean()) for s in sets] for f in FLAGS}}
+                         "stages": {f: [float(_matrix(s, row, noise, f).mean()) for s in sets] for f in FLAGS},
+                         "variance": stats.variance_components(ms)}
         tests = {}
         for key, row, ref in (*PAIRED, *ORACLE_PAIRED):
             if row not in rows or ref not in rows:
@@ -136,6 +139,7 @@ def pool(sets: list[dict], *, n_boot: int = 10_000) -> dict:
                           "seed_p": None if seed_t is None else seed_t["p"],
                           "seed_min_p": None if seed_t is None else seed_t["min_p"],
                           "set_p": set_t["p"], "set_min_p": set_t["min_p"], "sets_agree": set_t["agree"],
+                          "sets_needed": stats.sets_needed([t["diff"] for t in per_set]),
                           "per_set_diff": [t["diff"] for t in per_set], "per_set_p": [t["p"] for t in per_set]}
         out["passes"][noise] = {"rows": rows, "tests": tests}
     out["filter_per_set"] = [s["summary"].get("filter", {}) for s in sets]
@@ -170,7 +174,9 @@ def build_summary(pooled: dict) -> dict:
             "paired_p": {k: get(k, "p") for k in keys}, "paired_p_seed_level": {k: get(k, "seed_p") for k in keys},
             "paired_p_set_level": {k: get(k, "set_p") for k in keys},
             "paired_diff": {k: {"pooled": get(k, "diff"), "per_set": get(k, "per_set_diff"),
-                                "per_set_p": get(k, "per_set_p"), "sets_agree": get(k, "sets_agree")} for k in keys},
+                                "per_set_p": get(k, "per_set_p"), "sets_agree": get(k, "sets_agree"),
+                                "sets_needed": get(k, "sets_needed")} for k in keys},
+            "variance": {row: zero["rows"][row]["variance"] for row in ROWS if row in zero["rows"]},
             "filter": filt}
 
 
@@ -243,6 +249,7 @@ def markdown(pooled: dict, out: Path | str = "FOLDER") -> str:
                 L.append(f"| {ROW_NAMES[row]} | " + " | ".join(" / ".join(_pct(v) for v in r["stages"][f])
                                                             for f in FLAGS) + " |")
         L.append(f"\nEach cell: the sets' rates in set order ({', '.join(map(str, seeds))}).\n")
+        L.extend(_spread_section(zero, K))
 
     L.append("## Demonstrations, progress model and filter, per demo set\n")
     L.append("| demo set | demos | successful (%) | steps | retries | progress MAE (held out) | "
@@ -257,6 +264,39 @@ def markdown(pooled: dict, out: Path | str = "FOLDER") -> str:
                  f"{d.get('retry_keyframes', 'n/a')} | {_p3(f.get('progress_mae_heldout'))} | {au} | {f1} | {start} |")
     L.append("")
     return "\n".join(L) + "\n"
+
+
+def _sd(x):
+    return "n/a" if x is None else f"{100 * x:.1f}"
+
+
+def _spread_section(zero: dict, K: int) -> list[str]:
+    """Where a row's spread comes from, and how many sets a set-level claim would need (ε = 0)."""
+    L = ["## Where the spread comes from (ε = 0)\n",
+         "Standard deviations in points: of one trained policy's rate over the layouts (sampling), of the "
+         "training seeds' rates within a set (pooled over the sets), of the sets' means, and of the sets' means "
+         "beyond what their seeds explain (`recipes.shoelace.stats.variance_components`).\n",
+         "| policy | layouts (one policy) | training seeds (within a set) | demo sets | demo sets beyond their seeds |",
+         "|---|---|---|---|---|"]
+    for row in ROWS:
+        v = zero["rows"].get(row, {}).get("variance")
+        if v is not None:
+            L.append(f"| {ROW_NAMES[row]} | {_sd(v['layout_sd'])} | {_sd(v['seed_sd'])} | {_sd(v['set_sd'])} | "
+                     f"{_sd(v['set_sd_beyond_seeds'])} |")
+    L.append("")
+    L.append(f"Demo sets a set-level test would need (α = 0.05, power 0.8) to see each comparison's pooled "
+             f"difference at the spread its {K} per-set differences showed; a normal approximation, never fewer "
+             "than the 6 the sign test needs to go below 0.05 at all (`recipes.shoelace.stats.sets_needed`; a "
+             "planning figure from this pooling, not a test):\n")
+    L.append("| comparison | pooled difference (points) | per-set differences | sets needed |")
+    L.append("|---|---|---|---|")
+    for t in zero["tests"].values():
+        need = t.get("sets_needed")
+        need = "n/a" if need is None else ("no difference to see" if need == float("inf") else f"{need:.0f}")
+        L.append(f"| {ROW_NAMES[t['row']]} vs {ROW_NAMES[t['ref']]} | {100 * t['diff']:+.1f} | "
+                 + " / ".join(f"{100 * d:+.1f}" for d in t["per_set_diff"]) + f" | {need} |")
+    L.append("")
+    return L
 
 
 def _p3(x):

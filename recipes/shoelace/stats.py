@@ -36,6 +36,10 @@ set evaluated on the same layouts), a row is a list of such matrices, one per se
 * :func:`set_sign_test`: the demo-set-level test -- an exact sign-flip test of the per-set
   differences; with K sets its smallest p is 2 / 2**K (0.5 for two sets: it can show that sets
   disagree, never confirm an effect).
+* :func:`variance_components`: where a row's spread comes from -- the layout sampling error of one
+  trained policy's rate, the training seeds within a set, the demo sets beyond what their seeds explain.
+* :func:`sets_needed`: how many demo sets a set-level test would need to see a difference of the size
+  observed, at the spread the per-set differences showed (a normal approximation: a planning figure).
 """
 from __future__ import annotations
 
@@ -297,3 +301,54 @@ def set_sign_test(diffs) -> dict:
     sign = np.sign(d.mean())
     agree = int(np.sum(np.sign(d) == sign)) if sign != 0 else 0
     return {"p": t["p"], "diff": float(d.mean()), "sets": int(K), "agree": agree, "min_p": float(2 / 2 ** K)}
+
+
+def variance_components(sets) -> dict:
+    """Standard deviations (in success fraction) of a row's rates at the three levels of the protocol.
+
+    Args:
+        sets: one ``[seeds, layouts]`` array per demo set.
+
+    Returns ``{"layout_sd"``: the sampling error of one trained policy's rate over the layouts,
+    ``sqrt(mean over policies of r (1 - r) / (L - 1))``; ``"seed_sd"``: the spread of the per-seed rates
+    within a set, pooled over the sets (``None`` with one seed per set); ``"set_sd"``: the spread of the
+    per-set means (``None`` with one set); ``"set_sd_beyond_seeds"``: what of it the seeds do not explain,
+    ``sqrt(max(0, var(set means) - seed_sd**2 / seeds))`` (``None`` where either is)}``.
+    """
+    sets = _check_sets("variance_components", sets)
+    L = sets[0].shape[1]
+    rates = [m.mean(axis=1) for m in sets]
+    flat = np.concatenate(rates)
+    layout_sd = float(np.sqrt(np.mean(flat * (1 - flat)) / (L - 1))) if L > 1 else None
+    df = sum(r.size - 1 for r in rates)
+    seed_var = sum(float(((r - r.mean()) ** 2).sum()) for r in rates) / df if df else None
+    means = np.array([r.mean() for r in rates])
+    set_var = float(means.var(ddof=1)) if means.size > 1 else None
+    beyond = None
+    if set_var is not None and seed_var is not None:
+        per_set_seeds = np.mean([1.0 / r.size for r in rates])  # the mean of 1/S: seed counts may differ
+        beyond = float(np.sqrt(max(0.0, set_var - seed_var * per_set_seeds)))
+    return {"layout_sd": layout_sd, "seed_sd": None if seed_var is None else float(np.sqrt(seed_var)),
+            "set_sd": None if set_var is None else float(np.sqrt(set_var)), "set_sd_beyond_seeds": beyond}
+
+
+def sets_needed(diffs, *, alpha: float = 0.05, power: float = 0.8) -> float | None:
+    """Demo sets a two-sided set-level test at ``alpha`` needs to detect the mean of ``diffs`` with ``power``.
+
+    ``diffs`` are the per-set differences between two rows; with their mean ``d`` and standard deviation
+    ``s`` the normal approximation gives ``((z_{1-alpha/2} + z_power) s / |d|)**2`` (rounded up), and never
+    fewer than the sets :func:`set_sign_test` needs to go below ``alpha`` at all (``2 / 2**K < alpha``:
+    6 at 0.05). ``inf`` when the mean is 0, ``None`` with fewer than 2 sets (no spread to read). A planning
+    figure from the observed spread, not a test.
+    """
+    from statistics import NormalDist
+
+    d = np.asarray(diffs, dtype=float).ravel()
+    if d.size < 2:
+        return None
+    mean, sd = abs(float(d.mean())), float(d.std(ddof=1))
+    if mean == 0:
+        return math.inf
+    z = NormalDist().inv_cdf(1 - alpha / 2) + NormalDist().inv_cdf(power)
+    floor = math.floor(math.log2(2 / alpha)) + 1  # the smallest K with 2 / 2**K < alpha
+    return float(max(floor, math.ceil((z * sd / mean) ** 2)))

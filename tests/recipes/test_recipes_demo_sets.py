@@ -55,6 +55,8 @@ def test_records_json_holds_every_rows_outcomes_and_two_sets_pool_with_the_set_a
     diffs = [b.mean() - a.mean() for a, b in pairs]
     assert summary["paired_p_set_level"]["filtered_vs_all"] == stats.set_sign_test(diffs)["p"]
     assert summary["paired_diff"]["filtered_vs_all"]["per_set"] == pytest.approx(diffs)
+    assert summary["paired_diff"]["filtered_vs_all"]["sets_needed"] == stats.sets_needed(diffs)
+    assert summary["variance"]["all"] == pytest.approx(stats.variance_components(m["all"]))
     # the steered row: one policy per set; its seed-level test has 2 + 1 seeds per set
     assert summary["rows"]["steered"]["seeds"] == 2
     fa = summary["filter"]["auroc_failed_attempt"]
@@ -62,6 +64,7 @@ def test_records_json_holds_every_rows_outcomes_and_two_sets_pool_with_the_set_a
     text = (out / "report.md").read_text()
     assert "the study over 2 demo sets" in text and "| BC on filtered demos vs BC on all demos |" in text
     assert "### sampled ε" in text and "45.7" in text and "sets that agree" in text
+    assert "## Where the spread comes from (ε = 0)" in text and "| sets needed |" in text
     assert "([its report](../set1/tiny/report/report.md))" in text  # linked relative to the pooled report
     assert "[demo_sets] 2 demo sets pooled" in capsys.readouterr().out
 

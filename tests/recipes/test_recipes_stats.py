@@ -184,3 +184,35 @@ def test_hierarchical_bootstrap_resamples_sets_and_weighs_them_equally():
     assert abs(lo - ref_lo) < 0.03 and abs(hi - ref_hi) < 0.03 and lo < m.mean() < hi
     with pytest.raises(ValueError, match="same layouts"):
         stats.hierarchical_bootstrap_ci([m, m[:, :10]])
+
+
+def test_variance_components_hand_computed():
+    L = 4
+    # set 0: seed rates 0.25, 0.75; set 1: seed rates 0.5, 0.5 (each row a policy's outcomes on 4 layouts)
+    s0 = np.array([[1, 0, 0, 0], [1, 1, 1, 0]], dtype=float)
+    s1 = np.array([[1, 1, 0, 0], [0, 0, 1, 1]], dtype=float)
+    v = stats.variance_components([s0, s1])
+    rates = np.array([0.25, 0.75, 0.5, 0.5])
+    assert v["layout_sd"] == pytest.approx(math.sqrt(np.mean(rates * (1 - rates)) / (L - 1)))
+    # pooled within-set variance: (0.125 + 0) / (1 + 1)
+    assert v["seed_sd"] == pytest.approx(math.sqrt(0.125 / 2))
+    assert v["set_sd"] == pytest.approx(0.0)  # both sets' means are 0.5
+    assert v["set_sd_beyond_seeds"] == pytest.approx(0.0)  # clipped at 0, not negative
+    # sets far apart beyond their seeds' spread
+    v = stats.variance_components([np.zeros((3, 10)), np.ones((3, 10))])
+    assert v["seed_sd"] == 0.0 and v["layout_sd"] == 0.0
+    assert v["set_sd"] == pytest.approx(math.sqrt(0.5)) and v["set_sd_beyond_seeds"] == pytest.approx(math.sqrt(0.5))
+    one = stats.variance_components([np.ones((1, 10))])
+    assert one["seed_sd"] is None and one["set_sd"] is None and one["set_sd_beyond_seeds"] is None
+    with pytest.raises(ValueError, match="variance_components"):
+        stats.variance_components([np.ones((2, 3)), np.ones((2, 4))])
+
+
+def test_sets_needed_normal_approximation_and_the_sign_tests_floor():
+    # d = 0.1, s = 0.1: (1.95996 + 0.84162)^2 = 7.85 -> 8 sets
+    assert stats.sets_needed([0.0, 0.1, 0.2]) == 8
+    # agreeing sets with no spread still need 6: 2 / 2**5 = 0.0625 is not below 0.05
+    assert stats.sets_needed([0.1, 0.1]) == 6
+    assert stats.sets_needed([0.1, 0.1], alpha=0.1) == 5
+    assert stats.sets_needed([0.1, -0.1]) == math.inf
+    assert stats.sets_needed([0.1]) is None
