@@ -249,6 +249,15 @@ def test_members_with_different_entries_are_refused_by_name():
         rb.sample(4)
 
 
+def test_storages_the_slices_cannot_come_from_are_refused_when_built():
+    from torchrl.data import LazyTensorStorage, ListStorage
+
+    with pytest.raises(ValueError, match="one-dimensional TensorStorage .* got ListStorage"):
+        buffer(storage_factory=lambda n: ListStorage(n))
+    with pytest.raises(ValueError, match="got LazyTensorStorage with ndim=2"):
+        buffer(storage_factory=lambda n: LazyTensorStorage(n, ndim=2))
+
+
 def test_cached_slice_boundaries_follow_every_write():
     """The samplers keep the episode boundaries between samples; a write (extend, a storage set, empty)
     must make the next sample see the new episodes."""

@@ -36,7 +36,7 @@ from typing import Callable
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data import LazyTensorStorage, SliceSampler, Storage, TensorDictReplayBuffer
+from torchrl.data import LazyTensorStorage, SliceSampler, Storage, TensorDictReplayBuffer, TensorStorage
 from torchrl.envs.transforms import Transform
 
 from torchrl_grrl.data.dataset import EPISODE_KEY, TrajectoryDataset
@@ -146,8 +146,10 @@ class DualReplayBuffer:
         transform (Transform, optional): applied to the concatenated ``[B, T]``
             batch, e.g. ``Compose(MirrorTransform(sym, p=0.5),
             ActionChunkTransform(H))``.
-        storage_factory (callable): ``capacity -> Storage``. Defaults to
-            :class:`~torchrl.data.LazyTensorStorage`; pass
+        storage_factory (callable): ``capacity -> Storage``, a one-dimensional
+            :class:`~torchrl.data.TensorStorage` (the buffer stores steps in a flat
+            row order; :class:`~torchrl.data.SliceSampler` needs tensordict storage).
+            Defaults to :class:`~torchrl.data.LazyTensorStorage`; pass
             ``lambda n: LazyMemmapStorage(n, scratch_dir=...)`` for disk.
         strict_length (bool): passed to :class:`~torchrl.data.SliceSampler`;
             ``False`` (default) keeps episodes shorter than ``slice_len``,
@@ -219,8 +221,15 @@ class DualReplayBuffer:
         self.on_policy_capacity = int(on_policy_capacity)
 
         def member(capacity):
+            storage = storage_factory(int(capacity))
+            if not isinstance(storage, TensorStorage) or getattr(storage, "ndim", 1) != 1:
+                raise ValueError(
+                    "DualReplayBuffer: storage_factory must return a one-dimensional TensorStorage (e.g. "
+                    f"LazyTensorStorage(n) or LazyMemmapStorage(n)), got {type(storage).__name__}"
+                    + (f" with ndim={storage.ndim}" if isinstance(storage, TensorStorage) else "") + "."
+                )
             return TensorDictReplayBuffer(
-                storage=storage_factory(int(capacity)),
+                storage=storage,
                 sampler=_BoundaryCachingSliceSampler(
                     slice_len=self.slice_len, traj_key=EPISODE_KEY, cache_values=True,
                     output_layout="batch_time", strict_length=strict_length, span=span,
@@ -435,18 +444,14 @@ class DualReplayBuffer:
         The same slices as two :meth:`_draw` calls followed by ``torch.cat`` (the samplers draw in the same
         order from the same random stream), but each stored leaf is indexed straight into its place in the
         output: no per-member tensordict, no slicing of the storages to their length first (the sampled
-        indices lie below it), no second copy by the concatenation. Members whose storages are not flat
-        tensordicts (multi-dimensional storages) go the generic way.
+        indices lie below it), no second copy by the concatenation. The storages are flat tensordicts
+        (``__init__`` admits one-dimensional tensor storages only).
         """
         members = (self.off_policy, self.on_policy)
         drawn = [m.sampler.sample(m.storage, num_steps) for m in members]
-        stores = [getattr(m.storage, "_storage", None) for m in members]
+        stores = [m.storage._storage for m in members]
         # a flat storage's slice index is a 1-tuple (one index per storage dimension)
-        indices = [index[0] if isinstance(index, tuple) and len(index) == 1 else index for index, _ in drawn]
-        if any(not isinstance(st, TensorDictBase) or st.batch_dims != 1 for st in stores) or any(
-            isinstance(index, tuple) for index in indices
-        ):
-            return torch.cat([self._assemble(m, *d) for m, d in zip(members, drawn)], 0)
+        indices = [index[0] if isinstance(index, tuple) else index for index, _ in drawn]
         keys = [set(st.keys(True, True)) for st in stores]
         if keys[0] != keys[1]:
             raise KeyError(
