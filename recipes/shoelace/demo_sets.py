@@ -27,6 +27,7 @@ study's schema, pooled, plus ``"demo_sets"``, per-set figures and the set-level 
      "paired_diff": {key: {"pooled": d, "per_set": [d, ...], "per_set_p": [p, ...], "sets_agree": k,
                            "sets_needed": n (stats.sets_needed)}},
      "variance": {row: stats.variance_components of its per-set matrices},
+     "verdict": {key: verdict text (:func:`verdict`)}, "ordering_holds": the paper's ordering in the pooled rates,
      "filter": {"auroc_failed_attempt": {model: mean over sets}, "f1_failed_attempt": {...},
                 "progress_mae_heldout": mean over sets, "per_set": [each set's summary "filter"]}}
 
@@ -150,6 +151,35 @@ def pool(sets: list[dict], *, n_boot: int = 10_000) -> dict:
     return out
 
 
+#: significance level of the verdicts
+ALPHA = 0.05
+
+
+def verdict(test: dict, alpha: float = ALPHA) -> str:
+    """One comparison's verdict, at the strictest level whose test is below ``alpha``: over demo sets (the
+    set-level sign test), over training seeds (within sets), over layouts only (the trained policies held
+    fixed), or none."""
+    d = test["diff"]
+    side = "better" if d > 0 else "worse" if d < 0 else None
+    for key, where in (("set_p", "over demo sets"), ("seed_p", "over training seeds only"),
+                       ("p", "over layouts only (the trained policies held fixed)")):
+        p = test.get(key)
+        if side is not None and p is not None and p < alpha:
+            return f"**{side}**, significant {where}"
+    return "no significant difference" + (f" ({'higher' if d > 0 else 'lower'})" if side else "")
+
+
+def ordering(rows: dict) -> tuple[bool | None, list[str]]:
+    """Whether the pooled rates rise along the paper's chain (all < filtered < filtered + mirror < steered),
+    and the steps where they do not (``None`` if a row is missing)."""
+    chain = [r for r in ("all", "filtered", "filtered_mirror", "steered")]
+    if any(r not in rows for r in chain):
+        return None, []
+    broken = [f"{ROW_NAMES[b]} ({_pct(rows[b]['success'])}) <= {ROW_NAMES[a]} ({_pct(rows[a]['success'])})"
+              for a, b in zip(chain[:-1], chain[1:]) if not rows[b]["success"] > rows[a]["success"]]
+    return not broken, broken
+
+
 def _mean_defined(xs):
     xs = [x for x in xs if x is not None and x == x]
     return float(np.mean(xs)) if xs else None
@@ -177,6 +207,8 @@ def build_summary(pooled: dict) -> dict:
                                 "per_set_p": get(k, "per_set_p"), "sets_agree": get(k, "sets_agree"),
                                 "sets_needed": get(k, "sets_needed")} for k in keys},
             "variance": {row: zero["rows"][row]["variance"] for row in ROWS if row in zero["rows"]},
+            "verdict": {k: verdict(zero["tests"][k]).replace("**", "") if k in zero["tests"] else None for k in keys},
+            "ordering_holds": ordering(zero["rows"])[0],
             "filter": filt}
 
 
@@ -223,20 +255,29 @@ def markdown(pooled: dict, out: Path | str = "FOLDER") -> str:
                      + " | ".join(cells) + f" | {PAPER.get(row, '')} |")
         L.append("")
         L.append("| comparison | pooled difference (points) | layout-paired p | seed-level p (within sets) | "
-                 + " | ".join(f"set {s}: difference, p" for s in seeds) + " | sets that agree | set-level p |")
-        L.append("|---|---|---|---|" + "---|" * K + "---|---|")
+                 + " | ".join(f"set {s}: difference, p" for s in seeds) + " | sets that agree | set-level p | verdict |")
+        L.append("|---|---|---|---|" + "---|" * K + "---|---|---|")
         for key, t in body["tests"].items():
             seed_p = "n/a" if t["seed_p"] is None else f"{_p(t['seed_p'])} (min {_p(t['seed_min_p'])})"
             per = [f"{100 * d:+.1f}, {_p(p)}" for d, p in zip(t["per_set_diff"], t["per_set_p"])]
             L.append(f"| {ROW_NAMES[t['row']]} vs {ROW_NAMES[t['ref']]} | {100 * t['diff']:+.1f} | {_p(t['p'])} "
                      f"({t['nonzero']} layouts differ) | {seed_p} | " + " | ".join(per)
-                     + f" | {t['sets_agree']} of {K} | {_p(t['set_p'])} (min {_p(t['set_min_p'])}) |")
+                     + f" | {t['sets_agree']} of {K} | {_p(t['set_p'])} (min {_p(t['set_min_p'])}) | {verdict(t)} |")
         L.append("")
+        holds, broken = ordering(body["rows"])
+        if holds is not None:
+            L.append(f"The paper's ordering (all < filtered < filtered + mirror < steered) in the pooled rates: "
+                     + ("holds." if holds else "does not hold: " + "; ".join(broken) + ".")
+                     + f" Steps significant at {ALPHA:g} over demo sets: "
+                     + (", ".join(ROW_NAMES[t["row"]] + " vs " + ROW_NAMES[t["ref"]] for k, t in body["tests"].items()
+                                  if k in {k for k, _, _ in PAIRED} and t["set_p"] < ALPHA) or "none")
+                     + f" (with {K} sets the smallest set-level p is {_p(2 / 2 ** K)}).\n")
     L.append("Tests: the layout-paired p pools the per-layout differences over the sets (each row's seeds "
              "averaged, then the sets) and holds every trained policy and demo set fixed; the seed-level p permutes "
              "the rows' per-seed rates within each set (the set a block); the set-level p is the exact sign test "
              f"of the {K} per-set differences (its smallest value {_p(2 / 2 ** K)}): only it counts the demo "
-             "set's own variance, and a claim about the method needs the sets to agree.\n")
+             "set's own variance, and a claim about the method needs the sets to agree. Verdict: the strictest of "
+             f"the three levels whose p is below {ALPHA:g}.\n")
 
     zero = pooled["passes"].get("zero")
     if zero:

@@ -65,6 +65,13 @@ def test_records_json_holds_every_rows_outcomes_and_two_sets_pool_with_the_set_a
     assert "the study over 2 demo sets" in text and "| BC on filtered demos vs BC on all demos |" in text
     assert "### sampled ε" in text and "45.7" in text and "sets that agree" in text
     assert "## Where the spread comes from (ε = 0)" in text and "| sets needed |" in text
+    assert summary["verdict"]["filtered_vs_all"] == demo_sets.verdict(
+        {"diff": float(np.mean(diffs)), "p": summary["paired_p"]["filtered_vs_all"],
+         "seed_p": summary["paired_p_seed_level"]["filtered_vs_all"],
+         "set_p": summary["paired_p_set_level"]["filtered_vs_all"]}).replace("**", "")
+    assert summary["ordering_holds"] is demo_sets.ordering(
+        {r: {"success": summary["rows"][r]["success"]} for r in summary["rows"]})[0]
+    assert "The paper's ordering (all < filtered < filtered + mirror < steered) in the pooled rates:" in text
     assert "([its report](../set1/tiny/report/report.md))" in text  # linked relative to the pooled report
     assert "[demo_sets] 2 demo sets pooled" in capsys.readouterr().out
 
@@ -91,3 +98,18 @@ def test_sets_that_are_not_replicates_are_refused_naming_the_run(tmp_path):
     with pytest.raises(demo_sets.DemoSetsError, match="at least 2 demo sets"):
         demo_sets.main([str(a), "--out", str(tmp_path / "o")])
     assert not (tmp_path / "o").exists()  # nothing written for a refused pooling
+
+
+def test_verdicts_take_the_strictest_level_below_alpha_and_the_ordering_names_its_broken_steps():
+    t = {"diff": 0.05, "p": 0.01, "seed_p": 0.2, "set_p": 0.5}
+    assert demo_sets.verdict(t) == "**better**, significant over layouts only (the trained policies held fixed)"
+    assert demo_sets.verdict({**t, "seed_p": 0.04}) == "**better**, significant over training seeds only"
+    assert demo_sets.verdict({**t, "diff": -0.05, "set_p": 0.03}) == "**worse**, significant over demo sets"
+    assert demo_sets.verdict({**t, "p": 0.3, "seed_p": None}) == "no significant difference (higher)"
+    assert demo_sets.verdict({"diff": 0.0, "p": 0.001, "seed_p": 0.001, "set_p": 0.001}) == "no significant difference"
+    rows = {r: {"success": v} for r, v in {"all": 0.1, "filtered": 0.2, "filtered_mirror": 0.3, "steered": 0.4}.items()}
+    assert demo_sets.ordering(rows) == (True, [])
+    rows["filtered"]["success"] = 0.05
+    holds, broken = demo_sets.ordering(rows)
+    assert holds is False and broken == ["BC on filtered demos (5.0) <= BC on all demos (10.0)"]
+    assert demo_sets.ordering({"all": {"success": 0.1}}) == (None, [])
