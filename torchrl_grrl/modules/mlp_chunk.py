@@ -129,8 +129,8 @@ class MaskedChunkCritic(nn.Module):
 
     A pass costs about one :class:`MLPChunkCritic` head plus the wider output
     layer (``H * num_atoms`` logits): in ``benchmarks/bench_losses.py`` an H=8
-    TD3+BC update costs 1.6x the H=1 one, against 3.6x with the per-head
-    critic. In exchange head ``j`` has ``(j + 1) / H`` of each hidden layer
+    TD3+BC update costs about 1.5x the H=1 one, against about 3.5x with the
+    per-head critic (idle 2-core machine, 2026-12-25). In exchange head ``j`` has ``(j + 1) / H`` of each hidden layer
     (the early heads are the smaller networks).
 
     Args:
