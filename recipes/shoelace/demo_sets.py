@@ -172,7 +172,7 @@ def verdict(test: dict, alpha: float = ALPHA) -> str:
 def ordering(rows: dict) -> tuple[bool | None, list[str]]:
     """Whether the pooled rates rise along the paper's chain (all < filtered < filtered + mirror < steered),
     and the steps where they do not (``None`` if a row is missing)."""
-    chain = [r for r in ("all", "filtered", "filtered_mirror", "steered")]
+    chain = ("all", "filtered", "filtered_mirror", "steered")
     if any(r not in rows for r in chain):
         return None, []
     broken = [f"{ROW_NAMES[b]} ({_pct(rows[b]['success'])}) <= {ROW_NAMES[a]} ({_pct(rows[a]['success'])})"
@@ -265,12 +265,13 @@ def markdown(pooled: dict, out: Path | str = "FOLDER") -> str:
                      + f" | {t['sets_agree']} of {K} | {_p(t['set_p'])} (min {_p(t['set_min_p'])}) | {verdict(t)} |")
         L.append("")
         holds, broken = ordering(body["rows"])
+        chain_keys = {key for key, _, _ in PAIRED}
         if holds is not None:
             L.append(f"The paper's ordering (all < filtered < filtered + mirror < steered) in the pooled rates: "
                      + ("holds." if holds else "does not hold: " + "; ".join(broken) + ".")
                      + f" Steps significant at {ALPHA:g} over demo sets: "
-                     + (", ".join(ROW_NAMES[t["row"]] + " vs " + ROW_NAMES[t["ref"]] for k, t in body["tests"].items()
-                                  if k in {k for k, _, _ in PAIRED} and t["set_p"] < ALPHA) or "none")
+                     + (", ".join(ROW_NAMES[t["row"]] + " vs " + ROW_NAMES[t["ref"]] for key, t in body["tests"].items()
+                                  if key in chain_keys and t["set_p"] < ALPHA) or "none")
                      + f" (with {K} sets the smallest set-level p is {_p(2 / 2 ** K)}).\n")
     L.append("Tests: the layout-paired p pools the per-layout differences over the sets (each row's seeds "
              "averaged, then the sets) and holds every trained policy and demo set fixed; the seed-level p permutes "
@@ -307,10 +308,6 @@ def markdown(pooled: dict, out: Path | str = "FOLDER") -> str:
     return "\n".join(L) + "\n"
 
 
-def _sd(x):
-    return "n/a" if x is None else f"{100 * x:.1f}"
-
-
 def _spread_section(zero: dict, K: int) -> list[str]:
     """Where a row's spread comes from, and how many sets a set-level claim would need (ε = 0)."""
     L = ["## Where the spread comes from (ε = 0)\n",
@@ -322,8 +319,8 @@ def _spread_section(zero: dict, K: int) -> list[str]:
     for row in ROWS:
         v = zero["rows"].get(row, {}).get("variance")
         if v is not None:
-            L.append(f"| {ROW_NAMES[row]} | {_sd(v['layout_sd'])} | {_sd(v['seed_sd'])} | {_sd(v['set_sd'])} | "
-                     f"{_sd(v['set_sd_beyond_seeds'])} |")
+            L.append(f"| {ROW_NAMES[row]} | {_pct(v['layout_sd'])} | {_pct(v['seed_sd'])} | {_pct(v['set_sd'])} | "
+                     f"{_pct(v['set_sd_beyond_seeds'])} |")
     L.append("")
     L.append(f"Demo sets a set-level test would need (α = 0.05, power 0.8) to see each comparison's pooled "
              f"difference at the spread its {K} per-set differences showed; a normal approximation, never fewer "
