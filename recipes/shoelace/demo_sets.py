@@ -25,7 +25,7 @@ study's schema, pooled, plus ``"demo_sets"``, per-set figures and the set-level 
                     "per_set": [rate per set]}},
      "paired_p": {key: p}, "paired_p_seed_level": {key: p}, "paired_p_set_level": {key: p},
      "paired_diff": {key: {"pooled": d, "per_set": [d, ...], "per_set_p": [p, ...], "sets_agree": k,
-                           "sets_needed": n (stats.sets_needed)}},
+                           "sets_needed": n (stats.sets_needed; null for a pooled difference of 0)}},
      "variance": {row: stats.variance_components of its per-set matrices},
      "verdict": {key: verdict text (:func:`verdict`)}, "ordering_holds": the paper's ordering in the pooled rates,
      "filter": {"auroc_failed_attempt": {model: mean over sets}, "f1_failed_attempt": {...},
@@ -180,6 +180,10 @@ def ordering(rows: dict) -> tuple[bool | None, list[str]]:
     return not broken, broken
 
 
+def _finite(x):
+    return x if x is None or np.isfinite(x) else None
+
+
 def _mean_defined(xs):
     xs = [x for x in xs if x is not None and x == x]
     return float(np.mean(xs)) if xs else None
@@ -205,7 +209,8 @@ def build_summary(pooled: dict) -> dict:
             "paired_p_set_level": {k: get(k, "set_p") for k in keys},
             "paired_diff": {k: {"pooled": get(k, "diff"), "per_set": get(k, "per_set_diff"),
                                 "per_set_p": get(k, "per_set_p"), "sets_agree": get(k, "sets_agree"),
-                                "sets_needed": get(k, "sets_needed")} for k in keys},
+                                # JSON has no infinity: null where the pooled difference is 0 (nothing to see)
+                                "sets_needed": _finite(get(k, "sets_needed"))} for k in keys},
             "variance": {row: zero["rows"][row]["variance"] for row in ROWS if row in zero["rows"]},
             "verdict": {k: verdict(zero["tests"][k]).replace("**", "") if k in zero["tests"] else None for k in keys},
             "ordering_holds": ordering(zero["rows"])[0],

@@ -100,6 +100,17 @@ def test_sets_that_are_not_replicates_are_refused_naming_the_run(tmp_path):
     assert not (tmp_path / "o").exists()  # nothing written for a refused pooling
 
 
+def test_a_zero_pooled_difference_needs_no_sets_and_summary_json_stays_strict_json():
+    zero = {"rows": {}, "tests": {"filtered_vs_all": {
+        "row": "filtered", "ref": "all", "diff": 0.0, "p": 1.0, "seed_p": 1.0, "set_p": 1.0, "sets_agree": 0,
+        "sets_needed": stats.sets_needed([0.1, -0.1]), "per_set_diff": [0.1, -0.1], "per_set_p": [0.5, 0.5]}}}
+    summary = demo_sets.build_summary({"demo_sets": [0, 1], "sources": ["a", "b"], "passes": {"zero": zero},
+                                       "filter_per_set": [{}, {}]})
+    assert zero["tests"]["filtered_vs_all"]["sets_needed"] == float("inf")
+    assert summary["paired_diff"]["filtered_vs_all"]["sets_needed"] is None
+    json.dumps(summary, allow_nan=False)  # raises on inf / nan
+
+
 def test_verdicts_take_the_strictest_level_below_alpha_and_the_ordering_names_its_broken_steps():
     t = {"diff": 0.05, "p": 0.01, "seed_p": 0.2, "set_p": 0.5}
     assert demo_sets.verdict(t) == "**better**, significant over layouts only (the trained policies held fixed)"
