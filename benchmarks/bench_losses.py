@@ -13,7 +13,7 @@ slices (256 chunk starts, 8 heads each).
 bootstrap target alone, the backward, Adam, SoftUpdate). Ends with one JSON line:
 categorical_td3bc_over_torchrl_td3bc, h8_over_h1 (the H=8 update over the H=1 update at equal chunk
 starts, per-head critic), h8_over_h1_masked (the same with the masked critic), update_ms_h8, update_ms_h1,
-update_ms_h8_masked, torchrl_td3bc_update_ms.
+update_ms_h8_masked, torchrl_td3bc_update_ms, and cpu (the machine: ratios compare only on the same CPU).
 """
 from __future__ import annotations
 
@@ -36,6 +36,8 @@ from torchrl.objectives import SoftUpdate, TD3BCLoss
 
 from torchrl_grrl.modules.mlp_chunk import MaskedChunkCritic, MLPChunkActor, MLPChunkCritic
 from torchrl_grrl.objectives import CategoricalTD3BCLoss
+
+from machine_info import cpu_description
 
 OBS, ACT, BATCH, HIDDEN = 17, 6, 256, (256, 256)
 
@@ -166,7 +168,8 @@ def main(argv=None) -> dict:
             times[name].append(per_update_ms(update, args.iters))
     median = {name: statistics.median(v) for name, v in times.items()}
     base = median["torchrl TD3BCLoss (H=1)"]
-    print(f"one update, batch {BATCH}, obs {OBS}, action {ACT}, MLP {HIDDEN}, {args.threads} thread(s); "
+    cpu = cpu_description()
+    print(f"{cpu}\none update, batch {BATCH}, obs {OBS}, action {ACT}, MLP {HIDDEN}, {args.threads} thread(s); "
           f"median of {args.rounds} interleaved rounds x {args.iters} updates")
     print(f"{'case':48s} {'ms/update':>10s} {'vs TD3BCLoss':>13s}")
     for name, value in median.items():
@@ -190,6 +193,7 @@ def main(argv=None) -> dict:
         "update_ms_h1": round(median["CategoricalTD3BCLoss H=1"], 3),
         "update_ms_h8_masked": round(median["CategoricalTD3BCLoss H=8, [32, 8] slices, masked critic"], 3),
         "torchrl_td3bc_update_ms": round(base, 3),
+        "cpu": cpu,
     }
     print(json.dumps(headline))
     return headline

@@ -13,7 +13,7 @@
    the ratio of their sampling times (goal <= 1.25).
 
 Ends with one JSON line holding ``dual_over_single_sample`` and
-``progress_transitions_per_s``. ``--profile`` adds where each sampling call
+``progress_transitions_per_s`` (and ``cpu``, the machine). ``--profile`` adds where each sampling call
 spends its time (the functions with the most cumulative time, from cProfile).
 
     python benchmarks/bench_replay.py [--steps 100000] [--reps 200] [--profile]
@@ -37,6 +37,8 @@ from torchrl_grrl.data.progress import ProgressScorer
 from torchrl_grrl.data.replay import DualReplayBuffer, MarkSliceEnds
 from torchrl_grrl.modules.mlp_chunk import MLPChunkCritic
 from torchrl_grrl.value import CategoricalSupport
+
+from machine_info import cpu_description
 
 STATE = ("observation", "state")
 
@@ -126,6 +128,7 @@ def main(argv=None) -> dict:
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
     H = args.chunk
+    print(cpu_description())
 
     # ---------------------------------------------------------------- progress scoring
     root = tempfile.mkdtemp(prefix="bench_replay_") + "/data"
@@ -197,6 +200,7 @@ def main(argv=None) -> dict:
         "single_sample_ms": round(t_single * 1e3, 3),
         "dual_sample_ms": round(t_dual * 1e3, 3),
         "dataset_transitions": n,
+        "cpu": cpu_description(),
     }
     print(json.dumps(headline))
     return headline

@@ -21,7 +21,8 @@ Headline (last line, JSON): ``solve_over_policy_call`` and
 ``solve_us_per_chunk`` for the inactive regime at batch 64,
 ``active_solve_over_policy_call`` (and its ``active_constrained_fraction``,
 ``active_closed_form_fraction``, ``active_pdas_solve_over_policy_call``) for
-the active one; every batch size and regime are in the same JSON object.
+the active one; every batch size and regime are in the same JSON object, and ``cpu`` (the machine:
+the ratios compare only on the same CPU).
 
 ``--profile`` adds, at the headline batch and for both regimes, where a solve spends its time: the
 host (NumPy) solve of the bound-constrained problems by part, the PyTorch part, and the PyTorch
@@ -41,6 +42,8 @@ from torch import nn
 from torchrl.modules import FlowMatchingModel
 
 from torchrl_grrl.deploy import TrajectoryOptimizer
+
+from machine_info import cpu_description
 
 H, A, OBS = 16, 14, 64
 HEADLINE_BATCH = 64
@@ -147,6 +150,8 @@ def main(argv=None) -> dict:
     opt = TrajectoryOptimizer(H, A, jerk_weight=10.0, low=-1.0, high=1.0, max_joint_step=0.25)
     pdas = TrajectoryOptimizer(H, A, jerk_weight=10.0, low=-1.0, high=1.0, max_joint_step=0.25, max_closed_form=0)
 
+    cpu = cpu_description()
+    print(cpu)
     rows = {}
     with torch.no_grad():
         for batch in sorted(args.batches):
@@ -200,6 +205,7 @@ def main(argv=None) -> dict:
         "headline_batch": HEADLINE_BATCH,
         "horizon": H,
         "action_dim": A,
+        "cpu": cpu,
         "by_batch": {
             str(b): {
                 "policy_call_us": round(r["policy_call_us"], 1),

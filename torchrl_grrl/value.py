@@ -146,16 +146,17 @@ class CategoricalSupport(nn.Module):
         probs = probs.expand(*batch, self.num_atoms)
         atoms = self.atoms_like(probs)
         moved = shift.unsqueeze(-1).to(probs) + scale.unsqueeze(-1).to(probs) * atoms
-        # expanded to the distributions' batch: shift and scale may be shared by several rows (e.g. an ensemble)
-        b = ((moved - self.v_min) / self.delta).clamp(0, self.num_atoms - 1).expand(*batch, self.num_atoms)
+        # in place on the one fresh tensor: these run on every (step, head) of a chunk update
+        b = moved.sub_(self.v_min).div_(self.delta).clamp_(0, self.num_atoms - 1).expand(*batch, self.num_atoms)
         lower = b.floor()
-        upper = b.ceil()
-        # When b is integral, (u - b) + (b - l) = 0: put the mass on l instead.
-        w_lower = probs * (upper - b + (upper == lower).to(probs))
+        # upper = lower + 1 also where b is integral: there b - lower = 0 puts all the mass on lower
+        w_lower = probs * (lower + 1 - b)
         w_upper = probs * (b - lower)
+        index = lower.long()
         out = torch.zeros_like(probs)
-        out.scatter_add_(-1, lower.long(), w_lower)
-        out.scatter_add_(-1, upper.long(), w_upper)
+        out.scatter_add_(-1, index, w_lower)
+        # at the top atom b = num_atoms - 1 is integral, so w_upper is 0 there: clamp the index, not the mass
+        out.scatter_add_(-1, index.add_(1).clamp_max_(self.num_atoms - 1), w_upper)
         return out
 
     def hl_gauss(self, target: Tensor, sigma_ratio: float = 0.75) -> Tensor:

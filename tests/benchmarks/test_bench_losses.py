@@ -13,6 +13,7 @@ def test_the_json_line_holds_the_headline_ratios_and_profile_lists_the_parts(cap
     out = bench_losses.main(["--rounds", "1", "--iters", "1", "--profile"])  # conftest gives the thread count back
     lines = capsys.readouterr().out.strip().splitlines()
     assert json.loads(lines[-1]) == out
+    assert "torch" in out["cpu"] and lines[0] == out["cpu"]  # the machine, first and in the JSON
     assert out["h8_over_h1"] == pytest.approx(out["update_ms_h8"] / out["update_ms_h1"], rel=1e-2)
     assert out["categorical_td3bc_over_torchrl_td3bc"] == pytest.approx(
         out["update_ms_h1"] / out["torchrl_td3bc_update_ms"], rel=1e-2)

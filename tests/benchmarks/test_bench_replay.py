@@ -14,6 +14,7 @@ def test_the_json_line_holds_the_ratios_and_profile_shows_both_sampling_paths(ca
                              "--reps", "3", "--block", "256", "--hidden", "16", "--profile"])
     lines = capsys.readouterr().out.strip().splitlines()
     assert json.loads(lines[-1]) == out
+    assert "torch" in out["cpu"] and out["cpu"] in lines  # the machine, printed and in the JSON
     assert out["dual_over_single_sample"] == pytest.approx(out["dual_sample_ms"] / out["single_sample_ms"], rel=1e-2)
     assert out["dataset_transitions"] == 400 and out["progress_transitions_per_s"] > 0
     profiles = [line for line in lines if line.startswith("profile, ")]

@@ -13,6 +13,7 @@ def test_the_json_line_holds_both_regimes_headlines_and_profile_lists_operators(
     out = bench_trajopt.main(["--repeats", "1", "--batches", "8", "--profile"])  # conftest gives the thread count back
     lines = capsys.readouterr().out.strip().splitlines()
     assert json.loads(lines[-1]) == out
+    assert "torch" in out["cpu"] and lines[0] == out["cpu"]  # the machine, first and in the JSON
     head = out["by_batch"][str(bench_trajopt.HEADLINE_BATCH)]  # the headline batch is always measured
     assert out["active_solve_over_policy_call"] == pytest.approx(head["active_solve_over_policy_call"], abs=1e-4)
     assert out["solve_over_policy_call"] == pytest.approx(head["inactive_solve_over_policy_call"], abs=1e-4)
