@@ -24,9 +24,11 @@ Headline (last line, JSON): ``solve_over_policy_call`` and
 the active one; every batch size and regime are in the same JSON object, and ``cpu`` (the machine:
 the ratios compare only on the same CPU).
 
-``--profile`` adds, at the headline batch and for both regimes, where a solve spends its time: the
-host (NumPy) solve of the bound-constrained problems by part, the PyTorch part, and the PyTorch
-operators (profiler, self CPU time) with how many it dispatches per solve.
+``--profile`` adds, at the headline batch and for both regimes (the chunks the headline timed), where a
+solve spends its time: the host (NumPy) solve of the bound-constrained problems by part, the batch's part
+(the matrix product and the bound bookkeeping: in NumPy for CPU chunks, see
+``TrajectoryOptimizer._solve_time_major``), and the PyTorch operators (profiler, self CPU time) with how
+many it dispatches per solve.
 
 Usage: ``python benchmarks/bench_trajopt.py [--repeats 30] [--batches 1 16 64 256] [--profile]``
 """
@@ -115,7 +117,7 @@ def profile_solve(opt, chunk, hist, repeats: int, top: int = 10) -> None:
     for part, sec in spent.items():
         print(f"    {part:48s} {sec / repeats * 1e6:8.0f} us {sec / total:6.1%}")
     host = spent["host box-QP solve (total)"]
-    print(f"    {'PyTorch (the batch: products, bounds, gathers)':48s} {(total - host) / repeats * 1e6:8.0f} us "
+    print(f"    {'the batch (products, bounds, gathers, scatter)':48s} {(total - host) / repeats * 1e6:8.0f} us "
           f"{(total - host) / total:6.1%}")
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         for _ in range(repeats):
@@ -159,8 +161,9 @@ def main(argv=None) -> dict:
             noise = torch.randn(batch, H * A, generator=gen)
             policy_s = median_time(lambda: policy(obs, noise), args.repeats)
             row = {"policy_call_us": policy_s * 1e6}
+            timed = {}
             for regime, amplitude in (("inactive", 0.6), ("active", 1.0)):
-                chunk, hist = smooth_chunks(batch, amplitude, gen)
+                chunk, hist = timed[regime] = smooth_chunks(batch, amplitude, gen)
                 _, info = opt.solve(chunk, hist)
                 solve_s = median_time(lambda: opt(chunk, hist), args.repeats)
                 row[regime] = {
@@ -189,8 +192,7 @@ def main(argv=None) -> dict:
                 f"{100 * row['active']['closed_form_fraction']:.1f}% of the constrained problems in closed form)"
             )
             if args.profile and batch == HEADLINE_BATCH:
-                for regime, amplitude in (("inactive", 0.6), ("active", 1.0)):
-                    chunk, hist = smooth_chunks(batch, amplitude, gen)
+                for regime, (chunk, hist) in timed.items():  # the chunks the headline timed
                     print(f"profile, batch {batch}, {regime} regime:")
                     profile_solve(opt, chunk, hist, args.repeats)
     head = rows[HEADLINE_BATCH]["inactive"]

@@ -364,3 +364,94 @@ def test_bound_constrained_solves_refuse_gradients():
     inside = (0.1 * chunk).detach().requires_grad_(True)  # no bound active: the matrix product, differentiable
     opt(inside[None]).sum().backward()
     assert inside.grad is not None
+
+
+@pytest.mark.parametrize(
+    "xu, held",
+    [
+        # the most violated entry (0) is not held at the optimum; the next one (1) alone is
+        ([-1.029, -1.028, -1.004, -0.957, -0.885, -0.789, -0.672, -0.543, -0.398, -0.247, -0.079, 0.08,
+          0.246, 0.4, 0.547, 0.676], [1]),
+        # the optimum holds the most violated entry (3) and one (0) that only holding 3 pushes out: its
+        # multiplier's sign is judged at the lower bound it is held at, not by the sign of xu_0 - low
+        ([-0.991, -1.048, -1.079, -1.098, -1.08, -1.049, -0.984, -0.913, -0.812, -0.695, -0.568, -0.426,
+          -0.281, -0.124, 0.035, 0.189], [0, 3]),
+    ],
+)
+def test_closed_form_settles_optima_the_greedy_pair_misses(xu, held):
+    """Two shapes of one- and two-entry optima that PDAS used to solve (2 and 5 iterations): the closed form
+    settles them, and the solution is the independent solver's."""
+    from torchrl_grrl.deploy.box_qp import solve_box_qp
+
+    opt = TrajectoryOptimizer(16, 1, jerk_weight=10.0)
+    M, minv = opt._m[0, 0].numpy(), opt._minv[0, 0].numpy()
+    xu = np.array([xu])
+    r, low, high = xu @ M, -np.ones((1, 16)), np.ones((1, 16))
+    out = solve_box_qp(M, minv, r, low, high, xu)
+    assert out.num_closed_form == 1 and out.pdas_iterations == 0
+    L = np.linalg.cholesky(M)
+    ref = lsq_linear(L.T, np.linalg.solve(L, r[0]), bounds=(low[0], high[0]), method="bvls", tol=1e-14).x
+    np.testing.assert_allclose(out.x[0], ref, atol=1e-12)
+    assert np.flatnonzero(np.isclose(np.abs(out.x[0]), 1.0, rtol=0, atol=1e-12)).tolist() == held
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(jerk_weight=10.0, low=-1.0, high=1.0, max_joint_step=0.25),
+        dict(jerk_weight=10.0, acceleration_weight=1.0, low=-1.0, high=torch.linspace(0.6, 1.0, 5),
+             max_joint_step=0.3, max_joint_velocity_change=0.6),
+        dict(jerk_weight=10.0, low=torch.linspace(-1.0, -0.8, 12)[:, None].expand(12, 5), high=1.0),
+        dict(velocity_weight=2.0, low=-1.0, high=1.0, max_joint_step=0.2),  # one history entry
+        dict(jerk_weight=10.0),  # no bounds
+    ],
+)
+def test_cpu_time_major_path_matches_the_general_path(kwargs, dtype, monkeypatch):
+    """CPU chunks with full histories take the time-major NumPy bookkeeping; the general path (what other
+    devices and partial histories run) gives the same chunks and the same solve statistics."""
+    calls = []
+    time_major = TrajectoryOptimizer._solve_time_major
+    monkeypatch.setattr(TrajectoryOptimizer, "_solve_time_major",
+                        lambda self, *args: calls.append(1) or time_major(self, *args))
+    g = torch.Generator().manual_seed(11)
+    B, H, A = 40, 12, 5
+    t = torch.arange(-4, H, dtype=torch.float64) / H
+    y = 1.15 * torch.sin((1 + 2 * torch.rand(B, 1, A, generator=g, dtype=torch.float64)) * t[None, :, None]
+                         + 6.3 * torch.rand(B, 1, A, generator=g, dtype=torch.float64))
+    hist = y[:, :4].clamp(-0.75, 0.75).to(dtype)
+    chunk = (y[:, 4:] + 0.02 * torch.randn(B, H, A, generator=g, dtype=torch.float64)).to(dtype)
+    opt = TrajectoryOptimizer(H, A, **kwargs)
+    x, info = opt.solve(chunk, hist)
+    assert calls == [1]
+    opt._time_major = False
+    x_ref, info_ref = opt.solve(chunk, hist)
+    assert calls == [1]
+    assert x.is_contiguous() and x.dtype == dtype and x.shape == chunk.shape
+    torch.testing.assert_close(x, x_ref, atol=1e-6 if dtype == torch.float32 else 1e-12, rtol=0)
+    assert info == info_ref
+    if "low" in kwargs:
+        assert info.num_constrained > 0
+
+
+def test_cpu_time_major_path_errors_and_gradients():
+    """The time-major path raises what the general path raises, and stays differentiable where no bound is
+    active."""
+    opt = TrajectoryOptimizer(8, 2, jerk_weight=10.0, low=-0.5, high=0.5, max_joint_step=0.1)
+    hist = torch.zeros(3, 3, 2)
+    with pytest.raises(ValueError, match="non-finite"):
+        opt(torch.full((3, 8, 2), math.nan), hist)
+    messages = []
+    for time_major in (True, False):
+        opt._time_major = time_major
+        with pytest.raises(ValueError, match="infeasible") as err:
+            opt(torch.zeros(3, 8, 2), torch.full((3, 3, 2), 0.7))  # 0.2 outside the box, steps of 0.1
+        messages.append(str(err.value))
+    assert messages[0] == messages[1]
+    opt._time_major = True
+    chunk = torch.linspace(-1, 1, 8)[:, None].expand(8, 2).clone().requires_grad_(True)
+    with pytest.raises(RuntimeError, match="not differentiable"):
+        opt(chunk[None], torch.zeros(1, 3, 2))
+    inside = (0.01 * chunk).detach().requires_grad_(True)
+    opt(inside[None], torch.zeros(1, 3, 2)).sum().backward()
+    assert inside.grad is not None and torch.isfinite(inside.grad).all()

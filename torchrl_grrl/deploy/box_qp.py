@@ -10,7 +10,8 @@ few constrained problems over and the solutions back.
 Method (``M`` SPD, factored once by the caller, which passes ``M^{-1}``):
 
 1. **Closed form for one or two bound entries** (``max_closed_form``): hold the most violated entry of
-   the unconstrained optimum at its bound, then also the most violated entry of that solution. With the
+   the unconstrained optimum at its bound, then also the most violated entry of that solution (or that
+   entry alone, where the unconstrained optimum violates it too). With the
    entries ``B`` held at ``c`` the optimum is ``x = xu - M^{-1}_{:B} λ``, ``M^{-1}_{BB} λ = xu_B - c``;
    a candidate that is feasible with multipliers of the right signs satisfies the KKT conditions and is
    *the* optimum (strict convexity).
@@ -124,14 +125,25 @@ def _closed_form(minv, xu, low, high, fixed, eps, diag_m, max_closed_form):
     with np.errstate(divide="ignore", invalid="ignore"):  # i == j only where step 1 solved it
         lij, lji = (sjj * di - sij * dj) / det, (sii * dj - sij * di) / det
     x2 = xu - lij * col_i - lji * col_j
-    # multipliers' signs: side * λ >= -eps * diag(M) at both held entries (side = sign of x - c)
+    # multipliers' signs: side * λ >= -eps * diag(M) at both held entries, side = +1 at an upper bound and
+    # -1 at a lower one: the sign of x - c where the entry was violated (xu for i, x for j; xu_j - c_j can
+    # have the other sign when only holding i pushed x_j out)
     ij = np.concatenate((i, j), 1)
-    signs = np.sign(np.concatenate((di, dj), 1)) * np.concatenate((lij, lji), 1) + eps * at(diag_m, ij) >= 0
+    side_j = np.sign(past2[problem, j])
+    signs = np.concatenate((np.sign(di), side_j), 1) * np.concatenate((lij, lji), 1) + eps * at(diag_m, ij) >= 0
     ok2 = ~solved & feasible(x2) & signs.all(-1)
     if has_fixed:
         ok2 &= (nfixed <= fixed[problem, i].astype(int) + fixed[problem, j])[:, 0]
-    return (np.where(ok2[:, None], x2, x), solved | ok2,
-            lambda: start_sets(x2, ij, np.concatenate((di, dj), 1)))
+    x, solved = np.where(ok2[:, None], x2, x), solved | ok2
+    if not solved.all():
+        # j alone: holding the most violated entry i can push a neighbour j out while the optimum holds
+        # j only; where xu violates j's bound too (same side) its multiplier has the right sign
+        xj = xu - (dj / sjj) * col_j
+        okj = ~solved & (np.sign(dj) == side_j)[:, 0] & feasible(xj)
+        if has_fixed:
+            okj &= (nfixed <= fixed[problem, j])[:, 0]
+        x, solved = np.where(okj[:, None], xj, x), solved | okj
+    return x, solved, lambda: start_sets(x2, ij, np.concatenate((di, dj), 1))
 
 
 def _primal_active_set(minv, xu, x, low, high, fixed, eps, diag, max_iter):
@@ -237,9 +249,10 @@ def solve_box_qp(
         xu = _matvec(minv, r)
     # primal tolerance in problem units; dual tolerances are scaled by diag(M) (the gradient change of
     # moving one x_i by eps)
-    eps = max(tol, 64 * np.finfo(np.float64).eps) * (1 + np.abs(xu).max(-1, keepdims=True))
+    # (the max over a contiguous leading axis: NumPy reduces a short trailing axis row by row, ~5x slower)
+    scale = np.abs(xu.T).copy().max(0)[:, None] if m else np.zeros((0, 1))
+    eps = max(tol, 64 * np.finfo(np.float64).eps) * (1 + scale)
     diag_m = np.diagonal(M, axis1=-2, axis2=-1)  # [H] shared, else [m, H]
-    diag = np.broadcast_to(diag_m, xu.shape)
     fixed = low == high
     shared = M.ndim == 2
     todo = np.arange(m)
@@ -260,7 +273,7 @@ def solve_box_qp(
         alt = fixed | (xu < low)
         aut = ~alt & (xu > high)
     if todo.size:
-        eg = eps * diag
+        eg = eps * diag_m
         ut, lt, ht, lte, hte, ft = xu, low, high, low - eps, high + eps, fixed
         if nclosed:
             left = ~solved
@@ -290,14 +303,14 @@ def solve_box_qp(
     if nfb:
         out[todo] = _primal_active_set(
             minv if shared else minv[todo], xu[todo], out[todo], low[todo], high[todo], fixed[todo],
-            eps[todo], diag[todo], fallback_iter,
+            eps[todo], np.broadcast_to(diag_m, xu.shape)[todo], fallback_iter,
         )
     out = np.clip(out, low, high)  # removes round-off only: iterates are feasible
     if not m:
         return BoxQPResult(out, iters, nfb, 0.0, nclosed)
     # Jacobi-scaled projected-gradient residual: zero iff x satisfies KKT
     g = _matvec(M, out) - r
-    res = np.abs(out - np.clip(out - g / diag, low, high))
+    res = np.abs(out - np.clip(out - g / diag_m, low, high))
     if (res > 10 * eps).any():
         bad = (res > 10 * eps).any(-1)
         raise RuntimeError(

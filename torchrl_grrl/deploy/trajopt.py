@@ -37,7 +37,8 @@ by a batched primal-dual active-set method (Hintermüller, Ito & Kunisch 2002)
 that stops when the active set is stable, which certifies the KKT conditions.
 Near a bound most problems have one or two bound entries at their optimum, so
 first the most violated entry is held at its bound, then also the most
-violated entry of that solution (``max_closed_form``): with one or two entries
+violated entry of that solution, or that entry alone (``max_closed_form``):
+with one or two entries
 held, the equality-constrained optimum has a closed form in ``M^{-1}`` (a
 rank-one or rank-two update of the unconstrained one), and a point that is
 feasible with multipliers of the right signs is *the* optimum (the problem is
@@ -77,6 +78,7 @@ import math
 from dataclasses import dataclass
 from typing import Sequence
 
+import numpy as np
 import torch
 from torch import nn, Tensor
 
@@ -138,6 +140,15 @@ def _quat_mul(p: Tensor, q: Tensor) -> Tensor:
 
 def _quat_conj(q: Tensor) -> Tensor:
     return q * q.new_tensor([1.0, -1.0, -1.0, -1.0])
+
+
+def _raise_infeasible(b: int, w: int, low: float, high: float) -> None:
+    raise ValueError(
+        "infeasible constraints: the box bounds and the continuity bounds "
+        "(max_joint_step / max_joint_velocity_change around the executed "
+        f"history) do not intersect at batch element {b}, step 0, working "
+        f"dim {w} (low={low:.6g} > high={high:.6g})."
+    )
 
 
 def _rotvec_to_quat(r: Tensor) -> Tensor:
@@ -202,7 +213,8 @@ class TrajectoryOptimizer(nn.Module):
             fallback. Defaults to ``8 * H + 20``.
         max_closed_form (int): bound entries (``0``, ``1`` or ``2``) held
             greedily and solved in closed form before PDAS: the most violated
-            entry, then the most violated one of that solution; ``0`` sends every
+            entry, then the most violated one of that solution with it or
+            alone; ``0`` sends every
             constrained problem to PDAS. Defaults to ``2``.
 
     Examples:
@@ -384,6 +396,10 @@ class TrajectoryOptimizer(nn.Module):
         )
         self._cast_cache: dict = {}
         self._host_cache: tuple | None = None
+        self._host_bounds_cache: dict = {}
+        # CPU chunks, one operator, full histories: the bookkeeping runs in NumPy (see _solve_time_major);
+        # tests switch it off to compare it with the general path
+        self._time_major = True
 
     @property
     def history_length(self) -> int:
@@ -409,6 +425,7 @@ class TrajectoryOptimizer(nn.Module):
     def _apply(self, fn, recurse=True):
         self._cast_cache = {}
         self._host_cache = None
+        self._host_bounds_cache = {}
         return super()._apply(fn, recurse)
 
     # ----------------------------------------------------------- interface
@@ -570,6 +587,14 @@ class TrajectoryOptimizer(nn.Module):
     ) -> tuple[Tensor, TrajOptInfo]:
         N, H, W = a.shape
         K = self.history_length
+        if full is None:
+            full = bool((n == K).all()) if N else True
+        if (
+            self._time_major and full and self._uniform and not self._has_sep and N
+            and a.device.type == "cpu" and a.dtype in (torch.float32, torch.float64)
+            and not (torch.is_grad_enabled() and (a.requires_grad or h.requires_grad))
+        ):
+            return self._solve_time_major(a, h)
         buf = self._buffers_as(a)
         # unconstrained optimum x = M_n^{-1} a + Q_n h = Op_n @ [h; a]
         y = torch.cat((h, a), 1) if K else a
@@ -578,8 +603,6 @@ class TrajectoryOptimizer(nn.Module):
             raise ValueError(
                 "non-finite values in the chunk or in the valid entries of the history."
             )
-        if full is None:
-            full = bool((n == K).all()) if N else True
         if self._uniform:
             op = buf["_op"][:, 0]
             x = op[K] @ y if full else op[n] @ y
@@ -612,12 +635,7 @@ class TrajectoryOptimizer(nn.Module):
         if self._has_step or self._has_dv:
             if (low0 > high0).any():
                 b, w = (low0 > high0).nonzero()[0].tolist()
-                raise ValueError(
-                    "infeasible constraints: the box bounds and the continuity bounds "
-                    "(max_joint_step / max_joint_velocity_change around the executed "
-                    f"history) do not intersect at batch element {b}, step 0, working "
-                    f"dim {w} (low={low0[b, w].item():.6g} > high={high0[b, w].item():.6g})."
-                )
+                _raise_infeasible(b, w, low0[b, w].item(), high0[b, w].item())
         # every problem's bounds [N, H, W]: the continuity bounds on x_0, the box on the rest
         lo = torch.cat((low0[:, None], box_low[1:].expand(N, H - 1, W)), 1)
         hi = torch.cat((high0[:, None], box_high[1:].expand(N, H - 1, W)), 1)
@@ -667,6 +685,87 @@ class TrajectoryOptimizer(nn.Module):
         info.kkt_residual = sol.kkt_residual
         info.num_closed_form = sol.num_closed_form
         return x, info
+
+    def _solve_time_major(self, a: Tensor, h: Tensor) -> tuple[Tensor, TrajOptInfo]:
+        """:meth:`_solve_working` for CPU chunks, one operator and full histories (a deployed policy's case),
+        with the same results.
+
+        The joined sequence is laid out time-major, ``[K + H, N, W]``: the unconstrained optimum of the whole
+        batch is one matrix product ``Op @ y`` (not ``N`` small ones), and the bound checks reduce over the
+        leading (time) axis, which NumPy does at full width -- reductions over a short trailing axis cost
+        tens of microseconds at these sizes. The bound bookkeeping (continuity bounds, which problems leave
+        the box, gathering them for the host solve, scattering back) runs on NumPy views of the same memory,
+        a few microseconds per operation instead of PyTorch's dispatch.
+        """
+        N, H, W = a.shape
+        K = self.history_length
+        an, hn = a.detach().numpy(), h.detach().numpy()
+        yn = np.empty((K + H, N, W), an.dtype)  # [K + H, N, W], C-contiguous
+        yn[:K], yn[K:] = hn.transpose(1, 0, 2), an.transpose(1, 0, 2)
+        with np.errstate(over="ignore", invalid="ignore"):
+            finite = math.isfinite(float(yn.sum())) or bool(np.isfinite(yn).all())
+        if not finite:
+            raise ValueError("non-finite values in the chunk or in the valid entries of the history.")
+        op = self._buffers_as(a)["_op"][K, 0]  # [H, K + H]
+        xt = (op @ torch.from_numpy(yn).view(K + H, N * W)).view(H, N, W)
+        info = TrajOptInfo(N * W, 0, 0, 0, 0.0)
+        if not self._has_box:
+            return xt.transpose(0, 1).contiguous(), info
+        low, high, step, dv, rows_equal, low_t, high_t = self._host_bounds(a.dtype)
+        x = xt.numpy()  # a view: the scatter below writes into xt
+        low0, high0 = low[0], high[0]
+        if self._has_step:
+            low0, high0 = np.maximum(low0, yn[K - 1] - step), np.minimum(high0, yn[K - 1] + step)
+        if self._has_dv:
+            pred = 2 * yn[K - 1] - yn[K - 2]
+            low0, high0 = np.maximum(low0, pred - dv), np.minimum(high0, pred + dv)
+        if self._has_step or self._has_dv:
+            bad = low0 > high0
+            if bad.any():
+                b, w = np.argwhere(bad)[0].tolist()
+                _raise_infeasible(b, w, float(low0[b, w]), float(high0[b, w]))
+        outside = (x[0] < low0) | (x[0] > high0)  # [N, W]; step 0 holds the continuity bounds
+        if H > 1:
+            if rows_equal:  # one box for steps 1..H-1: compare each problem's extremes
+                outside |= (x[1:].min(0) < low[1]) | (x[1:].max(0) > high[1])
+            else:
+                outside |= ((x[1:] < low[1:, None]) | (x[1:] > high[1:, None])).any(0)
+        ni, wi = outside.nonzero()
+        if not ni.size:
+            return xt.transpose(0, 1).contiguous(), info
+        # the constrained problems' bounds [m, H] in float64: the box's rows, the continuity bounds at step 0
+        lo_m, hi_m = low_t[wi], high_t[wi]
+        if self._has_step or self._has_dv:
+            lo_m[:, 0], hi_m[:, 0] = low0[ni, wi], high0[ni, wi]
+        M, minv, op_h, rop = self._host_operators()
+        ys = yn[:, ni, wi].T.astype(np.float64, order="C")  # [m, K + H]
+        sol = solve_box_qp(
+            M, minv, ys @ rop.T, lo_m, hi_m, ys @ op_h.T, tol=self.tol, max_iter=self.max_iter,
+            fallback_iter=self.fallback_iter, max_closed_form=self.max_closed_form,
+        )
+        x[:, ni, wi] = sol.x.T
+        info.num_constrained = int(ni.size)
+        info.active_set_iterations = sol.pdas_iterations
+        info.num_fallback = sol.num_fallback
+        info.kkt_residual = sol.kkt_residual
+        info.num_closed_form = sol.num_closed_form
+        return xt.transpose(0, 1).contiguous(), info
+
+    def _host_bounds(self, dtype: torch.dtype) -> tuple:
+        """The bounds as NumPy arrays for :meth:`_solve_time_major`: box ``[H, W]``, step and velocity-change
+        bounds ``[W]`` in ``dtype`` (the rounding the general path applies), whether the box rows 1..H-1 are
+        equal, and the box transposed ``[W, H]`` in float64 for the host solve."""
+        cached = self._host_bounds_cache.get(dtype)
+        if cached is None:
+            low, high, step, dv = (
+                getattr(self, n).to("cpu", dtype).numpy()
+                for n in ("low", "high", "max_joint_step", "max_joint_velocity_change")
+            )
+            rows_equal = bool((low[1:] == low[1:2]).all() and (high[1:] == high[1:2]).all())
+            cached = (low, high, step, dv, rows_equal,
+                      np.ascontiguousarray(low.T, dtype=np.float64), np.ascontiguousarray(high.T, dtype=np.float64))
+            self._host_bounds_cache = {dtype: cached}
+        return cached
 
     def _host_operators(self) -> tuple:
         """``M_K``, ``M_K^{-1}``, ``[Q_K | M_K^{-1}]`` and ``[-G_K | I]`` of working dim 0 as float64 NumPy
