@@ -688,8 +688,8 @@ class TrajectoryOptimizer(nn.Module):
 
     def _solve_time_major(self, a: Tensor, h: Tensor) -> tuple[Tensor, TrajOptInfo]:
         """:meth:`_solve_working` for CPU chunks, one operator and full histories (a deployed policy's case),
-        with the same results up to the rounding of the one matrix product (float32 came out bitwise the same
-        in the tests' cases, float64 within a few ulp).
+        with the same results up to the rounding of the one matrix product, which BLAS may sum in another order
+        than the batched one (float32 within a few ulp, bitwise at the benchmark's shape; float64 within 2e-15).
 
         The joined sequence is laid out time-major, ``[K + H, N, W]``: the unconstrained optimum of the whole
         batch is one matrix product ``Op @ y`` (not ``N`` small ones), and the bound checks reduce over the
