@@ -7,7 +7,7 @@ on the same CPU. So every figure carries the CPU it came from.
 
     >>> from machine_info import cpu_description  # doctest: +SKIP
     >>> cpu_description()  # doctest: +SKIP
-    'Intel(R) Xeon(R) Processor (family 6, model 207, AVX-512), 2 CPUs, torch 2.13.0+cpu, 1 thread(s)'
+    'Intel(R) Xeon(R) Processor (family 6, model 207, kernels AVX512), 2 CPUs, torch 2.13.0+cpu, 1 thread(s)'
 """
 from __future__ import annotations
 
@@ -35,14 +35,14 @@ def _cpuinfo(path: str = "/proc/cpuinfo") -> dict[str, str]:
 
 
 def cpu_description(cpuinfo: str = "/proc/cpuinfo") -> str:
-    """The CPU's name, family and model (a virtual machine often names only the brand), whether it has
-    AVX-512 (which speeds up the matrix products of the baselines most), the CPU count, torch's version
-    and its thread count at the time of the call."""
+    """The CPU's name, family and model (a virtual machine often names only the brand), the vector
+    instruction set PyTorch's CPU kernels dispatch to (``torch.backends.cpu.get_cpu_capability()``: AVX512
+    speeds up the baselines' matrix products most), the CPU count, torch's version and its thread count
+    at the time of the call."""
     info = _cpuinfo(cpuinfo)
     name = info.get("model name") or platform.processor() or platform.machine() or "unknown CPU"
     details = [f"family {info['cpu family']}, model {info['model']}"] if "cpu family" in info and "model" in info else []
-    if "avx512f" in info.get("flags", "").split():
-        details.append("AVX-512")
+    details.append(f"kernels {torch.backends.cpu.get_cpu_capability()}")
     detail = f" ({', '.join(details)})" if details else ""
     return (f"{name}{detail}, {os.cpu_count()} CPUs, torch {torch.__version__}, "
             f"{torch.get_num_threads()} thread(s)")

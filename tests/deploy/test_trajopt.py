@@ -395,6 +395,12 @@ def test_closed_form_settles_optima_the_greedy_pair_misses(xu, held):
     assert np.flatnonzero(np.isclose(np.abs(out.x[0]), 1.0, rtol=0, atol=1e-12)).tolist() == held
 
 
+def same_statistics(info, ref):
+    """Equal counts; the KKT residual (round-off of an optimum) within round-off."""
+    fields = ("num_problems", "num_constrained", "active_set_iterations", "num_fallback", "num_closed_form")
+    return all(getattr(info, f) == getattr(ref, f) for f in fields) and abs(info.kkt_residual - ref.kkt_residual) < 1e-9
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize(
     "kwargs",
@@ -429,7 +435,7 @@ def test_cpu_time_major_path_matches_the_general_path(kwargs, dtype, monkeypatch
     assert calls == [1]
     assert x.is_contiguous() and x.dtype == dtype and x.shape == chunk.shape
     torch.testing.assert_close(x, x_ref, atol=4e-6 if dtype == torch.float32 else 1e-12, rtol=0)  # the one product may round otherwise
-    assert info == info_ref
+    assert same_statistics(info, info_ref)
     if "low" in kwargs:
         assert info.num_constrained > 0
 
@@ -455,3 +461,57 @@ def test_cpu_time_major_path_errors_and_gradients():
     inside = (0.01 * chunk).detach().requires_grad_(True)
     opt(inside[None], torch.zeros(1, 3, 2)).sum().backward()
     assert inside.grad is not None and torch.isfinite(inside.grad).all()
+
+
+def test_cpu_time_major_path_matches_the_general_path_on_random_configurations():
+    """Random horizons, dimensions, weights, rotation groups and every bound kind: the time-major path gives
+    the general path's chunks (float32 within a few ulp: the one product may round otherwise), raises the same
+    errors and reports the same solve statistics."""
+    rng = np.random.default_rng(0)
+    worst, compared = {torch.float32: 0.0, torch.float64: 0.0}, 0
+    for trial in range(80):
+        H, rot = int(rng.choice([2, 4, 8, 16])), bool(rng.random() < 0.3)
+        P = int(rng.integers(1, 7))
+        A = P + (3 if rot else 0)
+
+        def per_dim(v):  # rotation groups carry no bounds
+            t = torch.full((A,), v)
+            t[P:] = math.inf if v > 0 else -math.inf
+            return t
+
+        kw = dict(jerk_weight=float(rng.choice([0.0, 0.5, 10.0, 300.0])),
+                  acceleration_weight=float(rng.choice([0.0, 1.0])), velocity_weight=float(rng.choice([0.0, 2.0])))
+        if not any(kw.values()):
+            kw["velocity_weight"] = 1.0
+        if rng.random() < 0.8:
+            kw.update(low=per_dim(-rng.uniform(0.6, 1.0)), high=per_dim(rng.uniform(0.6, 1.0)))
+        if rng.random() < 0.5:
+            kw["max_joint_step"] = per_dim(rng.uniform(0.1, 0.5))
+        if rng.random() < 0.3:
+            kw["max_joint_velocity_change"] = per_dim(rng.uniform(0.2, 0.8))
+        if rot:
+            kw["rotation_vectors"] = [tuple(range(P, A))]
+        opt = TrajectoryOptimizer(H, A, **kw)
+        K, dtype, B = opt.history_length, [torch.float32, torch.float64][trial % 2], int(rng.choice([1, 3, 17, 64]))
+        g = torch.Generator().manual_seed(trial)
+        t = torch.arange(-K, H, dtype=torch.float64) / H
+        y = rng.uniform(0.8, 1.5) * torch.sin((1 + 2 * torch.rand(B, 1, A, generator=g, dtype=torch.float64))
+                                              * t[None, :, None] + 6.3 * torch.rand(B, 1, A, generator=g, dtype=torch.float64))
+        hist = y[:, :K].clamp(-0.55, 0.55).to(dtype)
+        chunk = (y[:, K:] + 0.02 * torch.randn(B, H, A, generator=g, dtype=torch.float64)).to(dtype)
+        out = []
+        for time_major in (True, False):
+            opt._time_major = time_major
+            try:
+                out.append(opt.solve(chunk, hist))
+            except ValueError as err:  # infeasible continuity bounds: the same message from both
+                out.append(str(err))
+        if isinstance(out[0], str) or isinstance(out[1], str):
+            assert out[0] == out[1]
+            continue
+        (x, info), (x_ref, info_ref) = out
+        assert same_statistics(info, info_ref)
+        worst[dtype] = max(worst[dtype], (x - x_ref).abs().max().item())
+        compared += 1
+    assert compared >= 60
+    assert worst[torch.float32] < 4e-6 and worst[torch.float64] < 1e-13

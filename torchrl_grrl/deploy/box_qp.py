@@ -250,7 +250,7 @@ def solve_box_qp(
     # primal tolerance in problem units; dual tolerances are scaled by diag(M) (the gradient change of
     # moving one x_i by eps)
     # (the max over a contiguous leading axis: NumPy reduces a short trailing axis row by row, ~5x slower)
-    scale = np.abs(xu.T).copy().max(0)[:, None] if m else np.zeros((0, 1))
+    scale = np.abs(xu.T, order="C").max(0)[:, None] if m else np.zeros((0, 1))
     eps = max(tol, 64 * np.finfo(np.float64).eps) * (1 + scale)
     diag_m = np.diagonal(M, axis1=-2, axis2=-1)  # [H] shared, else [m, H]
     fixed = low == high

@@ -129,7 +129,7 @@ class MaskedChunkCritic(nn.Module):
 
     A pass costs about one :class:`MLPChunkCritic` head plus the wider output
     layer (``H * num_atoms`` logits) and the masks: in ``benchmarks/bench_losses.py`` an H=8
-    TD3+BC update costs 1.5-1.7x the H=1 one, against 3.3-3.5x with the
+    TD3+BC update costs 1.5-1.8x the H=1 one, against 3.2-3.6x with the
     per-head critic (idle 2-core machines, 2026-12-25; the ratio depends on the CPU, see the
     benchmark's ``cpu`` line). In exchange head ``j`` has ``(j + 1) / H`` of each hidden layer
     (the early heads are the smaller networks).
