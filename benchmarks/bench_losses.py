@@ -14,6 +14,8 @@ bootstrap target alone, the backward, Adam, SoftUpdate). Ends with one JSON line
 categorical_td3bc_over_torchrl_td3bc, h8_over_h1 (the H=8 update over the H=1 update at equal chunk
 starts, per-head critic), h8_over_h1_masked (the same with the masked critic), update_ms_h8, update_ms_h1,
 update_ms_h8_masked, torchrl_td3bc_update_ms, and cpu (the machine: ratios compare only on the same CPU).
+h8_over_h1_spread and h8_over_h1_masked_spread give the quartiles of the same ratio taken round by round (both
+cases of a round run seconds apart), the spread to read a ratio near a goal against.
 """
 from __future__ import annotations
 
@@ -121,6 +123,15 @@ def per_update_ms(update, iters):
     return (time.perf_counter() - start) / iters * 1e3
 
 
+def paired_quartiles(numerator: list[float], denominator: list[float]) -> list[float]:
+    """Lower and upper quartile of the per-round ratios ``numerator[i] / denominator[i]``."""
+    ratios = [a / b for a, b in zip(numerator, denominator, strict=True)]
+    if len(ratios) == 1:  # one round: its ratio is both quartiles
+        return [round(ratios[0], 3)] * 2
+    q = statistics.quantiles(ratios, n=4, method="inclusive")
+    return [round(q[0], 3), round(q[2], 3)]
+
+
 def profile_parts(update: Updater, iters: int) -> dict[str, float]:
     """Milliseconds per call of each part of one update (the forwards overlap: the critic term
     includes its bootstrap target)."""
@@ -184,11 +195,18 @@ def main(argv=None) -> dict:
                 print(f"  {part:46s} {ms:8.2f} {ms / median[name]:7.0%}")
     ratio = median["CategoricalTD3BCLoss H=1"] / base
     h8 = median["CategoricalTD3BCLoss H=8, [32, 8] slices"]
+    spread = paired_quartiles(times["CategoricalTD3BCLoss H=8, [32, 8] slices"], times["CategoricalTD3BCLoss H=1"])
+    spread_masked = paired_quartiles(times["CategoricalTD3BCLoss H=8, [32, 8] slices, masked critic"],
+                                     times["CategoricalTD3BCLoss H=1, masked critic"])
+    print(f"\nH=8 over H=1, round by round (quartiles): per-head critic {spread[0]:.3f}-{spread[1]:.3f}, "
+          f"masked critic {spread_masked[0]:.3f}-{spread_masked[1]:.3f}")
     headline = {
         "categorical_td3bc_over_torchrl_td3bc": round(ratio, 3),
         "h8_over_h1": round(h8 / median["CategoricalTD3BCLoss H=1"], 3),
         "h8_over_h1_masked": round(median["CategoricalTD3BCLoss H=8, [32, 8] slices, masked critic"]
                                    / median["CategoricalTD3BCLoss H=1, masked critic"], 3),
+        "h8_over_h1_spread": spread,
+        "h8_over_h1_masked_spread": spread_masked,
         "update_ms_h8": round(median["CategoricalTD3BCLoss H=8, [32, 8] slices"], 3),
         "update_ms_h1": round(median["CategoricalTD3BCLoss H=1"], 3),
         "update_ms_h8_masked": round(median["CategoricalTD3BCLoss H=8, [32, 8] slices, masked critic"], 3),

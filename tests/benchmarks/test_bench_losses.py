@@ -21,3 +21,13 @@ def test_the_json_line_holds_the_headline_ratios_and_profile_lists_the_parts(cap
     for part in ("bootstrap target", "critic term forward", "actor term forward", "backward", "Adam step", "SoftUpdate"):
         assert text.count(part) == 5, part  # once per categorical case
     assert out["update_ms_h8_masked"] > 0 and out["h8_over_h1_masked"] > 0
+    # one round: the round's ratio is both quartiles, and it is the headline ratio
+    assert out["h8_over_h1_spread"] == [out["h8_over_h1"]] * 2
+    assert out["h8_over_h1_masked_spread"] == [out["h8_over_h1_masked"]] * 2
+
+
+def test_paired_quartiles_are_those_of_the_per_round_ratios():
+    # ratios 1, 2, 3, 4, 5 (unsorted rounds): inclusive quartiles 2 and 4
+    assert bench_losses.paired_quartiles([3.0, 10.0, 4.0, 8.0, 1.0], [1.0, 2.0, 2.0, 2.0, 1.0]) == [2.0, 4.0]
+    with pytest.raises(ValueError):
+        bench_losses.paired_quartiles([1.0, 2.0], [1.0])  # rounds must pair up
