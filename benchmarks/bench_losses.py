@@ -132,24 +132,34 @@ def paired_quartiles(numerator: list[float], denominator: list[float]) -> list[f
     return [round(q[0], 3), round(q[2], 3)]
 
 
-def profile_parts(update: Updater, iters: int) -> dict[str, float]:
+def profile_parts(update: Updater, iters: int, repeats: int = 5) -> dict[str, float]:
     """Milliseconds per call of each part of one update (the forwards overlap: the critic term
-    includes its bootstrap target)."""
+    includes its bootstrap target): the median of ``repeats`` interleaved timings of ``iters`` calls each,
+    so that one slow moment of a shared machine does not land on one part."""
     loss, data = update.loss, update.data
 
     def backward():
         out = loss(data)
         (out["loss_actor"] + out["loss_qvalue"]).backward()
 
-    parts = {
-        "bootstrap target (no grad)": per_update_ms(lambda: loss.target_distribution(data), iters),
-        "critic term forward (with its target)": per_update_ms(lambda: loss.qvalue_loss(data), iters),
-        "actor term forward": per_update_ms(lambda: loss.actor_loss(data), iters),
+    calls = {
+        "bootstrap target (no grad)": lambda: loss.target_distribution(data),
+        "critic term forward (with its target)": lambda: loss.qvalue_loss(data),
+        "actor term forward": lambda: loss.actor_loss(data),
+        "forward": lambda: loss(data),
+        "forward + backward": backward,
+        "Adam step": update.optim.step,
+        "SoftUpdate": update.target.step,
     }
-    forward = per_update_ms(lambda: loss(data), iters)
-    parts["backward (both terms)"] = per_update_ms(backward, iters) - forward
-    parts["Adam step"] = per_update_ms(update.optim.step, iters)
-    parts["SoftUpdate"] = per_update_ms(update.target.step, iters)
+    times = {name: [] for name in calls}
+    for _ in range(repeats):
+        for name, call in calls.items():
+            times[name].append(per_update_ms(call, iters))
+    median = {name: statistics.median(v) for name, v in times.items()}
+    parts = {name: median[name] for name in list(calls)[:3]}
+    parts["backward (both terms)"] = median["forward + backward"] - median["forward"]
+    parts["Adam step"] = median["Adam step"]
+    parts["SoftUpdate"] = median["SoftUpdate"]
     return parts
 
 
