@@ -4,7 +4,8 @@
    critic (:class:`~torchrl_grrl.modules.mlp_chunk.MLPChunkCritic`), streamed in
    blocks by :class:`~torchrl_grrl.data.progress.ProgressScorer` and stored as
    an annotation: transitions/s, and its ratio to the bare critic forward pass
-   on the same (pre-chunked, in-memory) inputs measured in this run.
+   on the same (pre-chunked, in-memory) inputs measured in this run (the full-chunk
+   head alone, :func:`~torchrl_grrl.modules.full_chunk_head_only`, as the scorer asks).
 2. **Replay sampling**: :class:`~torchrl_grrl.data.replay.DualReplayBuffer`
    (half the data off-policy, half on-policy over two versions) against one
    TorchRL ``TensorDictReplayBuffer`` holding the same transitions, both with
@@ -35,6 +36,7 @@ from torchrl.envs.transforms import ActionChunkTransform, Compose
 from torchrl_grrl.data.dataset import TrajectoryDataset, TrajectoryMetadata
 from torchrl_grrl.data.progress import ProgressScorer
 from torchrl_grrl.data.replay import DualReplayBuffer, MarkSliceEnds
+from torchrl_grrl.modules import full_chunk_head_only
 from torchrl_grrl.modules.mlp_chunk import MLPChunkCritic
 from torchrl_grrl.value import CategoricalSupport
 
@@ -151,7 +153,7 @@ def main(argv=None) -> dict:
     rows = ds.data[: args.block].clone()
     chunked = ActionChunkTransform(H)(rows.select("action", ("next", "done")).unsqueeze(0))[0]
     state, chunk = rows[STATE], chunked["vla_action", "chunk"]
-    with torch.no_grad():
+    with torch.no_grad(), full_chunk_head_only():
         t_fwd = best_of(lambda: support.mean(critic.module(state, chunk)[..., -1, :]), reps=3, rounds=2)
     forward_tps = args.block / t_fwd
     print(f"progress scoring: {n} transitions in {t_score:.2f}s = {progress_tps:,.0f} transitions/s "

@@ -159,6 +159,37 @@ def test_scorer_uses_each_trajectorys_own_chunks(tmp_path):
                                .score(ds.data.clone()), rho.clone())
 
 
+def test_scorer_asks_for_the_full_chunk_head_and_rescores_only_the_cut_chunks(tmp_path):
+    from torchrl_grrl.modules import MLPChunkCritic, only_full_chunk_head_requested
+
+    ds = make_dataset(tmp_path / "d")
+    support = CategoricalSupport(num_atoms=11)
+    torch.manual_seed(0)
+    net = MLPChunkCritic(3, 2, H, num_atoms=11, hidden=(16,))
+    calls = []
+
+    def recorded(state, chunk):
+        calls.append((only_full_chunk_head_requested(), state.shape[0]))
+        return net(state, chunk)
+
+    module = TensorDictModule(recorded, in_keys=[STATE, ("vla_action", "chunk")], out_keys=["state_action_value_logits"])
+    rows = ds.data.clone()
+    rho = ProgressScorer(module, chunk_size=H, support=support).score(rows.clone())
+    # reference: every head of each step's own chunk, read at the last valid head
+    chunked = ActionChunkTransform(H)(rows.clone().unsqueeze(0))[0]
+    pad = chunked["action_is_pad"]
+    with torch.no_grad():
+        logits = net(rows[STATE], chunked["vla_action", "chunk"])
+    torch.testing.assert_close(rho, progress_from_logits(logits, support, pad))
+    # one pass for the full-chunk head of every row, then every head for the chunks an episode end cuts
+    cut = int(pad.any(-1).sum())
+    assert 0 < cut < len(ds) and calls == [(True, len(ds)), (False, cut)]
+    calls.clear()
+    last = ProgressScorer(module, chunk_size=H, support=support, head="last").score(rows.clone())
+    assert calls == [(True, len(ds))]  # head H - 1 everywhere: no second pass
+    torch.testing.assert_close(last, progress_from_logits(logits, support))
+
+
 def test_scorer_scalar_outputs_and_errors(tmp_path):
     ds = make_dataset(tmp_path / "d")
     reg = TensorDictModule(RegressionProgressModel(3, hidden=(8,)), in_keys=[STATE], out_keys=["progress_regression"])

@@ -36,6 +36,7 @@ from torchrl.data.vla import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, ACTION_KEY
 from torchrl.envs.transforms import ActionChunkTransform
 
 from torchrl_grrl.data.dataset import EPISODE_KEY, TrajectoryDataset
+from torchrl_grrl.modules.heads import full_chunk_head_only
 from torchrl_grrl.value import CategoricalSupport
 
 __all__ = [
@@ -126,7 +127,11 @@ class ProgressScorer:
     :class:`~torchrl.envs.transforms.ActionChunkTransform` on blocks of
     consecutive rows (plus ``H - 1`` rows of look-ahead), cut at episode ends
     (``("next", "done")``) exactly as in training, so each block costs one
-    batched forward pass.
+    batched forward pass. That pass runs inside
+    :func:`~torchrl_grrl.modules.full_chunk_head_only`: a critic that takes the
+    hint computes only its full-chunk head (a per-head critic one MLP pass
+    instead of ``H``), and with ``head="last_valid"`` the few chunks an episode
+    end cuts are scored again with every head.
 
     Args:
         model (TensorDictModuleBase): reads observation keys (and usually the
@@ -275,13 +280,33 @@ class ProgressScorer:
         if hasattr(self.model, "eval"):
             self.model.eval()
         try:
-            out = self.model(inputs).get(k.value, None)
+            rho = self._score_inputs(inputs, n)
         finally:
             if was_training:
                 self.model.train()
+        return rho.float().cpu()
+
+    def _output(self, inputs: TensorDictBase) -> torch.Tensor:
+        out = self.model(inputs).get(self.tensor_keys.value, None)
         if out is None:
-            raise KeyError(f"ProgressScorer: the model did not write {k.value!r}.")
-        return self._progress(out, n, inputs.get(k.action_is_pad)).float().cpu()
+            raise KeyError(f"ProgressScorer: the model did not write {self.tensor_keys.value!r}.")
+        return out
+
+    def _score_inputs(self, inputs: TensorDictBase, n: int) -> torch.Tensor:
+        """ρ of ``n`` chunked rows: the full-chunk head alone where the critic can skip the others."""
+        pad = inputs.get(self.tensor_keys.action_is_pad)
+        # most chunks read their last head; a per-head critic then makes one pass instead of H
+        with full_chunk_head_only():
+            out = self._output(inputs)
+        single = out.ndim == 3 and out.shape[-2] == 1 < self.chunk_size  # the critic took the hint
+        rho = self._progress(out, n, None if single else pad)
+        if single and self.head == "last_valid":
+            # chunks cut by an episode end read an earlier head: those rows again, with every head
+            cut = pad.any(-1).nonzero().squeeze(-1)
+            if cut.numel():
+                rows = inputs.exclude(self.tensor_keys.value)[cut]
+                rho[cut] = self._progress(self._output(rows), cut.numel(), pad[cut])
+        return rho
 
     def iter_scores(self, dataset: TrajectoryDataset) -> Iterator[tuple[int, torch.Tensor]]:
         """``(start_row, ρ_block)`` over the dataset, one block in memory at a time."""
