@@ -4,7 +4,8 @@ A Q-chunking critic writes one head per chunk prefix, ``[..., H, num_atoms]``,
 but several readers use only the last one, ``H - 1``: the actor bootstrap at
 the next state and the actor term of
 :class:`~torchrl_grrl.objectives.CategoricalTD3BCLoss`, the target of
-:class:`~torchrl_grrl.objectives.NoiseDistillationLoss`. A
+:class:`~torchrl_grrl.objectives.NoiseDistillationLoss`, and
+:class:`~torchrl_grrl.data.ProgressScorer` on every chunk that no episode end cuts. A
 critic whose heads cost one forward pass each (e.g.
 :class:`~torchrl_grrl.modules.MLPChunkCritic`) can then skip the other
 ``H - 1``. Inside :func:`full_chunk_head_only` such a critic *may* return
