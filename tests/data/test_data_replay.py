@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from tensordict import TensorDict
+from tensordict import is_leaf_nontensor, TensorDict
 from torchrl.envs.transforms import ActionChunkTransform
 
 from torchrl_grrl.data.dataset import TrajectoryDataset, TrajectoryMetadata
@@ -217,9 +217,9 @@ def test_the_one_pass_gather_of_both_members_equals_their_separate_gathers(tmp_p
             kw["storage_factory"] = lambda n: LazyMemmapStorage(n, scratch_dir=tmp_path / str(next(dirs)))
         rb = buffer(generator=torch.Generator().manual_seed(2), **kw)
         data = [episodes([9, 12, 7]), episodes([10, 8], tag=1.0)]
-        if text:
-            for d in data:
-                d["language_instruction"] = ["lace the shoe"] * d.shape[0]
+        if text:  # one instruction per step, differing between steps (a stack of strings in the storage)
+            for i, d in enumerate(data):
+                d["language_instruction"] = [f"task {i} step {t}" for t in range(d.shape[0])]
         rb.warm_start(data[0], policy_version=0)
         rb.extend(data[1], policy_version=1)
         return rb
@@ -230,11 +230,13 @@ def test_the_one_pass_gather_of_both_members_equals_their_separate_gathers(tmp_p
     reference._draw_both = lambda n: torch.cat([
         generic(m, *m.sampler.sample(m.storage, n)) for m in (reference.off_policy, reference.on_policy)])
     got, want = fast.sample(8), reference.sample(8)
-    assert set(got.keys(True, True)) == set(want.keys(True, True))
-    for key in want.keys(True, True):
+    keys = set(want.keys(True, True, is_leaf=is_leaf_nontensor))
+    assert set(got.keys(True, True, is_leaf=is_leaf_nontensor)) == keys
+    assert ("language_instruction" in keys) == text  # a stack of strings is counted, and kept
+    for key in keys:
         a, b = got.get(key), want.get(key)
-        if text and key == "language_instruction":
-            assert a.tolist() == b.tolist()
+        if key == "language_instruction":
+            assert got.shape == (8, 4) and a.tolist() == b.tolist()
             continue
         assert type(a) is torch.Tensor and a.dtype == b.dtype and torch.equal(a, b), key
 

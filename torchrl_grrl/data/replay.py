@@ -34,7 +34,7 @@ from __future__ import annotations
 from typing import Callable
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import is_leaf_nontensor, is_non_tensor, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import LazyTensorStorage, SliceSampler, Storage, TensorDictReplayBuffer, TensorStorage
 from torchrl.envs.transforms import Transform
@@ -442,9 +442,10 @@ class DualReplayBuffer:
         """Half the steps from each member, gathered in one pass over their storages.
 
         The same slices as two :meth:`_draw` calls followed by ``torch.cat`` (the samplers draw in the same
-        order from the same random stream), but each stored leaf is indexed straight into its place in the
+        order from the same random stream), but each stored tensor is indexed straight into its place in the
         output: no per-member tensordict, no slicing of the storages to their length first (the sampled
-        indices lie below it), no second copy by the concatenation. The storages are flat tensordicts
+        indices lie below it), no second copy by the concatenation. Non-tensor entries (an instruction per
+        step) are gathered per member and concatenated. The storages are flat tensordicts
         (``__init__`` admits one-dimensional tensor storages only).
         """
         members = (self.off_policy, self.on_policy)
@@ -452,7 +453,8 @@ class DualReplayBuffer:
         stores = [m.storage._storage for m in members]
         # a flat storage's slice index is a 1-tuple (one index per storage dimension)
         indices = [index[0] if isinstance(index, tuple) else index for index, _ in drawn]
-        keys = [set(st.keys(True, True)) for st in stores]
+        # non-tensor leaves (a per-step instruction) count: a stack of strings is no leaf by default
+        keys = [set(st.keys(True, True, is_leaf=is_leaf_nontensor)) for st in stores]
         if keys[0] != keys[1]:
             raise KeyError(
                 "DualReplayBuffer.sample: the off- and on-policy data hold different entries "
@@ -468,7 +470,10 @@ class DualReplayBuffer:
             torch.index_select(y, 0, i1.reshape(-1), out=out[i0.shape[0]:].view(-1, *x.shape[1:]))
             return out
 
-        out = stores[0].apply(gather, stores[1], batch_size=shape)
+        out = stores[0].apply(gather, stores[1], batch_size=shape)  # tensors only: apply skips non-tensor data
+        text = [key for key in keys[0] if is_non_tensor(stores[0].get(key))]
+        if text:
+            out.update(torch.cat([stores[0].select(*text)[i0], stores[1].select(*text)[i1]]))
         for key in drawn[0][1]:
             out.set(key, torch.cat((drawn[0][1][key], drawn[1][1][key])))
         out.set("index", torch.cat([torch.stack(index, -1) for index, _ in drawn]))
