@@ -205,14 +205,17 @@ def load_rows(cfg) -> dict:
     return {"rows": rows, "evaluation": evaluation}
 
 
-def situations_text(rows: dict, n_eval: int, difficulty: float) -> str:
+def situations_text(rows: dict, n_eval: int, difficulty: float, pixels: bool = False) -> str:
     """How many distinct episode starts the evaluation layouts are (``situation`` of the records; colour aside)."""
     keys = {r["situation"] for row in rows.values() for ps in row["passes"].values() for recs in ps["records"]
             for r in recs if "situation" in r}
     if not keys:
         return "Distinct layouts: not recorded by this run's evaluation (records without `situation`)."
-    text = (f"Distinct layouts: the {n_eval} layouts are {len(keys)} distinct episode starts for a state-only "
-            f"policy (the layouts' fields but the shoe colour; `task.difficulty={difficulty}`).")
+    # the shoe colour is left out: a state-only policy cannot see it, a camera policy can
+    seen = ("apart from the shoe colour (which the cameras also see" if pixels else
+            "for a state-only policy (the layouts' fields but the shoe colour")
+    text = (f"Distinct layouts: the {n_eval} layouts are {len(keys)} distinct episode starts {seen}; "
+            f"`task.difficulty={difficulty}`).")
     if len(keys) < n_eval / 2:
         text += (" **Most layouts repeat another one**: a deterministic policy does the same on repeated layouts, "
                  "so the layout-paired tests below count each start several times and overstate their "
@@ -433,7 +436,7 @@ def build_report(cfg) -> tuple[str, dict, dict, dict]:
              f"evaluated on the same layouts with its predicted noise. Success in % over seeds x layouts; "
              f"95% interval: percentile bootstrap resampling the seeds, then the layouts (10,000 draws); "
              f"per-seed rates in seed order.\n")
-    L.append(situations_text(rows, n_eval, cfg.task.difficulty) + "\n")
+    L.append(situations_text(rows, n_eval, cfg.task.difficulty, pixels=bool(cfg.env.pixels)) + "\n")
     head = "| policy | " + " | ".join(f"success, {NOISE_NAMES[x]} [95% CI] | per seed" for x in evaluation["noise"])
     L.append(head + " | paper success |")
     L.append("|---|" + "---|---|" * len(evaluation["noise"]) + "---|")
@@ -555,8 +558,12 @@ def build_report(cfg) -> tuple[str, dict, dict, dict]:
                      f"held-out warm-up rollouts ({realign.get('heldout_successes', '?')} successful): cross-entropy to "
                      f"their own discounted return {rb:.4g} before, {ra:.4g} after ({verdict}); mean |value - return| "
                      f"{mb:.3f} -> {ma:.3f}; TD loss against the moving target networks {b:.4g} -> {a:.4g}.\n")
+        elif b is None or a is None:  # no rollout was held out: nothing to judge the re-alignment on
+            L.append(f"Critic re-alignment ({realign.get('updates', '?')} updates on the "
+                     f"{realign.get('realign_target', 'td')} target): unchecked, no held-out warm-up rollouts "
+                     "(`warmup.heldout_every=0` or too few episodes).\n")
         else:
-            verdict = "went down" if (a is not None and b is not None and a < b) else "did **not** go down"
+            verdict = "went down" if a < b else "did **not** go down"
             L.append(f"Critic re-alignment on held-out warm-up rollouts: loss {b:.4g} before, {a:.4g} after ({verdict}).\n")
 
     # ---- progress and filter

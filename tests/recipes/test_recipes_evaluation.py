@@ -268,3 +268,31 @@ def test_a_realignment_record_from_before_the_return_check_is_reported_by_its_td
     text = (run / "report" / "report.md").read_text()
     assert "Critic re-alignment on held-out warm-up rollouts: loss 4.24 before, 4.3 after (did **not** go down)." in text
     assert "own discounted return" not in text
+
+
+def test_a_realignment_without_held_out_rollouts_is_reported_unchecked(tmp_path):
+    """warmup.heldout_every=0 (or too few episodes) records no held-out losses: the report says so."""
+    from recipes.shoelace import report
+
+    outcomes = {v: {0: {"zero": [1, 0, 0, 1]}} for v in ("all", "filtered", "filtered_mirror")}
+    run = synthetic_run(tmp_path, optional=False, outcomes=outcomes, steered=None)
+    write_json_file(run / "warmup" / "realign_check.json", {
+        "heldout_loss_before": None, "heldout_loss_after": None, "heldout_return_loss_before": None,
+        "heldout_return_loss_after": None, "improved": None, "heldout_episodes": 0, "updates": 2,
+        "realign_target": "td"})
+    report.run(validate(load_config(tiny(tmp_path))))
+    text = (run / "report" / "report.md").read_text()
+    assert ("Critic re-alignment (2 updates on the td target): unchecked, no held-out warm-up rollouts "
+            "(`warmup.heldout_every=0` or too few episodes).") in text
+
+
+def test_the_distinct_layouts_sentence_names_what_the_policy_sees():
+    from recipes.shoelace.report import situations_text
+
+    rows = {"all": {"passes": {"zero": {"records": [[{"situation": "a"}, {"situation": "b"}, {"situation": "a"}]]}}}}
+    state = situations_text(rows, 3, 0.2)
+    assert state == ("Distinct layouts: the 3 layouts are 2 distinct episode starts for a state-only policy (the "
+                     "layouts' fields but the shoe colour; `task.difficulty=0.2`).")
+    cameras = situations_text(rows, 3, 0.2, pixels=True)
+    assert cameras == ("Distinct layouts: the 3 layouts are 2 distinct episode starts apart from the shoe colour "
+                       "(which the cameras also see; `task.difficulty=0.2`).")
