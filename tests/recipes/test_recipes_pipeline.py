@@ -337,9 +337,12 @@ FULL_TINY = [
 ]
 
 
-@pytest.mark.slow
 def test_the_full_preset_code_path_runs_with_a_tiny_transformer_and_cameras(tmp_path):
-    """preset=full (GRRLModel, camera images, instructions) shrunk to run on a CPU in about a minute."""
+    """preset=full (GRRLModel, camera images, instructions) shrunk to run on a CPU in under a minute.
+
+    In the default suite (about 42 s on the 2-core CPU): as a slow test it broke unnoticed for two
+    sessions (a dropped instruction in dual sampling, the report's realignment and camera sentences).
+    """
     cfg = validate(load_config([f"run.root={tmp_path}", "run.name=full_tiny", *FULL_TINY]))
     assert cfg.model.kind == "grrl" and cfg.env.pixels
     pipeline.run_pipeline(cfg)
