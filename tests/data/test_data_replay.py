@@ -110,6 +110,48 @@ def test_one_empty_buffer_and_odd_batches():
         rb.sample(3)
 
 
+def test_a_late_old_version_stays_off_policy_after_overflow_moved_a_newer_one():
+    """Recency counts the versions extended so far, not those overflow left on-policy."""
+    rb = buffer(on_policy_capacity=20)
+    rb.extend(episodes([10], tag=2.0), policy_version=2)
+    rb.extend(episodes([10, 10], tag=3.0), policy_version=3)  # 30 > 20: version 2 moves off-policy
+    assert rb.on_policy_versions == [3]
+    rb.extend(episodes([10], tag=1.0), policy_version=1)  # older than both newest versions
+    assert rb.on_policy_versions == [3] and len(contents(rb.on_policy)) == 20
+    assert contents(rb.off_policy)["policy_version"].tolist() == [2] * 10 + [1] * 10
+    rb.extend(episodes([4], tag=2.0), policy_version=2)  # still one of the two newest: on-policy
+    assert rb.on_policy_versions == [2, 3]
+
+
+def test_a_stale_batch_larger_than_the_on_policy_capacity_goes_off_policy():
+    rb = buffer(on_policy_capacity=20)
+    rb.extend(episodes([10]), policy_version=5)
+    rb.extend(episodes([10]), policy_version=6)
+    rb.extend(episodes([30]), policy_version=1)
+    assert len(rb.off_policy) == 30 and rb.on_policy_versions == [5, 6]
+    with pytest.raises(ValueError, match="30 transitions of policy version 7 exceed the on-policy capacity 20"):
+        rb.extend(episodes([30]), policy_version=7)
+    assert rb.on_policy_versions == [5, 6] and len(rb) == 50  # the refused batch changed nothing
+
+
+def test_caller_episode_ids_only_delimit_episodes():
+    """Two batches that each number their episodes from 0 stay two episodes in storage."""
+    rb = buffer(slice_len=4)
+    for tag in (1.0, 2.0):
+        data = episodes([6], tag=tag).exclude(("next", "done"), ("next", "terminated"))
+        data.set("episode", torch.zeros(6, dtype=torch.long))
+        rb.extend(data, policy_version=1)
+    stored = contents(rb.on_policy)
+    assert stored["episode"].tolist() == [0] * 6 + [1] * 6
+    both = episodes([3, 3], tag=3.0).exclude(("next", "done"), ("next", "terminated"))
+    both.set("episode", torch.tensor([7, 7, 7, 4, 4, 4]))
+    rb.extend(both, policy_version=1)
+    assert contents(rb.on_policy)["episode"][12:].tolist() == [2, 2, 2, 3, 3, 3]
+    s = rb.sample(400)
+    valid = s.get(("collector", "mask")).reshape(s.shape)
+    assert ((s["tag"] == s["tag"][:, :1]) | ~valid).all()
+
+
 def test_teleop_kept_out_unless_asked(tmp_path):
     rb = buffer()
     with pytest.raises(ValueError, match="teleoperated"):

@@ -240,7 +240,7 @@ class DualReplayBuffer:
         self.off_policy = member(off_policy_capacity)
         self.on_policy = member(on_policy_capacity)
         self._next_episode = 0
-        self._latest_version: int | None = None
+        self._newest_versions: list[int] = []  # the num_recent_versions newest versions extended
         self._mark_ends = MarkSliceEnds()
 
     # ----------------------------------------------------------------- writing
@@ -260,20 +260,25 @@ class DualReplayBuffer:
                 f"DualReplayBuffer: expected [N] or [num_envs, T] data, got {tuple(data.batch_size)}."
             )
         n = data.shape[0]
-        if EPISODE_KEY not in data.keys():
-            done = data.get(self.done_key, None)
-            if done is None:
-                raise KeyError(
-                    f"DualReplayBuffer: data need {self.done_key!r} (or an {EPISODE_KEY!r} "
-                    "entry) to delimit episodes."
-                )
-            ends = done.reshape(n, -1).any(-1) | row_end
-            # episode id of step i = number of ends strictly before i
-            starts = torch.cat([torch.zeros(1, dtype=torch.long), ends[:-1].long().cumsum(0)])
-            data.set(EPISODE_KEY, starts + self._next_episode)
-            self._next_episode += int(starts[-1]) + 1
-        else:
-            self._next_episode = max(self._next_episode, int(data[EPISODE_KEY].max()) + 1)
+        done = data.get(self.done_key, None)
+        given = data.get(EPISODE_KEY, None)
+        if done is None and given is None:
+            raise KeyError(
+                f"DualReplayBuffer: data need {self.done_key!r} (or an {EPISODE_KEY!r} "
+                "entry) to delimit episodes."
+            )
+        ends = row_end.clone()
+        if done is not None:
+            ends |= done.reshape(n, -1).any(-1)
+        if given is not None:
+            # a caller's ids only delimit episodes: they are renumbered, so that two batches that
+            # each count from 0 do not become one episode in storage
+            given = given.reshape(n)
+            ends[:-1] |= given[1:] != given[:-1]
+        # episode id of step i = number of ends strictly before i
+        starts = torch.cat([torch.zeros(1, dtype=torch.long), ends[:-1].long().cumsum(0)])
+        data.set(EPISODE_KEY, starts + self._next_episode)
+        self._next_episode += int(starts[-1]) + 1
         data.set(VERSION_KEY, torch.full((n,), int(policy_version), dtype=torch.long))
         return data
 
@@ -287,13 +292,14 @@ class DualReplayBuffer:
     def extend(self, data: TensorDictBase, *, policy_version: int, source: str = "rollout") -> None:
         """Add rollouts of policy ``policy_version``.
 
-        Data of one of the ``num_recent_versions`` newest versions go
-        on-policy (pushing older versions off-policy); data of an older
-        version go straight off-policy.
+        Data of one of the ``num_recent_versions`` newest versions extended so
+        far go on-policy (pushing older versions off-policy); data of an older
+        version go straight off-policy, whatever their size.
 
         Args:
             data (TensorDict): ``[N]`` consecutive steps (episodes delimited by
-                ``("next", "done")`` or an ``"episode"`` entry) or a
+                ``("next", "done")`` and / or an ``"episode"`` entry, whose ids are
+                renumbered: only where they change matters) or a
                 ``[num_envs, T]`` collector batch.
 
         Keyword Args:
@@ -303,24 +309,19 @@ class DualReplayBuffer:
         self._check_source(source)
         data = self._tag(data, policy_version)
         version = int(policy_version)
-        if self._latest_version is None or version > self._latest_version:
-            self._latest_version = version
-        if data.shape[0] > self.on_policy_capacity:
-            raise ValueError(
-                f"DualReplayBuffer.extend: {data.shape[0]} transitions exceed the on-policy "
-                f"capacity {self.on_policy_capacity}."
-            )
-        recent = self._recent_versions(extra=[version])
+        # the newest versions extended so far, not those left on-policy: once overflow has moved a
+        # version off-policy, a late batch of an older one must not count as recent
+        recent = sorted({*self._newest_versions, version})[-self.num_recent_versions:]
         if version not in recent:
             self.off_policy.extend(data)
             return
+        if data.shape[0] > self.on_policy_capacity:
+            raise ValueError(
+                f"DualReplayBuffer.extend: {data.shape[0]} transitions of policy version {version} exceed "
+                f"the on-policy capacity {self.on_policy_capacity}."
+            )
+        self._newest_versions = recent
         self._rebalance(data, recent)
-
-    def _recent_versions(self, extra=()) -> list[int]:
-        versions = set(extra)
-        if len(self.on_policy):
-            versions |= set(self._on_policy_data()[VERSION_KEY].unique().tolist())
-        return sorted(versions)[-self.num_recent_versions:]
 
     def _on_policy_data(self) -> TensorDictBase:
         return self.on_policy.storage[: len(self.on_policy)]
