@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from tensordict import is_leaf_nontensor, TensorDict
+from tensordict import is_leaf_nontensor, NonTensorStack, TensorDict
 from torchrl.envs.transforms import ActionChunkTransform
 
 from torchrl_grrl.data.dataset import TrajectoryDataset, TrajectoryMetadata
@@ -171,6 +171,31 @@ def test_teleop_kept_out_unless_asked(tmp_path):
     ok = buffer(allow_teleop=True)
     ok.extend(episodes([5]), policy_version=0, source="teleop")
     assert ok.warm_start(ds, include_teleop=True) == 18
+
+
+def test_a_dataset_warm_start_holds_the_entries_of_online_rollouts(tmp_path):
+    """Recorded data plus the metadata's instruction per step; no annotations, labels or dataset ids."""
+    trajs = [episodes([6], tag=float(i)) for i in range(2)]
+    meta = [TrajectoryMetadata(f"task {i}", True, source="rollout") for i in range(2)]
+    ds = TrajectoryDataset.create(tmp_path / "d", trajs, meta)
+    ds.write_annotation("progress", torch.rand(len(ds)))
+    rb = buffer(slice_len=3)
+    assert rb.warm_start(ds) == 12
+    online = episodes([6], tag=9.0)
+    online.set("language_instruction", NonTensorStack.from_list(["task 9"] * 6))
+    rb.extend(online, policy_version=1)
+    s = rb.sample(64)
+    assert "progress" not in s.keys() and "suboptimal_label" not in s.keys()
+    valid = s.get(("collector", "mask")).reshape(s.shape)
+    text = s.get("language_instruction").tolist()
+    for b in range(64):
+        for t in range(3):
+            if valid[b, t]:
+                assert text[b][t] == f"task {int(s['tag'][b, t])}"
+    plain = buffer(slice_len=3)
+    plain.warm_start(ds, instruction=False)
+    plain.extend(episodes([6]), policy_version=1)
+    assert "language_instruction" not in plain.sample(4).keys()
 
 
 def test_collector_batches_split_rows_into_streams():

@@ -34,12 +34,13 @@ from __future__ import annotations
 from typing import Callable
 
 import torch
-from tensordict import is_leaf_nontensor, is_non_tensor, TensorDictBase
+from tensordict import is_leaf_nontensor, is_non_tensor, NonTensorStack, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import LazyTensorStorage, SliceSampler, Storage, TensorDictReplayBuffer, TensorStorage
+from torchrl.data.vla import INSTRUCTION_KEY
 from torchrl.envs.transforms import Transform
 
-from torchrl_grrl.data.dataset import EPISODE_KEY, TrajectoryDataset
+from torchrl_grrl.data.dataset import EPISODE_KEY, LABEL_KEY, TrajectoryDataset
 
 __all__ = ["DualReplayBuffer", "MarkSliceEnds", "VERSION_KEY", "ON_POLICY_KEY"]
 
@@ -355,6 +356,7 @@ class DualReplayBuffer:
         *,
         policy_version: int = 0,
         include_teleop: bool = False,
+        instruction: bool = True,
     ) -> int:
         """Fill the off-policy buffer with rollouts of the offline policy.
 
@@ -362,11 +364,20 @@ class DualReplayBuffer:
             data: rollouts (as for :meth:`extend`) or a
                 :class:`~torchrl_grrl.data.dataset.TrajectoryDataset`, whose
                 ``"teleop"`` trajectories are skipped unless ``include_teleop``.
+                A dataset's trajectories come in as recorded: without its
+                annotations (e.g. progress), its ``"suboptimal_label"`` and its
+                episode ids, so that they hold the same entries as the online
+                rollouts they are sampled with.
 
         Keyword Args:
             policy_version (int): version tag (a dataset trajectory's own
                 ``policy_version`` takes precedence).
             include_teleop (bool): see above; also requires ``allow_teleop``.
+            instruction (bool): with a dataset, store each trajectory's
+                instruction (kept in its metadata) as a per-step
+                ``"language_instruction"``, as a language-conditioned env's
+                rollouts carry it. ``False`` for rollouts without one.
+                Defaults to ``True``.
 
         Returns:
             the number of transitions added.
@@ -378,7 +389,9 @@ class DualReplayBuffer:
             for i, meta in enumerate(data.metadata):
                 if meta.source == "teleop" and not include_teleop:
                     continue
-                traj = data.trajectory(i).clone().exclude(EPISODE_KEY)
+                traj = data.trajectory(i, annotations=False).exclude(EPISODE_KEY, LABEL_KEY).clone()
+                if instruction:
+                    traj.set(INSTRUCTION_KEY, NonTensorStack.from_list([meta.instruction] * traj.shape[0]))
                 version = meta.policy_version if meta.policy_version is not None else policy_version
                 self.off_policy.extend(self._tag(traj, version))
                 added += traj.shape[0]
