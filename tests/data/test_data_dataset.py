@@ -87,6 +87,40 @@ def test_append_in_place_and_with_growth(tmp_path):
     assert torch.equal(ds.data["episode"], torch.repeat_interleave(torch.arange(4), torch.tensor([4, 5, 6, 2])))
 
 
+def test_a_growing_append_after_one_that_crashed_before_its_commit(tmp_path, monkeypatch):
+    """A crash between renaming data-<gen+1> into place and the manifest's commit leaves that directory;
+    the dataset is unchanged and the next growing append replaces it (renaming onto it failed)."""
+    import torchrl_grrl.data.dataset as dataset_module
+
+    ds = TrajectoryDataset.create(tmp_path / "d", [make_traj(4)], [TrajectoryMetadata("a", True)], capacity=4)
+    commit = dataset_module._write_json_atomic
+
+    def crash(path, payload):
+        raise KeyboardInterrupt("killed before the commit")
+
+    monkeypatch.setattr(dataset_module, "_write_json_atomic", crash)
+    with pytest.raises(KeyboardInterrupt):
+        ds.append([make_traj(5, 1)], [TrajectoryMetadata("b", False)])
+    monkeypatch.setattr(dataset_module, "_write_json_atomic", commit)
+    assert (tmp_path / "d" / "data-1").is_dir()
+    ds = TrajectoryDataset(tmp_path / "d")
+    assert len(ds) == 4 and ds._manifest["data_dir"] == "data-0"
+    assert ds.append([make_traj(6, 2)], [TrajectoryMetadata("c", True)]) == range(1, 2)
+    ds = TrajectoryDataset(tmp_path / "d")
+    assert len(ds) == 10 and ds._manifest["data_dir"] == "data-1" and ds.instructions() == ["a", "c"]
+    assert torch.equal(ds.trajectory(1)["action"], make_traj(6, 2)["action"])
+
+
+def test_appending_nothing_changes_nothing(tmp_path):
+    ds = TrajectoryDataset.create(tmp_path / "d", [make_traj(4)], [TrajectoryMetadata("a", True)])
+    ds.write_annotation("progress", torch.arange(4.0))
+    manifest = (tmp_path / "d" / "manifest.json").read_text()
+    assert ds.append([], []) == range(1, 1)
+    assert (tmp_path / "d" / "manifest.json").read_text() == manifest
+    with pytest.raises(ValueError, match="1 trajectories but 0 metadata records"):
+        ds.append([make_traj(3)], [])
+
+
 def test_schema_and_spec_mismatch_are_refused(tmp_path):
     ds = TrajectoryDataset.create(tmp_path / "d", [make_traj(4)], [TrajectoryMetadata("a", True)], env_spec=env_spec())
     with pytest.raises(DatasetSpecError, match=r"observation/state.*\[4\].*expected.*\[3\]"):

@@ -19,7 +19,8 @@ directory for a new dataset):
 * an append writes rows past the committed length (rows a reader never looks
   at) or, when the capacity is exhausted, into a fresh ``data-<generation+1>``
   directory, and only then replaces the manifest, so a crash leaves the
-  previous dataset exactly as it was;
+  previous dataset exactly as it was (plus, at worst, an unreferenced
+  ``data-<generation+1>``, which the next growing append replaces);
 * an annotation is filled in a temporary file and renamed, then the manifest
   is replaced.
 
@@ -462,8 +463,16 @@ class TrajectoryDataset:
 
         The data schema (keys, per-step shapes, dtypes) must equal the
         dataset's. Annotations cover a fixed number of rows, so appending to
-        an annotated dataset requires ``drop_annotations=True``.
+        an annotated dataset requires ``drop_annotations=True``. Appending no
+        trajectories changes nothing (the annotations stay) and returns an
+        empty range.
         """
+        if len(trajectories) != len(metadata):
+            raise ValueError(
+                f"TrajectoryDataset.append: {len(trajectories)} trajectories but {len(metadata)} metadata records."
+            )
+        if not len(trajectories):
+            return range(self.num_trajectories, self.num_trajectories)
         if self._annotations and not drop_annotations:
             raise ValueError(
                 f"TrajectoryDataset.append: the dataset has annotations "
@@ -494,6 +503,10 @@ class TrajectoryDataset:
                 new[:n0] = data[:n0]
                 new[n0 : n0 + n] = rows
                 _flush_memmaps(new)
+                if (self.root / name).exists():
+                    # left by an append that crashed before its commit: never the committed data_dir
+                    # (whose generation is lower), and renaming onto it would fail (ENOTEMPTY)
+                    shutil.rmtree(self.root / name)
                 os.rename(tmp, self.root / name)
             except BaseException:
                 shutil.rmtree(tmp, ignore_errors=True)
