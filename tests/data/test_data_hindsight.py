@@ -111,3 +111,51 @@ def test_add_hindsight_failures_to_dataset(tmp_path):
     assert ds.traj_length[3:].tolist() == [2, 5]
     assert ds.trajectory(4)["next", "reward"].sum() == 0 and bool(ds.trajectory(4)["next", "terminated"][-1])
     assert list(add_hindsight_failures(ds)) == []  # idempotent
+
+
+def flagged(T, done_shape=(1,), with_flags=True):
+    td = TensorDict({"action": torch.arange(2.0 * T).view(T, 2), ("next", "reward"): torch.zeros(T, 1),
+                     ("next", "done"): torch.arange(T).eq(T - 1).reshape(T, *done_shape)}, [T])
+    if with_flags:
+        td["next", "terminated"] = td["next", "done"].clone()
+        td["next", "truncated"] = torch.zeros_like(td["next", "done"])
+    return td
+
+
+@pytest.mark.parametrize("done_shape,with_flags", [((1,), False), ((), True), ((), False)],
+                         ids=["done_only", "flags_of_shape_T", "done_of_shape_T_only"])
+def test_failures_keep_the_schema_of_the_dataset(tmp_path, done_shape, with_flags):
+    """Data with done alone, or flags of shape [T], took [T, 1] flags with terminated / truncated added."""
+    ds = TrajectoryDataset.create(tmp_path / "d", [flagged(6, done_shape, with_flags)],
+                                  [TrajectoryMetadata("x", True, retry_keyframes=(3,))])
+    assert add_hindsight_failures(ds) == range(1, 2)
+    fail = ds.trajectory(1)
+    assert fail["next", "done"].shape == (3, *done_shape) and fail["next", "done"].flatten().tolist() == [0, 0, 1]
+    assert (("next", "terminated") in fail.keys(True)) == with_flags
+    if with_flags:
+        assert fail["next", "terminated"].flatten().tolist() == [0, 0, 1] and not fail["next", "truncated"].any()
+    # a time-out on data with done alone needs the two flags to say so
+    out = terminal_success_reward(flagged(4, done_shape, False), False, terminated=False)
+    assert out["next", "terminated"].shape == (4, 1) and not out["next", "terminated"].any()
+    assert out["next", "truncated"].flatten().tolist() == [0, 0, 0, 1]
+
+
+@pytest.mark.parametrize("order", ["hindsight_first", "mirror_first"])
+def test_hindsight_and_mirroring_in_any_order_make_each_trajectory_once(tmp_path, order):
+    from torchrl_grrl.data.mirror import append_mirrored, MirrorTransform
+    from torchrl_grrl.data.symmetry import SignedPermutation, Symmetry
+
+    mirror = MirrorTransform(Symmetry({"action": SignedPermutation((1, 0), (1.0, 1.0))},
+                                      word_pairs=(("left", "right"),)))
+    ds = TrajectoryDataset.create(tmp_path / "d", [flagged(6)], [TrajectoryMetadata("go left", True, retry_keyframes=(2, 4))])
+    steps = [add_hindsight_failures, lambda d: append_mirrored(d, mirror)]
+    if order == "mirror_first":
+        steps.reverse()
+    for step in steps * 3:
+        step(ds)
+    ds = TrajectoryDataset(tmp_path / "d")
+    # the trajectory, its 2 failures, and the mirror images of all three: 6, each exactly once
+    seen = {(ds.metadata[i].instruction, tuple(ds.trajectory(i)["action"].flatten().tolist()))
+            for i in range(ds.num_trajectories)}
+    assert ds.num_trajectories == 6 and len(seen) == 6
+    assert sorted(len(t) // 2 for _, t in seen) == [2, 2, 4, 4, 6, 6]

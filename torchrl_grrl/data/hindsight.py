@@ -25,6 +25,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_grrl.data.dataset import TrajectoryDataset, TrajectoryMetadata
+from torchrl_grrl.data.mirror import _mirror_twins
 
 __all__ = [
     "terminal_success_reward",
@@ -43,10 +44,22 @@ def _set_end(traj: TensorDictBase, *, reward: float, terminated: bool,
     r = torch.zeros(T, 1) if ref is None else torch.zeros_like(ref)
     r.reshape(T, -1)[-1] = reward
     out.set(reward_key, r)
-    last = torch.arange(T).eq(T - 1).unsqueeze(-1)
-    out.set(done_key, last.clone())
-    out.set(terminated_key, last.clone() if terminated else torch.zeros_like(last))
-    out.set(truncated_key, torch.zeros_like(last) if terminated else last.clone())
+    keys = traj.keys(True)
+
+    def flag(key, value: bool) -> torch.Tensor:
+        # shaped like the trajectory's own entry (e.g. [T] or [T, 1]), so appended rows keep the schema
+        ref = traj.get(key, None)
+        shape = (T, 1) if ref is None else tuple(ref.shape)
+        f = torch.zeros(shape, dtype=torch.bool)
+        f[-1] = value
+        return f
+
+    out.set(done_key, flag(done_key, True))
+    # data that only carry done (done = terminal) keep their schema; a time-out needs the two flags
+    both = done_key not in keys or not terminated
+    for key, value in ((terminated_key, terminated), (truncated_key, not terminated)):
+        if both or key in keys:
+            out.set(key, flag(key, value))
     return out
 
 
@@ -132,8 +145,13 @@ def add_hindsight_failures(dataset: TrajectoryDataset, *, drop_annotations: bool
     """Append the hindsight failures of every successful trajectory that has retry keyframes.
 
     Trajectories already expanded (a ``"hindsight"`` child exists) are
-    skipped, so calling this twice adds nothing the second time. Keyframes at
-    ``T`` (a retry at the very end) give no proper prefix and are skipped.
+    skipped, so calling this twice adds nothing the second time; so are the
+    keyframes of a trajectory whose mirror image's failure at that keyframe is
+    mirrored already (after :func:`~torchrl_grrl.data.mirror.append_mirrored`,
+    that copy is this trajectory's failure). Keyframes at ``T`` (a retry at
+    the very end) give no proper prefix and are skipped. The failures keep the
+    dataset's schema: the done flags are shaped like the trajectory's, and
+    ``terminated`` / ``truncated`` are written only where the data have them.
 
     Keyword Args:
         drop_annotations (bool): see :meth:`TrajectoryDataset.append`.
@@ -143,6 +161,8 @@ def add_hindsight_failures(dataset: TrajectoryDataset, *, drop_annotations: bool
     """
     meta = dataset.metadata
     expanded = {m.parent for m in meta if m.source == "hindsight"}
+    twins = _mirror_twins(meta)
+    failures = {(m.parent, m.extra.get("retry_keyframe")): j for j, m in enumerate(meta) if m.source == "hindsight"}
     new_trajs, new_meta = [], []
     for i, m in enumerate(meta):
         if not m.success or not m.retry_keyframes or i in expanded or m.source == "hindsight":
@@ -150,6 +170,10 @@ def add_hindsight_failures(dataset: TrajectoryDataset, *, drop_annotations: bool
         traj = dataset.trajectory(i, annotations=False).clone()
         T = traj.shape[0]
         keyframes = [k for k in m.retry_keyframes if k < T]
+        if i in twins:  # the image's failure at k, mirrored, is this trajectory's failure at k
+            keyframes = [k for k in keyframes if failures.get((twins[i], k)) not in twins]
+        if not keyframes:
+            continue
         for k, fail in zip(keyframes, hindsight_failures(traj, keyframes)):
             new_trajs.append(fail)
             new_meta.append(TrajectoryMetadata(

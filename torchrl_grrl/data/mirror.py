@@ -229,22 +229,45 @@ class MirrorTransform(Transform):
                 f"camera_pairs={self.symmetry.camera_pairs}, sample_dims={self.sample_dims})")
 
 
+def _mirror_twins(metadata) -> dict[int, int]:
+    """Trajectory index -> the index of its mirror image, for the images the dataset holds.
+
+    A mirrored copy and its parent are each other's image; a hindsight failure
+    ``H(p, k)`` has the image ``H(M(p), k)`` (mirroring and cutting a prefix
+    commute), whichever of the two was made first.
+    """
+    twin: dict[int, int] = {}
+    for j, m in enumerate(metadata):
+        if m.source == "mirror" and m.parent is not None:
+            twin[j], twin[m.parent] = m.parent, j
+    failures = {(m.parent, m.extra.get("retry_keyframe")): j
+                for j, m in enumerate(metadata) if m.source == "hindsight"}
+    for (p, k), j in failures.items():
+        if j not in twin and p in twin and (twin[p], k) in failures:
+            twin[j] = failures[twin[p], k]
+    return twin
+
+
 def append_mirrored(dataset: TrajectoryDataset, transform: MirrorTransform, *,
                     drop_annotations: bool = False) -> range:
     """Append a mirrored copy of every trajectory not yet mirrored (offline augmentation).
 
     The copies carry ``source="mirror"``, ``parent=<index>``, the mirrored
     instruction and the original success flag, retry keyframes and labels.
-    A trajectory that already has a mirrored copy, or is one, is skipped.
+    A trajectory whose mirror image the dataset holds is skipped: one that has
+    a mirrored copy or is one, and a hindsight failure whose mirror image is the
+    failure of its parent's mirrored copy at the same keyframe
+    (:func:`~torchrl_grrl.data.hindsight.add_hindsight_failures` after a first
+    mirroring).
 
     Returns:
         the indices of the appended trajectories.
     """
     meta = dataset.metadata
-    done = {m.parent for m in meta if m.source == "mirror"}
+    twins = _mirror_twins(meta)
     trajs, metas = [], []
     for i, m in enumerate(meta):
-        if m.source == "mirror" or i in done:
+        if i in twins:
             continue
         traj = dataset.trajectory(i, annotations=False).clone()
         trajs.append(transform.mirror(traj))
