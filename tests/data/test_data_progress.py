@@ -299,6 +299,25 @@ def test_sampler_can_cut_chunks_before_excluded_steps(tmp_path):
     assert runs_on.numel() and not runs_on.any()  # runs on through the excluded steps
 
 
+def test_sampler_follows_overwrites_of_a_full_ring_storage():
+    """Overwriting a full storage keeps its length; the sampler must still see the new mask and episodes."""
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    def rows(excluded, first_episode):
+        return TensorDict({"action": torch.arange(6.0).unsqueeze(-1),
+                           "episode": torch.tensor([0, 0, 0, 1, 1, 1]) + first_episode,
+                           "suboptimal": torch.tensor(excluded).bool()}, [6])
+
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(6), sampler=FilteredChunkSampler(chunk_size=2),
+                                batch_size=64)
+    rb.extend(rows([1, 1, 0, 1, 1, 1], 0))
+    assert set(rb.sample()["index"].tolist()) == {2}
+    rb.extend(rows([0, 1, 1, 1, 1, 1], 10))  # every row overwritten: only row 0 is kept now
+    s = rb.sample()
+    assert set(s["index"].tolist()) == {0}
+    assert s["vla_action", "chunk"][0].flatten().tolist() == [0.0, 1.0]
+
+
 def test_metrics_against_references():
     g = torch.Generator().manual_seed(0)
     label = torch.rand(300, generator=g) < 0.3

@@ -534,8 +534,11 @@ class FilteredChunkSampler(Sampler):
 
     def _index(self, storage: Storage):
         n = len(storage)
-        if self._cache.get("len") == n and self._cache.get("storage") is storage:
-            return self._cache["valid"], self._cache["end"]
+        # a full ring storage keeps its length when rows are overwritten: the revision tells
+        stamp = (getattr(storage, "_mutation_revision", None), n)
+        cache = self._cache
+        if cache and cache["storage"] is storage and cache["mask"] is self.mask and cache["stamp"] == stamp:
+            return cache["valid"], cache["end"]
         if not isinstance(storage, TensorStorage):
             raise TypeError(f"FilteredChunkSampler needs a TensorStorage, got {type(storage)}.")
         data = storage[:n]
@@ -571,7 +574,7 @@ class FilteredChunkSampler(Sampler):
             at = torch.where(excluded, torch.arange(n), torch.full((n,), n))
             first_excluded = torch.flip(torch.cummin(torch.flip(at, [0]), 0).values, [0])
             end = torch.minimum(end, first_excluded - 1)
-        self._cache = {"len": n, "storage": storage, "valid": valid, "end": end}
+        self._cache = {"storage": storage, "mask": self.mask, "stamp": stamp, "valid": valid, "end": end}
         return valid, end
 
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
