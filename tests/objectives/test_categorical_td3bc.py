@@ -7,7 +7,7 @@ from torchrl.envs.transforms import ActionChunkTransform
 from torchrl.objectives import SoftUpdate
 
 from loss_fixtures import ACT, OBS, make_actor, make_critic, make_slices
-from torchrl_grrl.objectives import CategoricalTD3BCLoss
+from torchrl_grrl.objectives import CategoricalTD3BCLoss, load_loss_state, load_trained_qvalue
 from torchrl_grrl.value import CategoricalSupport
 
 H, ATOMS, GAMMA = 3, 11, 0.9
@@ -217,6 +217,20 @@ def test_key_remapping_gives_the_same_loss(slices):
     assert ("next", "rew") in remapped.in_keys and "pad" in remapped.in_keys
 
 
+@pytest.mark.parametrize("dtype", [torch.int64, torch.bool, torch.bfloat16])
+def test_integer_bool_and_half_rewards_give_the_float_target(slices, dtype):
+    # a 0/1 success reward stored as int or bool (or bf16, exact for 0/1): the discounts must
+    # not be built in the reward's dtype (int64 rounds gamma to 0, bf16 to 0.898)
+    loss = make_loss(policy_noise=0.0)
+    binary = slices.clone()
+    binary["next", "reward"] = (slices["next", "reward"] > 0.5).float()
+    expected, valid, _ = loss.target_distribution(binary)
+    binary["next", "reward"] = binary["next", "reward"].to(dtype)
+    target, cast_valid, _ = loss.target_distribution(binary)
+    assert target.dtype == expected.dtype and torch.equal(cast_valid, valid)
+    torch.testing.assert_close(target[valid], expected[valid])
+
+
 def test_state_dict_round_trip(slices):
     loss = make_loss()
     optim = torch.optim.SGD(loss.parameters(), lr=0.1)
@@ -231,6 +245,29 @@ def test_state_dict_round_trip(slices):
     b = clone(slices)
     for key in ("loss_qvalue", "loss_actor", "pred_value"):
         torch.testing.assert_close(a[key], b[key])
+
+
+def test_load_loss_state_rejects_entries_of_another_shape():
+    # a 1-member ensemble's checkpoint must not be broadcast into both members of a 2-member loss
+    one, two = make_loss(num_qvalue_nets=1), make_loss(num_qvalue_nets=2)
+    before = copy.deepcopy(two.state_dict())
+    with pytest.raises(ValueError, match=r"qvalue_network_params.*\[1, .*\[2, "):
+        load_loss_state(two, one.state_dict())
+    assert all(torch.equal(v, before[k]) for k, v in two.state_dict().items())  # nothing was copied
+    load_loss_state(two, before)
+
+
+def test_load_trained_qvalue_target_needs_target_params():
+    # without a target critic, TorchRL's getattr returns the online params: target=True must refuse
+    loss = make_loss(delay_qvalue=False)
+    with pytest.raises(ValueError, match="no target critic parameters"):
+        load_trained_qvalue(loss, target=True)
+    load_trained_qvalue(loss)
+    delayed = make_loss()
+    with torch.no_grad():
+        delayed.target_qvalue_network_params.apply_(lambda p: p.add_(1.0))
+    trained = load_trained_qvalue(delayed, target=True, member=1)
+    assert (TensorDict.from_module(trained) == delayed.target_qvalue_network_params[1]).all()
 
 
 def test_vmap_equals_loop(slices):

@@ -352,6 +352,24 @@ def test_data_bootstrap_needs_episode_ends_and_contiguous_slices():
     unchecked.target_distribution(shuffled)
 
 
+def test_continuity_check_reads_only_pairs_of_valid_steps():
+    # the in-progress trajectory at the buffer's end: 4 real steps, the last not done, padded by
+    # repeats of step 3 with ("collector", "mask") False: the pad is not a continuation
+    td = make_slices(batch=1, steps=6, horizon=H, episode_ends=False).clone()  # clone: obs and next obs share storage
+    for key in ("observation", ("next", "observation"), ("next", "reward"), ("next", "done"), ("next", "terminated")):
+        td[key][:, 4:] = td[key][:, 3:4]
+    td["collector", "mask"] = torch.tensor([[True] * 4 + [False] * 2])
+    torch.manual_seed(0)
+    loss = CategoricalTD3BCLoss(make_actor(H), make_critic(H), num_atoms=ATOMS, bootstrap="data")
+    _, valid, _ = loss.target_distribution(td)
+    assert valid[0].sum(-1).tolist() == [3, 2, 1, 0, 0, 0]
+    # a break between two valid steps still raises, with the mask present
+    broken = td.clone()
+    broken["observation"][0, 2] += 1.0
+    with pytest.raises(ValueError, match="time-contiguous"):
+        loss.target_distribution(broken)
+
+
 # -- return_loss (Monte-Carlo warm start) --------------------------------------------
 
 

@@ -121,15 +121,17 @@ class CategoricalTD3BCLoss(LossModule):
     * ``("vla_action", "chunk")`` ``[*B, T, H, A]``: ``a[t:t+H]``;
     * ``"action_is_pad"`` ``[*B, T, H]``: ``True`` where ``t+j`` lies past the
       slice or the episode end; those heads get no loss;
-    * ``("next", "reward")``, ``("next", "terminated")`` ``[*B, T(, 1)]``;
+    * ``("next", "reward")``, ``("next", "terminated")`` ``[*B, T(, 1)]`` (an
+      integer or bool reward is cast: the target is computed in at least
+      float32);
     * optional ``("collector", "mask")`` ``[*B, T(, 1)]``: ``False`` on the
       repeated padding steps of short slices;
     * ``("next", "done")``: optional with ``bootstrap="actor"`` (if present,
       chunks that cross an episode end without being padded raise); required
       with ``"data"``, where a step that is not done must continue into the
       slice's next step (with ``check_inputs`` its next observation must equal
-      the next step's observation, which a flat batch of independent
-      transitions fails).
+      the next step's observation wherever both steps are unmasked, which a
+      flat batch of independent transitions fails).
 
     A flat batch ``[B]`` of independent transitions is valid with ``H = 1``
     and ``bootstrap="actor"``.
@@ -573,11 +575,16 @@ class CategoricalTD3BCLoss(LossModule):
         return out
 
     def _check_continuity(self, tensordict: TensorDictBase, done: torch.Tensor) -> None:
-        """``bootstrap="data"``: where a step is not done, its next observation is the next step's."""
+        """``bootstrap="data"``: where a step is not done, its next observation is the next step's (both unmasked)."""
         owner = type(self).__name__
         names = [k for k in self.qvalue_network.in_keys if unravel_key(k) != unravel_key(self.tensor_keys.action)]
         following = tensordict.get("next", default=None)
         continuing = ~done[..., :-1]
+        mask = tensordict.get(self.tensor_keys.mask, default=None)
+        if mask is not None:
+            # padding steps of a short slice (whose last real step need not be done) continue nothing
+            mask = as_step(mask, tensordict.batch_size, owner, repr(self.tensor_keys.mask)).bool()
+            continuing = continuing & mask[..., :-1] & mask[..., 1:]
         for key in names:
             now = tensordict.get(key, default=None)
             then = following.get(key, default=None) if following is not None else None
@@ -673,6 +680,10 @@ class CategoricalTD3BCLoss(LossModule):
                 loss_valid = valid & (terminated.bool() | available)[..., index]
             next_probs = reduce_ensemble(self.support, next_probs, self.target_ensemble)
 
+            # discounts in the reward's own dtype would round gamma (to 0 for an int reward, to
+            # 0.898 for bf16 0.9): build the target in floating point, at least float32
+            dtype = torch.promote_types(next_probs.dtype, torch.float32)
+            reward = reward.to(torch.promote_types(dtype, reward.dtype) if reward.is_floating_point() else dtype)
             reward_j = torch.where(valid, reward[..., index], torch.zeros((), dtype=reward.dtype, device=reward.device))
             powers = torch.arange(horizon + 1, device=chunk.device, dtype=reward.dtype)
             discounts = torch.as_tensor(self.gamma, dtype=reward.dtype, device=chunk.device) ** powers
