@@ -136,3 +136,13 @@ def test_init_head_starts_the_distribution_at_the_value():
         support.init_head(nn.Linear(8, 51), 1.5)
     with pytest.raises(ValueError, match="51 atoms"):
         support.init_head(nn.Linear(8, 11), 0.5)
+
+
+def test_init_head_rejects_a_layer_without_bias_before_touching_it():
+    from torch import nn
+
+    layer = nn.Linear(8, 51, bias=False)
+    before = layer.weight.detach().clone()
+    with pytest.raises(ValueError, match="no bias"):
+        CategoricalSupport(num_atoms=51).init_head(layer, 0.0)
+    assert torch.equal(layer.weight, before)  # a rejected call leaves the weights as they were

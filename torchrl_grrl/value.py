@@ -213,9 +213,10 @@ class CategoricalSupport(nn.Module):
             )
         if not self.v_min <= float(value) <= self.v_max:
             raise ValueError(f"CategoricalSupport.init_head: value {value} is outside [{self.v_min}, {self.v_max}].")
-        probs = self.hl_gauss(torch.tensor(float(value), dtype=torch.float64), sigma_ratio)
-        layer.weight.mul_(weight_scale)
         if layer.bias is None:
             raise ValueError("CategoricalSupport.init_head: the layer has no bias.")
+        # every check (hl_gauss checks sigma_ratio) comes before the layer is touched
+        probs = self.hl_gauss(torch.tensor(float(value), dtype=torch.float64), sigma_ratio)
+        layer.weight.mul_(weight_scale)
         layer.bias.copy_(probs.clamp_min(1e-4).log().to(layer.bias))
         return layer

@@ -225,6 +225,20 @@ def test_bad_inputs(bimodal_flow):
         steer(TensorDict({"observation": torch.randn(4, D)}, [4]))
 
 
+def test_steering_rejects_noise_critic_logits_with_an_extra_batch_dim():
+    # [B, 1, N] logits would broadcast the [B, 1] value against the [B] penalty into a [B, B] loss
+    class ExtraDim(NoiseMLP):
+        def forward(self, obs, noise):
+            return super().forward(obs, noise).unsqueeze(-2)
+
+    torch.manual_seed(0)
+    predictor = Mod(Predictor(), in_keys=["observation"], out_keys=["noise"])
+    steer = SteeringActorLoss(predictor, Mod(ExtraDim(N), ["observation", "noise"], ["noise_value_logits"]),
+                              num_atoms=N, reduction="none")
+    with pytest.raises(ValueError, match=r"noise-critic logits must be \[\*batch, num_atoms\], got \[4, 1, 11\]"):
+        steer(TensorDict({"observation": torch.randn(4, D)}, [4]))
+
+
 class Growing(nn.Module):
     """A noise critic whose value keeps growing with eps_0: only the trust region stops the predictor."""
 

@@ -204,6 +204,9 @@ class SteeringActorLoss(LossModule):
         if logits is None:
             raise KeyError(f"{owner}: the noise critic did not write {keys.noise_value_logits!r}.")
         check_trailing(logits, (self.support.num_atoms,), owner, "the noise-critic logits")
+        # extra dims (e.g. [B, 1, N]) would broadcast the value against the [B] penalty
+        if logits.shape[:-1] != tensordict.batch_size:
+            raise ValueError(f"{owner}: the noise-critic logits must be [*batch, num_atoms], got {list(logits.shape)}.")
         value = self.support.mean(logits)
         half_sq_norm = 0.5 * noise.pow(2).sum((-2, -1))
         beta = self.noise_beta(noise)

@@ -31,7 +31,8 @@ def load_trained_qvalue(loss, into: TensorDictModuleBase | Sequence[TensorDictMo
 
     Keyword Args:
         member (int): the ensemble member for a single module. Defaults to ``0``.
-        target (bool): copy the target parameters instead. Defaults to ``False``.
+        target (bool): copy the target parameters instead (a ``ValueError`` if the loss keeps
+            none, e.g. ``delay_qvalue=False``). Defaults to ``False``.
 
     Returns:
         ``into`` (or the new copy), updated in place.
@@ -53,9 +54,13 @@ def load_trained_qvalue(loss, into: TensorDictModuleBase | Sequence[TensorDictMo
         >>> torch.equal(trained.module.net.weight, loss.qvalue_network_params[0]["module", "net", "weight"])
         True
     """
+    # without target params (delay_qvalue=False) TorchRL's getattr returns the detached online ones
+    if target and loss._modules.get("target_qvalue_network_params") is None:
+        raise ValueError(
+            "load_trained_qvalue: target=True, but the loss keeps no target critic parameters "
+            "('target_qvalue_network_params'; built with delay_qvalue=False?)."
+        )
     params = loss.target_qvalue_network_params if target else loss.qvalue_network_params
-    if params is None:
-        raise ValueError("load_trained_qvalue: the loss keeps no target critic parameters.")
     members = params.batch_size[0]
     if isinstance(into, Sequence):
         if len(into) != members:
@@ -78,6 +83,8 @@ def load_loss_state(obj, state_dict: dict) -> None:
 
     Raises:
         KeyError: ``state_dict`` lacks an entry of ``obj`` (saved by a different model config?).
+        ValueError: an entry of ``state_dict`` has another shape than ``obj``'s (e.g. another
+            ensemble size); nothing is loaded.
     """
     if not isinstance(obj, torch.nn.Module):
         obj.load_state_dict(state_dict)
@@ -86,6 +93,13 @@ def load_loss_state(obj, state_dict: dict) -> None:
     missing = sorted(set(own) - set(state_dict))
     if missing:
         raise KeyError(f"checkpoint lacks {missing[:5]} (saved by a different model config?)")
+    # copy_ would broadcast (a 1-member ensemble into every member): check all shapes before copying
+    for k, t in own.items():
+        if tuple(state_dict[k].shape) != tuple(t.shape):
+            raise ValueError(
+                f"checkpoint entry {k!r} has shape {list(state_dict[k].shape)}, expected {list(t.shape)} "
+                "(saved by a different model config?)"
+            )
     for k, t in own.items():
         if any(st == 0 for st in t.stride()) and t.numel() > 1:
             continue  # a shared buffer (e.g. a normaliser) expanded over the ensemble: constant
