@@ -93,6 +93,18 @@ def test_learns_a_bimodal_chunk_distribution():
     assert 0.3 < (samples[:, 0, 0] > 0).float().mean() < 0.7
 
 
+def test_beta_time_sampling_favours_the_noisy_end():
+    # pi0: tau = 0.999 (1 - b), b ~ Beta(1.5, 1), with noise at t = 0: E[t] = 0.999 * 0.4
+    loss = FlowMatchingChunkLoss(make_velocity(MLPChunkFlow(D, A, H, hidden=(16,))), time_sampling="beta")
+    torch.manual_seed(0)
+    t = loss._sample_time(torch.zeros(100_000, H, A))
+    assert t.shape == (100_000, 1)
+    assert t.min() >= 0 and t.max() <= 0.999
+    # the sample mean's standard error is 0.26 / sqrt(1e5) < 1e-3; the data-end skew has mean 0.6
+    assert abs(t.mean().item() - 0.3996) < 5e-3
+    assert (t < 0.5).float().mean() > 0.6
+
+
 def test_bad_inputs():
     loss = FlowMatchingChunkLoss(make_velocity(MLPChunkFlow(D, A, H, hidden=(16,))))
     data = make_data()

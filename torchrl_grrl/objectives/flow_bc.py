@@ -40,8 +40,8 @@ class FlowMatchingChunkLoss(LossModule):
 
     Keyword Args:
         time_sampling (str): ``"uniform"`` (default) or ``"beta"`` (π0's
-            ``Beta(1.5, 1)`` skewed towards the data end, rescaled to
-            ``[0, 0.999]``).
+            ``t = 0.999 (1 - b)``, ``b ~ Beta(1.5, 1)``: skewed towards the
+            noise end, mean ``0.4``, in ``[0, 0.999]``).
         reduction (str): ``"none"`` gives the per-sample loss ``[*B]``
             (weighted); ``"mean"`` (default) the weighted mean over samples.
 
@@ -134,7 +134,8 @@ class FlowMatchingChunkLoss(LossModule):
         if self.time_sampling == "uniform":
             return torch.rand(shape, device=like.device, dtype=like.dtype)
         beta = torch.distributions.Beta(torch.tensor(1.5, device=like.device), torch.tensor(1.0, device=like.device))
-        return (beta.sample(shape) * 0.999).to(like.dtype)
+        # pi0's tau = 0.999 (1 - b), b ~ Beta(1.5, 1): more samples near the noise end (t = 0 here)
+        return ((1 - beta.sample(shape)) * 0.999).to(like.dtype)
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
