@@ -268,6 +268,11 @@ def test_load_trained_qvalue_target_needs_target_params():
         delayed.target_qvalue_network_params.apply_(lambda p: p.add_(1.0))
     trained = load_trained_qvalue(delayed, target=True, member=1)
     assert (TensorDict.from_module(trained) == delayed.target_qvalue_network_params[1]).all()
+    # one module per member, also as an nn.ModuleList
+    members = torch.nn.ModuleList(copy.deepcopy(delayed.qvalue_network) for _ in range(2))
+    assert load_trained_qvalue(delayed, members, target=True) is members
+    for i in range(2):
+        assert (TensorDict.from_module(members[i]) == delayed.target_qvalue_network_params[i]).all()
 
 
 def test_vmap_equals_loop(slices):

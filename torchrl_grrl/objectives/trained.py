@@ -62,7 +62,7 @@ def load_trained_qvalue(loss, into: TensorDictModuleBase | Sequence[TensorDictMo
         )
     params = loss.target_qvalue_network_params if target else loss.qvalue_network_params
     members = params.batch_size[0]
-    if isinstance(into, Sequence):
+    if isinstance(into, (Sequence, torch.nn.ModuleList)):  # a ModuleList is no abc.Sequence
         if len(into) != members:
             raise ValueError(f"load_trained_qvalue: {len(into)} modules for a critic ensemble of {members} members.")
         for i, module in enumerate(into):
