@@ -202,6 +202,9 @@ def test_annotations(tmp_path):
     assert len(list((tmp_path / "d" / "annotations").iterdir())) == 2
     with pytest.raises(ValueError, match="never written"):
         ds.write_annotation("partial", iter([(0, torch.zeros(3))]), dtype=torch.float32)
+    with pytest.raises(ValueError, match=r"block rows 2:11 overlap rows written before \(from row 2\)"):
+        ds.write_annotation("twice", iter([(0, torch.zeros(4)), (2, torch.ones(9))]), dtype=torch.float32)
+    assert "twice" not in ds.data.keys()
     with pytest.raises(ValueError, match="expected 11 rows"):
         ds.write_annotation("short", torch.zeros(3))
     with pytest.raises(ValueError, match="data key"):

@@ -580,6 +580,12 @@ class TrajectoryDataset:
                         f"{start}:{stop} / shape {tuple(block.shape)} do not fit "
                         f"{n} rows of shape {tuple(shape)}."
                     )
+                if bool(covered[start:stop].any()):
+                    twice = start + int(covered[start:stop].nonzero()[0])
+                    raise ValueError(
+                        f"TrajectoryDataset.write_annotation({key!r}): block rows {start}:{stop} overlap rows "
+                        f"written before (from row {twice}); each row is written once."
+                    )
                 mm[start:stop] = block.to(dtype)
                 covered[start:stop] = True
             if not bool(covered.all()):
