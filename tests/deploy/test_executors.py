@@ -156,6 +156,34 @@ def test_unbatched_env_works():
             assert rollout[STEP][:, 0].tolist() == [0, 1, 2, 3, 0, 1, 2, 3, 0]
 
 
+@pytest.mark.parametrize("kind", ["receding", "open_loop"])
+def test_receding_horizon_on_2d_batch_matches_flat_batch(kind):
+    """A [2, 2] env batch (e.g. a SerialEnv of batched envs) runs like the same envs as a flat [4]
+    batch, partial resets included (the first call used to crash on the wrapper's flat plan)."""
+    T = 9
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.randn(T, 4, O, generator=gen)
+    is_init = torch.zeros(T, 4, 1, dtype=torch.bool)
+    is_init[0] = True
+    is_init[2, 2] = is_init[5, 1] = is_init[5, 3] = True  # partial resets
+    runs = []
+    for shape in ((4,), (2, 2)):
+        executor = make_executor(kind)
+        torch.manual_seed(0)  # same noise draws: randn(2, 2, H, A) == randn(4, H, A) element-wise
+        td, records = TensorDict(batch_size=shape), []
+        for t in range(T):
+            td["observation"] = obs[t].reshape(*shape, O)
+            td["is_init"] = is_init[t].reshape(*shape, 1)
+            td = executor(td)
+            records.append(td.select(*executor.out_keys).reshape(-1).clone())
+        runs.append(torch.stack(records))
+    flat, nested = runs
+    assert nested.batch_size == flat.batch_size == (T, 4)
+    assert (nested[STEP][[2, 5], [2, 1], 0] == 0).all()  # re-planned at the partial resets
+    for key in flat.keys(True, True):
+        torch.testing.assert_close(nested[key], flat[key], rtol=0, atol=0, msg=lambda m: f"{key}: {m}")
+
+
 def test_policy_that_writes_its_own_noise():
     flow = chunk_flow_policy(O, H, A)
     predictor = TensorDictModule(

@@ -434,7 +434,13 @@ class RecedingHorizonExecutor(ChunkExecutorBase):
                 f"{type(self).__name__}: no current plan at {k.raw_chunk!r} but not every "
                 "env is at a reset; the tensordict must carry the executor's outputs."
             )
-        wrapper(td)
+        if raw is None and td.batch_dims > 1:
+            # the wrapper plans on td[is_init], flattened to [prod(B)], and with no
+            # cache to scatter into writes that flat plan back into the [*B] td
+            # (a shape error); every env is at a reset, so plan on a flat view
+            td.update(wrapper(td.reshape(-1)).reshape(td.batch_size))
+        else:
+            wrapper(td)
         plan = td.get(_PACKED)
         action = td.get(_PACKED_ACTION)[..., :A]
         td.set(k.executed_chunk, plan[..., :A])
