@@ -271,6 +271,63 @@ def test_the_tagged_checkpoint_round_trips_and_a_wrong_family_is_refused(tmp_pat
         load_checkpoint(path, expected_config={"chunk_len": 8})
 
 
+@pytest.mark.parametrize("bound", [0.0, -1.0, float("inf"), float("nan")])
+def test_the_noise_bound_must_be_finite_and_positive_or_none(bound):
+    # 0.0 used to mean unbounded (undocumented; None is the switch) and inf gave NaN noise
+    kw = dict(state_dim=5, privileged_dim=2, action_dim=3, chunk_len=4, hidden=(16,))
+    with pytest.raises(ValueError, match=rf"noise_bound must be finite and > 0, or None \(unbounded\), got {bound}"):
+        MLPChunkModel(**kw, noise_bound=bound)
+    assert MLPChunkModel(**kw, noise_bound=None).noise_predictor.bound is None
+    assert MLPChunkModel(**kw, noise_bound=2.0).noise_predictor.bound == 2.0
+
+
+def test_the_constructor_kwargs_match_their_checkpoint_when_given_as_tuples(tmp_path):
+    # the checkpoint stores sequences as lists; the constructor's own tuple kwargs must still match
+    kw = dict(state_dim=5, privileged_dim=2, action_dim=3, chunk_len=4, hidden=(16,), relative_pairs=((0, 2),),
+              egocentric=(((0, 1, 2),), ((0, 0, 1),)), goal_points=(((0, 1), ((0, 0, 1), (1, 0, 0))),))
+    torch.manual_seed(0)
+    path = MLPChunkModel(**kw).save(tmp_path / "m.pt")
+    assert isinstance(load_checkpoint(path, expected_config=kw), MLPChunkModel)
+    saved = torch.load(path, weights_only=True)["init"]
+    assert MLPChunkModel.checkpoint_diff(kw, saved) == {}
+    # a real difference is still reported, nested ones included
+    assert MLPChunkModel.checkpoint_diff({**kw, "hidden": (32,)}, saved) == {"hidden": ((32,), [16])}
+    assert MLPChunkModel.checkpoint_diff({**kw, "relative_pairs": ((0, 1),)}, saved) == {
+        "relative_pairs": (((0, 1),), [[0, 2]])}
+    with pytest.raises(CheckpointError, match=r"hidden: expected \(16, 16\), checkpoint has \[16\]"):
+        load_checkpoint(path, expected_config={**kw, "hidden": (16, 16)})
+
+
+def test_a_float64_checkpoint_reloads_as_float64_with_the_same_outputs_and_ties(tmp_path):
+    model = _model([(0, 2)], "measured")
+    model.fit_normalizers_to_rows(_data())
+    model = model.double()
+    with torch.no_grad():
+        model.critics[0].critic.net[0].weight.fill_(1 / 3)  # a value float32 cannot hold
+    again = load_checkpoint(model.save(tmp_path / "m.pt"))
+    # every floating tensor is float64 again, the non-persistent masks included (not only the saved ones)
+    for name, t in [*again.named_parameters(), *again.named_buffers()]:
+        if t.is_floating_point():
+            assert t.dtype == torch.float64, name
+    for k, v in model.state_dict().items():
+        assert torch.equal(again.state_dict()[k], v), k
+    assert all(isinstance(p, torch.nn.Parameter) for p in again.parameters())
+    assert [p.requires_grad for p in again.parameters()] == [p.requires_grad for p in model.parameters()]
+
+    def tied(m):  # names sharing one tensor (shared modules, the shared normaliser buffers)
+        groups = {}
+        for n, t in [*m.named_parameters(remove_duplicate=False), *m.named_buffers(remove_duplicate=False)]:
+            groups.setdefault(id(t), []).append(n)
+        return sorted(sorted(g) for g in groups.values() if len(g) > 1)
+
+    assert tied(again) == tied(model) != []
+    td = _data(10).double().select("observation").set("noise", torch.randn(10, 4, 3, dtype=torch.float64))
+    td.set(CHUNK, torch.randn(10, 4, 3, dtype=torch.float64))
+    assert torch.equal(again.policy()(td.clone())[CHUNK], model.policy()(td.clone())[CHUNK])
+    q, q_again = model.qvalue_network(0)(td.clone()), again.qvalue_network(0)(td.clone())
+    assert torch.equal(q_again["state_action_value_logits"], q["state_action_value_logits"])
+
+
 def test_the_masked_critic_arch_builds_one_pass_critics_that_reload_and_old_checkpoints_still_match(tmp_path):
     from torchrl_grrl.modules import MaskedChunkCritic, MLPChunkCritic
 

@@ -93,7 +93,8 @@ def load_checkpoint(path: str | Path, *, family: type | None = None, expected_co
             checkpoint of another family raises.
         expected_config: if given, the family's ``checkpoint_diff(expected_config, init)`` must be
             empty (a :class:`GRRLConfig` for ``GRRLModel``, the constructor kwargs for ``MLPChunkModel``).
-        map_location: passed to :func:`torch.load`.
+        map_location: passed to :func:`torch.load`; the model comes back on the device the weights
+            are loaded to (the CPU by default) and in the dtype they were saved in.
 
     Raises:
         FileNotFoundError: no file at ``path``.
@@ -132,8 +133,13 @@ def load_checkpoint(path: str | Path, *, family: type | None = None, expected_co
         model = cls.from_checkpoint_init(init)
     except (TypeError, ValueError, KeyError) as err:
         raise CheckpointError(f"load_checkpoint: {path} has an invalid config or vocabulary: {err}") from err
+    # the fresh model is in the default dtype on the CPU: move it (non-persistent buffers included) to the saved
+    # dtype and the map_location device, and assign the saved tensors instead of copying them into it
+    ref = next((t for t in state.values() if t.is_floating_point()), None)
+    if ref is not None:
+        model.to(device=ref.device, dtype=ref.dtype)
     try:
-        model.load_state_dict(state, strict=True)
+        model.load_state_dict(state, strict=True, assign=True)
     except RuntimeError as err:
         raise CheckpointError(f"load_checkpoint: the weights in {path} do not fit its config: {err}") from err
     return model

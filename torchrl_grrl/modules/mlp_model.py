@@ -15,6 +15,7 @@ sits between the raw chunk and the networks.
 """
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import torch
@@ -124,6 +125,12 @@ class _Obs(nn.Module):
         return (self.features(state, privileged, last_action, egocentric=False) - mean) / std
 
 
+def _as_lists(value):
+    """``value`` with every tuple (nested ones included) turned into a list, as :attr:`MLPChunkModel.kwargs`
+    stores its sequences."""
+    return [_as_lists(v) for v in value] if isinstance(value, (list, tuple)) else value
+
+
 def egocentric_width(anchors: int, points: int, goals: int) -> int:
     """Width of the egocentric block: every point and goal minus every anchor, every pair of goals."""
     return 3 * (anchors * points + goals * anchors + goals * (goals - 1) // 2)
@@ -217,7 +224,7 @@ class MLPChunkModel(nn.Module):
         num_atoms (int): atoms of the categorical critics.
         num_critics (int): chunk critics (TD3's twins).
         flow_steps (int): Euler steps of the flow.
-        noise_bound (float or None): tanh bound of the predicted noise.
+        noise_bound (float or None): tanh bound (finite, > 0) of the predicted noise; ``None``: unbounded.
         actor_scale (float): the TD3+BC actor's range in normalised units.
         relative_pairs (sequence of (int, int)): ``(action index, state index)`` of the pose
             entries predicted relative to a reference pose, supplied by the robot (e.g.
@@ -274,6 +281,9 @@ class MLPChunkModel(nn.Module):
             raise ValueError(f"critic_arch must be one of {tuple(CRITIC_ARCHS)}, got {critic_arch!r}.")
         if egocentric_readers not in EGOCENTRIC_READERS:
             raise ValueError(f"egocentric_readers must be one of {EGOCENTRIC_READERS}, got {egocentric_readers!r}.")
+        # 0 would silently disable the bound (None is the switch); inf gives inf * tanh(y / inf) = NaN noise
+        if noise_bound is not None and not (math.isfinite(noise_bound) and noise_bound > 0):
+            raise ValueError(f"noise_bound must be finite and > 0, or None (unbounded), got {noise_bound}.")
         self.kwargs = dict(state_dim=state_dim, privileged_dim=privileged_dim, action_dim=action_dim,
                            chunk_len=chunk_len, hidden=list(hidden), num_atoms=num_atoms,
                            num_critics=num_critics, flow_steps=flow_steps, noise_bound=noise_bound,
@@ -416,9 +426,10 @@ class MLPChunkModel(nn.Module):
 
     @staticmethod
     def checkpoint_diff(expected: dict, init: dict) -> dict[str, tuple]:
-        """Keyword arguments of ``expected`` that differ from the saved ones."""
+        """Keyword arguments of ``expected`` that differ from the saved ones (sequences compare as
+        lists: the checkpoint stores ``hidden=(16,)`` as ``[16]``)."""
         saved = {**MLPChunkModel._ADDED_KWARGS, **init}
-        return {k: (v, saved.get(k)) for k, v in expected.items() if saved.get(k) != v}
+        return {k: (v, saved.get(k)) for k, v in expected.items() if _as_lists(saved.get(k)) != _as_lists(v)}
 
     def save(self, path: str | Path) -> Path:
         """Write a self-contained checkpoint atomically (:func:`~torchrl_grrl.modules.checkpoint.save_checkpoint`)."""
