@@ -225,6 +225,13 @@ def test_quaternions_sign_flips_and_exactness():
         (dict(jerk_weight=-1.0), "non-negative"),
         (dict(jerk_weight=[1.0, 2.0]), "action_dim=3"),
         (dict(low=1.0, high=0.0), "low > high"),
+        # an infeasible box (no finite action fits) and a NaN / infinite tol used to be accepted
+        (dict(low=math.inf), r"low is \+inf at \[step, dim\]=\[0, 0\]"),
+        (dict(high=torch.tensor([0.0, 1.0, -math.inf])), r"high is -inf at \[step, dim\]=\[0, 2\]"),
+        (dict(low=math.inf, high=math.inf), r"low is \+inf"),
+        (dict(tol=math.nan), "tol must be finite and > 0, got nan"),
+        (dict(tol=math.inf), "tol must be finite and > 0, got inf"),
+        (dict(tol=0.0), "tol must be finite and > 0, got 0.0"),
         (dict(low=torch.zeros(5)), "broadcast"),
         (dict(rotation_vectors=[(0, 1)]), "needs 3 indices"),
         (dict(rotation_vectors=[(0, 1, 2)], quaternions=[(0, 1, 2, 2)]), "overlap"),

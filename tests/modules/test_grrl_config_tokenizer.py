@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 from torchrl.data import Bounded, Composite, Unbounded
@@ -19,6 +21,11 @@ class TestConfig:
             ("cameras", ("a", "a"), "unique"),
             ("v_max", -1.0, "v_min"),
             ("noise_bound", 0.0, "noise_bound"),
+            # an infinite bound makes inf * tanh(y / inf) = NaN noise; an infinite min_std zeroes every input
+            ("noise_bound", math.inf, r"noise_bound must be finite and > 0, or None \(unbounded\), got inf"),
+            ("noise_bound", math.nan, "noise_bound must be finite"),
+            ("min_std", math.inf, "min_std must be finite and > 0, got inf"),
+            ("min_std", 0.0, "min_std must be finite and > 0, got 0.0"),
             ("max_instruction_len", -1, "max_instruction_len"),
             ("flow_space", "latent", "flow_space"),
         ],

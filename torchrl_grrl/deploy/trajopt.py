@@ -192,8 +192,9 @@ class TrajectoryOptimizer(nn.Module):
             constant position / velocity, so a smooth chunk is then no longer a
             fixed point.
         low (float or Tensor, optional): lower bounds broadcastable to ``[H, A]``
-            (``-inf`` = none). Defaults to no bound.
-        high (float or Tensor, optional): upper bounds broadcastable to ``[H, A]``.
+            (``-inf`` = none; ``+inf`` raises, no action fits). Defaults to no bound.
+        high (float or Tensor, optional): upper bounds broadcastable to ``[H, A]``
+            (``+inf`` = none; ``-inf`` raises). Defaults to no bound.
         max_joint_step (float or sequence of float, optional): bound on
             ``|x_0 - h_{-1}|`` per dimension (position continuity; ``0`` pins the
             first action to the last executed one). Defaults to none.
@@ -208,7 +209,7 @@ class TrajectoryOptimizer(nn.Module):
             action vector (e.g. ``(6, 3, 4, 5)`` for scalar-last at ``3..6``).
         max_iter (int, optional): primal-dual active-set iterations before
             the fallback. Defaults to ``H``.
-        tol (float): KKT tolerance in action units. Defaults to ``1e-6``.
+        tol (float): KKT tolerance in action units (finite, > 0). Defaults to ``1e-6``.
         fallback_iter (int, optional): iterations of the primal active-set
             fallback. Defaults to ``8 * H + 20``.
         max_closed_form (int): bound entries (``0``, ``1`` or ``2``) held
@@ -251,8 +252,9 @@ class TrajectoryOptimizer(nn.Module):
             raise ValueError(f"horizon must be a positive int, got {horizon!r}.")
         if not isinstance(action_dim, int) or action_dim < 1:
             raise ValueError(f"action_dim must be a positive int, got {action_dim!r}.")
-        if tol <= 0:
-            raise ValueError(f"tol must be positive, got {tol}.")
+        # a NaN or infinite tolerance would let any solution pass the KKT check
+        if not (math.isfinite(tol) and tol > 0):
+            raise ValueError(f"tol must be finite and > 0, got {tol}.")
         self.horizon = horizon
         self.action_dim = action_dim
         self.max_iter = horizon if max_iter is None else int(max_iter)
@@ -302,6 +304,11 @@ class TrajectoryOptimizer(nn.Module):
         if (low_t > high_t).any():
             bad = (low_t > high_t).nonzero()[0].tolist()
             raise ValueError(f"low > high at [step, dim]={bad}.")
+        # no finite action satisfies x >= +inf or x <= -inf (the solver treats infinite bounds as absent)
+        for name, t, inf in (("low", low_t, math.inf), ("high", high_t, -math.inf)):
+            if (t == inf).any():
+                bad = (t == inf).nonzero()[0].tolist()
+                raise ValueError(f"{name} is {inf:+} at [step, dim]={bad}: the box is infeasible.")
 
         # rotation groups -> working representation: positional dims first,
         # then 3 tangent coordinates per rotation group

@@ -7,6 +7,7 @@ for any robot; :meth:`GRRLConfig.from_specs` reads them from TorchRL specs.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,11 +50,11 @@ class GRRLConfig:
             are far from unit scale (``N(0, I)`` noise then matches every
             dimension); the policy still writes raw chunks, but the BC loss must
             read the normalised chunk (see :meth:`GRRLModel.chunk_normalizer_module`).
-        noise_bound (float or None): if set, the noise predictor's output is
-            squashed to ``(-noise_bound, noise_bound)`` with a scaled tanh.
+        noise_bound (float or None): if set (finite, > 0), the noise predictor's output
+            is squashed to ``(-noise_bound, noise_bound)`` with a scaled tanh.
             Defaults to ``None`` (unbounded; the steering loss penalises large norms).
         num_critics (int): chunk critics in the ensemble (2 for TD3's twin critics). Defaults to 2.
-        min_std (float): lower clamp of the fitted standard deviations. Defaults to 1e-3.
+        min_std (float): lower clamp (finite, > 0) of the fitted standard deviations. Defaults to 1e-3.
 
     Examples:
         >>> cfg = GRRLConfig(state_dim=10, action_dim=7, cameras=("head",))
@@ -119,10 +120,13 @@ class GRRLConfig:
             raise ValueError(f"GRRLConfig: v_min ({self.v_min}) must be < v_max ({self.v_max}).")
         if self.flow_space not in ("raw", "normalized"):
             raise ValueError(f"GRRLConfig: flow_space must be 'raw' or 'normalized', got {self.flow_space!r}.")
-        if self.noise_bound is not None and not self.noise_bound > 0:
-            raise ValueError(f"GRRLConfig: noise_bound must be > 0 or None, got {self.noise_bound}.")
-        if not self.min_std > 0:
-            raise ValueError(f"GRRLConfig: min_std must be > 0, got {self.min_std}.")
+        # an infinite bound gives inf * tanh(y / inf) = NaN noise; an infinite min_std zeroes every input
+        if self.noise_bound is not None and not (math.isfinite(self.noise_bound) and self.noise_bound > 0):
+            raise ValueError(
+                f"GRRLConfig: noise_bound must be finite and > 0, or None (unbounded), got {self.noise_bound}."
+            )
+        if not (math.isfinite(self.min_std) and self.min_std > 0):
+            raise ValueError(f"GRRLConfig: min_std must be finite and > 0, got {self.min_std}.")
 
     @property
     def num_kv_layers(self) -> int:
