@@ -349,9 +349,23 @@ def test_td3_update_step_matches_separate_terms(slices):
 def test_keyword_call(slices):
     loss = make_loss()
     loss.select_out_keys("loss_qvalue", "loss_actor")
-    kwargs = {"_".join(k) if isinstance(k, tuple) else k: slices.get(k) for k in loss.in_keys}
+    present = [k for k in loss.in_keys if k in slices.keys(True)]  # the mask is optional
+    kwargs = {"_".join(k) if isinstance(k, tuple) else k: slices.get(k) for k in present}
     lq, la = loss(**kwargs)
     assert lq.shape == () and la.shape == ()
+    # the optional entries are in_keys too: a selection of them keeps the mask's effect
+    masked = slices.clone()
+    mask = torch.ones(*slices.batch_size, dtype=torch.bool)
+    mask[:, -2:] = False
+    masked["collector", "mask"] = mask
+    assert ("collector", "mask") in loss.in_keys and ("next", "done") in loss.in_keys
+    torch.manual_seed(0)
+    full = loss(masked)
+    torch.manual_seed(0)
+    selected = loss(masked.select(*loss.in_keys))
+    torch.testing.assert_close(full["loss_qvalue"], selected["loss_qvalue"])
+    torch.manual_seed(0)
+    assert not torch.allclose(loss(slices)["loss_qvalue"], full["loss_qvalue"])
 
 
 def test_collector_mask_drops_padding_steps(slices):

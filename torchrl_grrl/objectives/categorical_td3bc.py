@@ -474,9 +474,11 @@ class CategoricalTD3BCLoss(LossModule):
         keys = self.tensor_keys
         actor_in = list(self.actor_network.in_keys)
         qvalue_in = [k for k in self.qvalue_network.in_keys if unravel_key(k) != unravel_key(keys.action)]
-        current = [keys.action, keys.action_is_pad, *actor_in, *qvalue_in]
+        # the optional entries too (the collector mask, done), so that a selection of in_keys keeps them
+        current = [keys.action, keys.action_is_pad, keys.mask, *actor_in, *qvalue_in]
         if self.bootstrap == "actor":
-            following = [unravel_key(("next", k)) for k in [*actor_in, *qvalue_in, keys.reward, keys.terminated]]
+            following = [unravel_key(("next", k))
+                         for k in [*actor_in, *qvalue_in, keys.reward, keys.terminated, keys.done]]
         else:  # the bootstrap reads the slice's own next step; next observations only for the input check
             following = [unravel_key(("next", k)) for k in [keys.reward, keys.terminated, keys.done]]
         return list(dict.fromkeys(unravel_key(k) for k in current + following))
