@@ -206,10 +206,12 @@ def hierarchical_bootstrap_ci(sets, *, n_boot: int = 10_000, level: float = 0.95
         ki = rng.integers(0, K, size=(b, K))
         lj = rng.integers(0, n, size=(b, n))
         total = np.zeros(b)
-        for k, m in enumerate(sets):
-            si = rng.integers(0, m.shape[0], size=(b, m.shape[0]))
-            means = m[si[:, :, None], lj[:, None, :]].mean(axis=(1, 2))  # [b]: set k's resampled mean
-            total += means * (ki == k).sum(axis=1)  # how often set k was drawn in each bootstrap sample
+        for d in range(K):  # every draw of a set resamples its seeds anew (a set drawn twice is two draws)
+            for k, m in enumerate(sets):
+                rows = np.flatnonzero(ki[:, d] == k)
+                si = rng.integers(0, m.shape[0], size=(rows.size, m.shape[0]))
+                # set k's resampled mean in the bootstrap samples whose draw d is set k
+                total[rows] += m[si[:, :, None], lj[rows, None, :]].mean(axis=(1, 2))
         stats_[start: start + b] = total / K
     alpha = (1.0 - level) / 2
     lo, hi = np.quantile(stats_, [alpha, 1.0 - alpha])

@@ -216,3 +216,14 @@ def test_sets_needed_normal_approximation_and_the_sign_tests_floor():
     assert stats.sets_needed([0.1, 0.1], alpha=0.1) == 5
     assert stats.sets_needed([0.1, -0.1]) == math.inf
     assert stats.sets_needed([0.1]) is None
+
+
+def test_hierarchical_bootstrap_resamples_the_seeds_of_each_draw_of_a_set_anew():
+    """A set drawn twice in one bootstrap sample is two draws, each with its own resample of the seeds
+    (reusing one resample made the interval too wide). Two sets, each with one always- and one
+    never-succeeding seed: a draw's mean is 0, 0.5 or 1 (1/4, 1/2, 1/4), the statistic the mean of two
+    independent draws, so P(statistic = 0) = 1/16; with the resample reused it was 1/8."""
+    m = np.array([[1.0] * 6, [0.0] * 6])
+    # the statistic is the mean of 4 fair coins: 0, .25, .5, .75, 1 with probabilities 1, 4, 6, 4, 1 / 16
+    for level, expected in ((0.8, (0.25, 0.75)), (0.95, (0.0, 1.0))):
+        assert stats.hierarchical_bootstrap_ci([m, m], n_boot=20_000, level=level) == expected
