@@ -223,13 +223,48 @@ def situations_text(rows: dict, n_eval: int, difficulty: float, pixels: bool = F
     return text
 
 
+def episode_starts(recs: list) -> list[tuple]:
+    """One seed's episode starts in layout order (the order of the success matrix's columns):
+    ``(layout, env_seed)`` per episode, ``env_seed`` ``None`` where the records do not hold it."""
+    keyed = [(int(r.get("layout", j)), r.get("env_seed")) for j, r in enumerate(recs)]
+    return sorted(keyed, key=lambda k: k[0])
+
+
+def check_same_starts(rows: dict, row: str, ref: str, noise: str, *, seeds: dict | None = None) -> None:
+    """Raise :class:`ValueError` naming the first layout whose episode start differs between the seeds of
+    ``row`` and ``ref`` on pass ``noise`` (``seeds``: ``{row name: [seed indices]}`` to check, default all; the
+    first checked seed of ``ref`` is the reference): a layout-paired test must pair the same episode starts."""
+    picked = {name: list((seeds or {}).get(name, range(len(rows[name]["passes"][noise]["records"]))))
+              for name in (ref, row)}
+    ref_ps = rows[ref]["passes"][noise]
+    reference, ref_label = episode_starts(ref_ps["records"][picked[ref][0]]), ref_ps["labels"][picked[ref][0]]
+    for name in (ref, row):
+        ps = rows[name]["passes"][noise]
+        for i in picked[name]:
+            starts = episode_starts(ps["records"][i])
+            if starts == reference:
+                continue
+            if len(starts) != len(reference):
+                detail = f"{len(starts)} layouts against {len(reference)}"
+            else:
+                (lay, got), (ref_lay, want) = next((x, y) for x, y in zip(starts, reference) if x != y)
+                detail = (f"layout {lay} starts from env seed {got} there, from {want} in {ref_label}"
+                          if lay == ref_lay else f"layout {lay} stands where {ref_label} has layout {ref_lay}")
+            raise ValueError(f"report: row {name!r} ({ps['labels'][i]}) was evaluated on other episode starts than "
+                             f"row {ref!r} ({ref_label}): {detail}; the paired test of {row!r} against {ref!r} "
+                             f"({noise}) would pair different starts. Evaluate both with the same evaluate.seed, "
+                             f"evaluate.episodes and evaluate.workers.")
+
+
 def paired(rows: dict, row: str, ref: str, noise: str = "zero") -> dict | None:
-    """:func:`stats.paired_test` of ``row`` against ``ref`` on their common pass ``noise`` (``None``: not run)."""
+    """:func:`stats.paired_test` of ``row`` against ``ref`` on their common pass ``noise`` (``None``: not run).
+
+    Both rows must have been evaluated on the same episode starts, layout by layout (the records' ``env_seed``;
+    :func:`check_same_starts` raises naming the first that differs)."""
     if row not in rows or ref not in rows or noise not in rows[row]["passes"] or noise not in rows[ref]["passes"]:
         return None
+    check_same_starts(rows, row, ref, noise)
     a, b = rows[ref]["passes"][noise], rows[row]["passes"][noise]
-    if a["layouts"] != b["layouts"]:
-        return None
     return stats.paired_test(a["matrix"], b["matrix"])
 
 
@@ -377,6 +412,7 @@ def paired_with_start(rows: dict, cfg) -> tuple[str, dict] | None:
     if ps is None:
         return None
     i = rows[variant]["seeds"].index(seed)
+    check_same_starts(rows, "steered", variant, "zero", seeds={variant: [i]})
     return f"{variant} seed {seed}", stats.paired_test(ps["matrix"][i: i + 1], rows["steered"]["passes"]["zero"]["matrix"])
 
 
@@ -400,9 +436,14 @@ def build_report(cfg) -> tuple[str, dict, dict, dict]:
 
     stage_chart(pooled, out / "stage_success.png")
     if online is not None:
-        # the dashed line: the offline policy steering started from (not evaluate's "best")
-        start_variant = steer_start(cfg)[0] or evaluation["best"]
-        start_rate = pooled.get(start_variant, {}).get("success", {}).get("rate")
+        # the dashed line: the offline policy steering started from (not evaluate's "best"), that very seed's
+        # evaluated rate as steer states it; the variant's rate pooled over its seeds only when the seed is unknown
+        from recipes.shoelace.steering_setup import start_success
+
+        start_variant, start_seed = steer_start(cfg)
+        start_rate = start_success(cfg, start_variant, start_seed) if start_variant and start_seed is not None else None
+        if start_rate is None:
+            start_rate = pooled.get(start_variant or evaluation["best"], {}).get("success", {}).get("rate")
         online_curve(online, out / "online_success.png", offline_rate=start_rate,
                      final_rate=pooled["steered"]["success"]["rate"] if "steered" in pooled else None)
     if (run / "steer" / "online_curve.png").is_file():

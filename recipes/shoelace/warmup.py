@@ -49,18 +49,27 @@ from torchrl_grrl.io import save_atomic, write_json_atomic
 def warmup_episodes(batches: list[dict]) -> list:
     """The episodes ``[T_e]`` of saved collector batches (``{"data": [num_envs, T]}``), env by env in time
     order: each env's rows are joined across batches and cut where an episode starts (``is_init``) or the
-    previous step was done. A resumed collection (a new collector, fresh resets) cuts correctly too."""
-    if not batches:
-        return []
+    previous step was done. A resumed collection (a new collector, fresh resets) cuts correctly too.
+
+    Consecutive batches with the same number of envs are read together; where the number changes (a run
+    resumed with another ``warmup.workers``: a new collector, so fresh resets) the streams are cut, and
+    every batch's envs are read, however many it has."""
     episodes = []
-    for e in range(batches[0]["data"].shape[0]):
-        stream = torch.cat([b["data"][e] for b in batches])
-        done = stream["next", "done"].reshape(-1)
-        start = stream["is_init"].reshape(-1).clone() if "is_init" in stream.keys() else torch.zeros_like(done)
-        start[0] = True
-        start[1:] |= done[:-1]
-        bounds = [*torch.nonzero(start).flatten().tolist(), stream.shape[0]]
-        episodes += [stream[a:b] for a, b in zip(bounds, bounds[1:])]
+    i = 0
+    while i < len(batches):  # runs of consecutive batches with one env count
+        num_envs = batches[i]["data"].shape[0]
+        j = i
+        while j < len(batches) and batches[j]["data"].shape[0] == num_envs:
+            j += 1
+        for e in range(num_envs):
+            stream = torch.cat([b["data"][e] for b in batches[i:j]])
+            done = stream["next", "done"].reshape(-1)
+            start = stream["is_init"].reshape(-1).clone() if "is_init" in stream.keys() else torch.zeros_like(done)
+            start[0] = True
+            start[1:] |= done[:-1]
+            bounds = [*torch.nonzero(start).flatten().tolist(), stream.shape[0]]
+            episodes += [stream[a:b] for a, b in zip(bounds, bounds[1:])]
+        i = j
     return episodes
 
 

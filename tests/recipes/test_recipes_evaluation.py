@@ -296,3 +296,75 @@ def test_the_distinct_layouts_sentence_names_what_the_policy_sees():
     cameras = situations_text(rows, 3, 0.2, pixels=True)
     assert cameras == ("Distinct layouts: the 3 layouts are 2 distinct episode starts apart from the shoe colour "
                        "(which the cameras also see; `task.difficulty=0.2`).")
+
+
+def test_the_paired_tests_refuse_rows_evaluated_on_other_episode_starts(tmp_path):
+    """A layout-paired test pairs episode starts: rows (or seeds of a row) evaluated on other starts for the same
+    layout index (e.g. evaluate resumed with another evaluate.workers) are refused, naming the first that differs."""
+    from recipes.shoelace import report
+
+    half = [1, 0] * 5
+    outcomes = {v: {0: {"zero": half}, 1: {"zero": half}} for v in ("all", "filtered", "filtered_mirror")}
+    run = synthetic_run(tmp_path, optional=False, outcomes=outcomes, steered=half)
+    cfg = validate(load_config(tiny(tmp_path, "train_policy.seeds=[0,1]")))
+    rows = report.load_rows(cfg)["rows"]
+    assert report.paired(rows, "filtered", "all")["layouts"] == 10  # the same starts: paired
+    path = run / "evaluate" / "filtered" / "seed_1_zero.json"
+    res = json.loads(path.read_text())
+    for j in (3, 5):
+        res["episodes"][j]["env_seed"] = 9000 + j
+    path.write_text(json.dumps(res))
+    rows = report.load_rows(cfg)["rows"]
+    message = (r"row 'filtered' \(seed 1, .*\) was evaluated on other episode starts than row 'all' \(seed 0, .*\): "
+               r"layout 3 starts from env seed 9003 there, from 103 in seed 0")
+    with pytest.raises(ValueError, match=message):
+        report.paired(rows, "filtered", "all")
+    with pytest.raises(ValueError, match="row 'filtered' .*layout 3 starts from env seed 9003"):
+        report.paired(rows, "filtered_mirror", "filtered")  # the reference row's own seeds differ
+    assert report.paired(rows, "filtered_mirror", "all")["layouts"] == 10
+    # another number of layouts is refused too (it was read as "not run")
+    steer_final = run / "steer" / "final.json"
+    final = json.loads(steer_final.read_text())
+    final["episodes"] = final["episodes"][:8]
+    steer_final.write_text(json.dumps(final))
+    rows = report.load_rows(cfg)["rows"]
+    with pytest.raises(ValueError, match="row 'steered' .*: 8 layouts against 10"):
+        report.paired(rows, "steered", "filtered_mirror")
+
+
+def test_the_online_curve_draws_the_start_policys_own_evaluated_rate(tmp_path, monkeypatch):
+    """The dashed 'offline policy (evaluation)' line is the rate of the policy steering started from (its
+    training seed), as steer states it; not the variant's rate pooled over its seeds."""
+    from recipes.shoelace import report
+
+    seen = []
+    real = report.online_curve
+    monkeypatch.setattr(report, "online_curve", lambda online, path, *, offline_rate, final_rate: (
+        seen.append(offline_rate), real(online, path, offline_rate=offline_rate, final_rate=final_rate)))
+    z, o = [0] * 10, [1] * 10
+    outcomes = {v: {0: {"zero": z}, 1: {"zero": o}} for v in ("all", "filtered", "filtered_mirror")}
+    run = synthetic_run(tmp_path, optional=True, outcomes=outcomes, steered=[1, 0] * 5)  # started from seed 1
+    cfg = validate(load_config(tiny(tmp_path, "train_policy.seeds=[0,1]")))
+    report.run(cfg)
+    assert seen[-1] == 1.0  # filtered_mirror seed 1; pooled over seeds 0 and 1 it would be 0.5
+    # a steer record without the seed: the variant's pooled rate, as before
+    write_json_file(run / "steer" / "done.json", {**json.loads((run / "steer" / "done.json").read_text()),
+                                                  "summary": {"start_from": "filtered_mirror"}})
+    report.run(cfg)
+    assert seen[-1] == 0.5
+
+
+def test_with_one_seed_the_online_curves_start_line_is_the_pooled_rate_as_before(tmp_path, monkeypatch):
+    from recipes.shoelace import report
+
+    seen = []
+    real = report.online_curve
+    monkeypatch.setattr(report, "online_curve", lambda online, path, *, offline_rate, final_rate: (
+        seen.append(offline_rate), real(online, path, offline_rate=offline_rate, final_rate=final_rate)))
+    outcomes = {v: {0: {"zero": [1, 0, 0, 1, 1, 0, 1]}} for v in ("all", "filtered", "filtered_mirror")}
+    run = synthetic_run(tmp_path, optional=True, outcomes=outcomes, steered=[1, 0, 1, 0, 1, 0, 1])
+    done = json.loads((run / "steer" / "done.json").read_text())
+    write_json_file(run / "steer" / "done.json", {**done, "summary": {"start_from": "filtered_mirror", "start_seed": 0}})
+    report.run(validate(load_config(tiny(tmp_path))))
+    rows = report.load_rows(validate(load_config(tiny(tmp_path))))["rows"]
+    assert seen == [rows["filtered_mirror"]["passes"]["zero"]["rate"]]  # the same float: the same figure

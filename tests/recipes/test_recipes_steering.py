@@ -133,6 +133,22 @@ def test_warmup_episodes_join_batches_per_env_and_split_deterministically():
     assert [ep.shape[0] for ep in split_heldout(eps[:3], 5)[1]] == [4]  # fewer than `every`: the last one
 
 
+def test_warmup_episodes_read_every_env_of_a_run_resumed_with_other_workers():
+    # warmup.workers=1, then resumed with workers=2 (and the other way round): a new collector, fresh resets;
+    # every batch's envs are read and the streams are cut where the env count changes
+    def two_per_env(num_envs):  # 2 episodes of 3 steps in every env, the first one started by a reset
+        return batch(num_envs, 6, done_at=[(e, t) for e in range(num_envs) for t in (2, 5)],
+                     init_at=[(e, 0) for e in range(num_envs)])
+
+    for counts in ([1, 2], [2, 1], [1, 2, 2, 1]):
+        eps = warmup_episodes([two_per_env(n) for n in counts])
+        assert [ep.shape[0] for ep in eps] == [3] * 2 * sum(counts), counts
+        assert all(ep["next", "done"][-1].all() and ep["next", "done"].sum() == 1 for ep in eps)
+    # the env count changes mid-episode: the unfinished piece is its own (truncated) episode, not joined
+    eps = warmup_episodes([batch(1, 4, done_at=[(0, 1)]), batch(2, 3, done_at=[(0, 2), (1, 2)])])
+    assert [ep.shape[0] for ep in eps] == [2, 2, 3, 3]
+
+
 def test_online_curve_per_policy_version_and_its_plot(tmp_path):
     episodes = [{"round": 0, "success": False}, {"round": 0, "success": True}, {"round": 1, "success": True},
                 {"round": 1, "success": True}, {"round": 2, "success": False}]
