@@ -169,6 +169,13 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if not 0 <= args.wrong < 1:
         parser.error(f"--wrong must be in [0, 1), got {args.wrong}")
+    for flag, value in (("--demos", args.demos), ("--hidden", args.hidden)):
+        if value < 1:
+            parser.error(f"{flag} must be >= 1, got {value}")
+    for flag, value in (("--bc-steps", args.bc_steps), ("--critic-steps", args.critic_steps),
+                        ("--steer-steps", args.steer_steps)):
+        if value < 0:
+            parser.error(f"{flag} must be >= 0, got {value}")
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     g = torch.Generator().manual_seed(args.seed)
@@ -186,6 +193,10 @@ def main(argv=None):
     keep = progress > 0.5
     labels = demos["next", "reward"][:, -1, 0] > 0
     filter_accuracy = (keep == labels).float().mean().item()
+    if not keep.any():  # filtered BC would sample from no demos
+        parser.error(f"the progress filter kept none of the {args.demos} demos (--demos {args.demos}, "
+                     f"--wrong {args.wrong}, --critic-steps {args.critic_steps}): filtered BC has nothing to train "
+                     f"on; raise --demos or --critic-steps")
     bc_filtered = train_bc(demos[:, 0][keep], args.bc_steps, g, hidden)
 
     predictor = steer(bc_all, critic, critic_loss.support, args.steer_steps, g, hidden)
