@@ -797,6 +797,13 @@ class ScriptedTeleoperator:
                 # last attempt goes on to the hand-over as it is)
                 through = self._info()["end_counts"][e, T] == 1
                 if through and (past >= self.take_at - 0.005 or attempt == self.max_attempts - 1):
+                    if miss:
+                        # aimed off, yet through (the offset is small): no failed attempt after all, so
+                        # its steps are the attempt's own and no span is left open to the episode's end
+                        for i in range(t0, len(self._labels)):
+                            if self._labels[i] == Label.MISSED_INSERTION:
+                                self._labels[i] = label
+                        self._open_attempt = None
                     return
             # missed: back off along the axis and retry
             self._retry(t0, Label.MISSED_INSERTION)

@@ -134,6 +134,18 @@ def test_labels_match_retries_with_forced_misses():
     _assert_failed_attempts_end_at_keyframes(td2, meta2)
 
 
+def test_an_aimed_off_push_that_goes_through_is_no_failed_attempt():
+    """A miss aimed so little off that the end goes through anyway: its steps get the attempt's own label
+    and no failed-attempt span is left open (it ran to the end of a successful episode, 173..346)."""
+    import dataclasses
+
+    noise = dataclasses.replace(TeleopNoise.clean(), miss_prob=1.0, miss_offset=0.001)
+    td, meta = collect_episode(ShoeLacingEnv(config=TaskConfig(difficulty=0.0)), seed=0, noise=noise)
+    assert meta["success"] and meta["retry_keyframes"] == []
+    assert meta["failed_attempts"] == [] and not td[FAILED_ATTEMPT_KEY].any()
+    _assert_failed_attempts_end_at_keyframes(td, meta)
+
+
 def test_a_systematic_first_miss_is_aimed_straight_above_the_ring_and_then_retried():
     """miss_first_attempt: an otherwise clean operator misses the first insertion of the episode, always
     straight above the ring by miss_offset, backs off, and threads on the retry."""
