@@ -43,7 +43,9 @@ class NoiseConfig:
         jitter: std of the Gaussian noise added to every action (action units, range [-1, 1]).
         p_pause: per-step probability of starting a pause.
         mean_fumbles: expected aimed-off attempts per episode (Poisson, at most 3).
-        p_give_up: probability that the operator gives up partway (the episode fails).
+        p_give_up: probability that the operator plans to give up at a random step (the episode then
+            fails); a planned step that falls inside a fumble or a pause passes without a give-up, so
+            fewer episodes give up than this (the metadata's ``gave_up`` says which did).
     """
 
     jitter: float = 0.1
@@ -76,12 +78,13 @@ def demonstrate(spec: TaskSpec, seed: int, noise: NoiseConfig = NoiseConfig()) -
     next_fumble = 0  # a retry gets some steps of its own before the next aimed-off attempt
     wander = np.zeros(act_dim)
     last = np.zeros(act_dim)
-    success = False
+    success = gave_up = False
     o = flat_obs(ts.observation)
     for t in range(spec.max_steps):
         if mode == "expert":
             if t == give_up_at:
                 mode = "wander"
+                gave_up = True
             elif fumble_starts and t >= max(fumble_starts[0], next_fumble):
                 fumble_starts.pop(0)
                 mode, left, aim = "fumble", int(rng.integers(*spec.fumble_steps)), spec.aim_off(physics, rng)
@@ -130,7 +133,7 @@ def demonstrate(spec: TaskSpec, seed: int, noise: NoiseConfig = NoiseConfig()) -
     traj = terminal_success_reward(traj, success)
     meta = TrajectoryMetadata(
         spec.instruction, success, retry_keyframes=tuple(k for k in keyframes if k < T), labels_known=True,
-        source="teleop", extra={"seed": int(seed), "gave_up": give_up_at >= 0 and give_up_at < T},
+        source="teleop", extra={"seed": int(seed), "gave_up": gave_up},
     )
     return traj, meta
 

@@ -57,6 +57,18 @@ def test_demonstrator_labels_and_keyframes(name):
     assert seen_retry
 
 
+def test_gave_up_says_whether_the_operator_gave_up():
+    """A planned give-up step inside a fumble passes without a give-up (reacher-easy seeds 5, 52, 79:
+    those episodes succeed); the metadata said gave_up for them. Seed 7 gives up and wanders to the end."""
+    spec = TASKS["reacher-easy"]
+    for seed in (5, 52, 79):
+        traj, meta = demonstrate(spec, seed, NoiseConfig())
+        assert meta.success and not meta.extra["gave_up"]
+    traj, meta = demonstrate(spec, 7, NoiseConfig())
+    assert meta.extra["gave_up"] and not meta.success and traj.shape[0] == spec.max_steps
+    assert bool(traj["suboptimal_label"][-20:].all())
+
+
 def test_demonstrations_are_deterministic():
     a, ma = demonstrate(TASKS["reacher-easy"], 3)
     b, mb = demonstrate(TASKS["reacher-easy"], 3)
