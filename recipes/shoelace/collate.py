@@ -28,7 +28,9 @@ the sweep folder, or ``--out``:
 
 Refused, naming the folder or the job: a sweep with no finished job; jobs whose configs differ in a
 key that no swept override explains (a job made by another command, or before a config change;
-compared on the keys both jobs' fingerprints hold). A swept key ``k`` explains the fingerprint keys ``k`` and ``k.*``; a swept config group (``preset``,
+compared on every key of the config sections of the stages both jobs finished, a key a job's
+fingerprint leaves out read as the value it leaves out, ``rundir._ADDED_AT_DEFAULT``: the value runs made
+before the key was added had). A swept key ``k`` explains the fingerprint keys ``k`` and ``k.*``; a swept config group (``preset``,
 ``model``, ...) may set any key, so it explains all of them.
 """
 from __future__ import annotations
@@ -42,7 +44,7 @@ import numpy as np
 
 from recipes.shoelace import stats
 from recipes.shoelace.config import CONF_DIR, STAGES
-from recipes.shoelace.rundir import flat_keys
+from recipes.shoelace.rundir import flat_keys, recorded_value, stage_sections
 from torchrl_grrl.io import write_json_atomic, write_text_atomic
 
 #: the per-episode flags tabulated: the task's success and its first hard step
@@ -129,7 +131,7 @@ def read_job(job: Path, sweep: Path) -> dict:
     if (job / "steer" / "done.json").is_file() and final.is_file():  # the steered policy's own evaluation (ε = 0)
         passes.setdefault("zero", {})[STEERED] = _outcomes([json.loads(final.read_text())["episodes"]])
     return {"job": str(job.relative_to(sweep)) or ".", "dir": str(job), "overrides": overrides,
-            "items": _override_items(overrides), "config": flat_keys(done.get("config", {})),
+            "items": _override_items(overrides), "config": flat_keys(done.get("config", {})), "last_stage": last,
             "seeds": list(results["seeds"]), "episodes": int(results["episodes"]), "noise": list(results["noise"]),
             "variants": list(results["policies"]) + ([STEERED] if STEERED in passes.get("zero", {}) else []),
             "passes": passes}
@@ -146,17 +148,35 @@ def swept_keys(jobs: list[dict]) -> list[str]:
     return [k for k in keys if len({repr(j["items"].get(k, "<unset>")) for j in jobs}) > 1]
 
 
+#: a key a job's fingerprint lacks, with no recorded old default (shown as such)
+_MISSING = "<not recorded>"
+
+
+def _recorded(config: dict, key: str):
+    """``key``'s value in a job's flat fingerprint; a key it leaves out, the value it leaves out (a field added
+    later, at the value the runs made before had: ``rundir._ADDED_AT_DEFAULT``)."""
+    return recorded_value(config, key, _MISSING)
+
+
+def _compared_keys(a: dict, b: dict) -> list[str]:
+    """The fingerprint keys of jobs ``a`` and ``b`` to compare: every key either holds in the config sections of
+    the stages both finished (a stage one job did not run has nothing to compare)."""
+    last = min(STAGES.index(a["last_stage"]), STAGES.index(b["last_stage"]))
+    sections = stage_sections(STAGES[last])
+    return sorted(k for k in set(a["config"]) | set(b["config"]) if any(k == s or k.startswith(s + ".") for s in sections))
+
+
 def check_configs(jobs: list[dict], swept: list[str], sweep: Path) -> None:
     """Refuse jobs whose configs differ in a key that no swept override explains."""
     if any(k in _groups() for k in swept):
         return  # a config group may set any key
     ref = jobs[0]
     for job in jobs[1:]:
-        keys = sorted(set(ref["config"]) & set(job["config"]))  # a stage one job did not run has nothing to compare
-        bad = [k for k in keys if ref["config"].get(k) != job["config"].get(k)
+        old, new = ref["config"], job["config"]
+        bad = [k for k in _compared_keys(ref, job) if _recorded(old, k) != _recorded(new, k)
                and not any(k == s or k.startswith(s + ".") for s in swept)]
         if bad:
-            diff = "; ".join(f"{k}: {ref['config'].get(k)!r} in job {ref['job']}, {job['config'].get(k)!r} in job "
+            diff = "; ".join(f"{k}: {_recorded(old, k)!r} in job {ref['job']}, {_recorded(new, k)!r} in job "
                              f"{job['job']}" for k in bad[:6])
             raise CollateError(
                 f"collate: the jobs of {sweep} differ in config keys that no swept override explains ({diff}); "

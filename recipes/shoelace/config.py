@@ -15,6 +15,7 @@ comment each.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Callable, List, Optional
@@ -380,7 +381,11 @@ def _device(cfg) -> None:
 
 
 def _run(cfg) -> None:
-    _rule(bool(cfg.run.name) and "/" not in cfg.run.name, "run.name", "must be a non-empty folder name", cfg.run.name)
+    name = cfg.run.name
+    seps = {"/", os.sep, os.altsep} - {None}
+    # '.' and '..' are no folder of their own: the run dir would be run.root itself or its parent
+    _rule(bool(name) and not any(c in name for c in seps) and name not in (".", ".."), "run.name",
+          "must be a non-empty folder name (no path separator, not '.' or '..')", name)
     _rule(bool(cfg.run.root), "run.root", "must be a path", cfg.run.root)
     up = cfg.run.upstream
     if up is not None:
@@ -392,12 +397,19 @@ def _run(cfg) -> None:
 def _stages(cfg) -> None:
     f = cfg.force
     if isinstance(f, (ListConfig, list)):
-        bad = [s for s in f if s not in STAGES]
+        bad = [s for s in f if not isinstance(s, str) or s not in STAGES]
         _rule(not bad, "force", f"lists unknown stages {bad}; stages are {list(STAGES)}", list(f))
-    else:
-        _rule(f in (True, False, None, "all", "none", "true") or f in STAGES, "force",
+        named = list(f)
+    else:  # the type checked exactly: 1 == True and 0 == False, but force=1 is no stage list
+        _rule(isinstance(f, bool) or f is None or (isinstance(f, str) and (f in ("all", "none", "true")
+                                                                         or f in STAGES)), "force",
               f"must be true, false, a stage or a list of stages {list(STAGES)}", f)
+        named = [f] if isinstance(f, str) and f in STAGES else []
     stages = list(cfg.stages)
+    # a forced stage that does not run would be silently ignored (its done.json kept, later stages skipped)
+    idle = [s for s in named if s not in stages]
+    _rule(not idle, "force", f"names {idle}, not in stages={stages}: a stage that does not run is not redone; "
+          f"add it to `stages` (or drop it from `force`)", named if isinstance(f, (ListConfig, list)) else f)
     bad = [s for s in stages if s not in STAGES]
     _rule(not bad, "stages", f"lists unknown stages {bad}; stages are {list(STAGES)}", stages)
     _rule(stages == [s for s in STAGES if s in stages], "stages", f"must keep the pipeline order {list(STAGES)}",
@@ -466,6 +478,13 @@ def _executor(cfg) -> None:
           cfg.executor.execute_steps)
 
 
+def _warmup(cfg) -> None:
+    every = cfg.warmup.heldout_every
+    _rule(every != 1, "warmup.heldout_every",
+          "must be 0 (no held-out check) or >= 2 (1 holds out every warm-up episode, leaving none to re-align on)",
+          every)
+
+
 def _steer(cfg) -> None:
     bs = cfg.steer.batch_slices
     _rule(bs % 2 == 0, "steer.batch_slices", "must be even (half off-policy, half on-policy)", bs)
@@ -526,7 +545,7 @@ def _collector(cfg) -> None:
 
 #: checks that tie fields together, run after the schema's (types, ranges, choices)
 RULES: tuple[Callable[[DictConfig], None], ...] = (
-    _run, _device, _stages, _logger, _env, _scene, _teleop, _model, _executor, _steer, _data, _collector,
+    _run, _device, _stages, _logger, _env, _scene, _teleop, _model, _executor, _warmup, _steer, _data, _collector,
 )
 
 

@@ -8,8 +8,10 @@
 Stages (``stages=``): collect_demos, train_progress, filter, train_policy, evaluate, warmup, steer,
 report. A stage whose outputs exist (its ``done.json``) is skipped; ``force=true`` redoes all,
 ``force=[stage, ...]`` redoes those, and every stage after a redone one is redone too (its inputs
-changed). An interrupted stage resumes from its checkpoints. The config is validated before any
-work starts. Prints one line per stage and the total wall time.
+changed). An interrupted stage resumes from its checkpoints, under the config it started with. A stage
+paused by a time limit is continued by the same command (with ``force`` in it too: the forced stages it
+redid before it paused are kept). The config is validated, and the finished stages before the first one
+run are checked against it, before any work starts. Prints one line per stage and the total wall time.
 
 Seeds and ablations run as a Hydra multirun through a launcher (docs/sweeps.md), one run directory
 per job, ``<run.root>/sweeps/<run.name>/<k>``; ``run.upstream`` lets the jobs start from one run's
@@ -28,7 +30,7 @@ import time
 from pathlib import Path
 
 from recipes.shoelace.config import CONF_DIR, forced_stages, load_config, validate
-from recipes.shoelace.rundir import adopt_upstream, read_done, run_stage, StagePaused
+from recipes.shoelace.rundir import adopt_upstream, check_upstream, read_done, run_stage, StagePaused
 
 
 def stage_functions() -> dict:
@@ -44,6 +46,9 @@ def run_pipeline(cfg) -> dict:
     fns = stage_functions()
     t0 = time.perf_counter()
     adopt_upstream(cfg, cfg.stages[0])
+    # the finished stages before the first one listed are inputs too: made with this config, or refused before
+    # any work (the listed ones are checked as they come, run_stage)
+    check_upstream(cfg, cfg.stages[0])
     from recipes.shoelace.ray_backend import preflight
 
     # the stages that will run: from the first one not done (or forced) on, as the loop below redoes

@@ -3,8 +3,11 @@
 A stage is *done* when its ``done.json`` exists. ``done.json`` is written atomically after every
 other output of the stage, and records the stage's summary and the fingerprint of the config
 sections it depends on (a later run with different values for them is refused instead of silently
-reusing stale outputs; pass ``force=[stage]`` to redo it). Every file goes through the library's
-atomic writers (:mod:`torchrl_grrl.io`).
+reusing stale outputs; pass ``force=[stage]`` to redo it), plus the worker counts that set its episodes
+(:data:`_RESULT_WORKERS`). A stage records the same when it starts (``started.json``), so that an
+unfinished stage is not resumed under another config either, and a stage is run only on finished
+upstream stages made with its config. Every file goes through the library's atomic writers
+(:mod:`torchrl_grrl.io`).
 """
 from __future__ import annotations
 
@@ -48,6 +51,17 @@ _ADDED_AT_DEFAULT = {"data.source": "teleop", "filter.model": "distributional", 
                      "model.critic_arch": "per_head", "teleop.miss_first_attempt": False}
 # settings that change how fast a stage runs (or how much of it one invocation does), not what it produces
 _NEUTRAL = {"workers", "checkpoint_every", "device", "torch_threads", "time_limit_min"}
+#: the ``workers`` that do change what a stage produces: ``evaluate.workers`` sets the evaluation layouts' env
+#: seeds (``rollouts.episode_layouts``; steer's evaluations run on them too), ``warmup.workers`` /
+#: ``steer.workers`` the envs of every rollout batch (their seeds, and how the episodes are cut). They stay out
+#: of the fingerprint (records.json's ``settings`` and collate compare it, and the runs made before must still
+#: match it) and are recorded beside it, as ``"workers"`` in ``done.json`` / ``started.json`` (:func:`result_workers`):
+#: a stage whose record holds other counts is refused as a changed config is. A record without them (made
+#: before they were recorded) has none to compare.
+_RESULT_WORKERS = {"evaluate": "evaluate.workers", "warmup": "warmup.workers", "steer": "steer.workers"}
+#: ``<run>/<stage>/<this>``: the fingerprint and worker counts a stage started with (compared when an unfinished
+#: stage is run again)
+STARTED = "started.json"
 
 
 class StagePaused(Exception):
@@ -93,11 +107,18 @@ def _strip(node):
     return node
 
 
-def fingerprint(cfg, stage: str) -> dict:
-    """The config sections ``stage``'s outputs depend on (its own and every upstream stage's)."""
+def stage_sections(stage: str) -> list[str]:
+    """The config sections (a section, or one ``section.field``) that ``stage``'s fingerprint holds: its own and
+    every upstream stage's."""
     sections: list[str] = []
     for s in STAGES[: STAGES.index(stage) + 1]:
         sections += _OWN_SECTIONS[s]
+    return sections
+
+
+def fingerprint(cfg, stage: str) -> dict:
+    """The config sections ``stage``'s outputs depend on (its own and every upstream stage's)."""
+    sections = stage_sections(stage)
     container = OmegaConf.to_container(cfg, resolve=True)
     out = {}
     for k in sections:  # a section, or one field of a section ("steer.start_from")
@@ -124,9 +145,48 @@ def flat_keys(d: dict, prefix: str = "") -> dict:
     return out
 
 
+def recorded_value(flat: dict, key: str, missing=None):
+    """``key``'s value in a flat fingerprint (:func:`flat_keys`); for a key it leaves out, the value fingerprints
+    leave out (a field added later, at the value the runs made before had: ``_ADDED_AT_DEFAULT``), else
+    ``missing``."""
+    return flat[key] if key in flat else _ADDED_AT_DEFAULT.get(key, missing)
+
+
+def result_workers(cfg, stage: str) -> dict:
+    """``{"section.workers": n}``: the worker counts that set ``stage``'s episodes or its upstream stages'
+    (:data:`_RESULT_WORKERS`), recorded beside its fingerprint."""
+    out = {}
+    for s in STAGES[: STAGES.index(stage) + 1]:
+        if s in _RESULT_WORKERS:
+            out[_RESULT_WORKERS[s]] = OmegaConf.select(cfg, _RESULT_WORKERS[s])
+    return out
+
+
 def config_mismatch(cfg, stage: str, info: dict) -> list[str]:
+    """``"key: old -> new"`` for every fingerprint key, and every recorded worker count (:func:`result_workers`), in which
+    ``info`` (a ``done.json`` or ``started.json``) differs from ``cfg``."""
     old, new = flat_keys(info.get("config", {})), flat_keys(fingerprint(cfg, stage))
-    return [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+    diff = [f"{k}: {recorded_value(old, k)!r} -> {recorded_value(new, k)!r}" for k in sorted(set(old) | set(new))
+            if recorded_value(old, k) != recorded_value(new, k)]
+    if "workers" in info:  # a record made before the worker counts were recorded has none to compare
+        old, new = info["workers"], result_workers(cfg, stage)
+        diff += [f"{k}: {old.get(k)!r} -> {new.get(k)!r} (a worker count sets the episodes' env seeds)"
+                 for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+    return diff
+
+
+def check_upstream(cfg, stage: str) -> None:
+    """Refuse to run ``stage`` on a finished upstream stage made with another config (its fingerprint and worker
+    counts), naming the stage and the keys; an upstream stage not done is ``stage``'s own ``require_done``'s."""
+    for s in STAGES[: STAGES.index(stage)]:
+        info = read_done(cfg, s)
+        diff = config_mismatch(cfg, s, info) if info is not None else []
+        if diff:
+            raise ConfigError(
+                f"'{stage}' needs stage '{s}', which was made in {run_dir(cfg)} with a different config "
+                f"({'; '.join(diff[:6])}); pass force=[{s}] to redo it (and the stages after it), run with the "
+                f"config it was made with, or choose another run.name."
+            )
 
 
 def load_if_exists(path: Path):
@@ -156,7 +216,13 @@ def adopt_upstream(cfg, first: str) -> list[str]:
     up = Path(up)
     copied = []
     for stage in STAGES[: STAGES.index(first)]:
-        if read_done(cfg, stage) is not None:  # done here already (a resumed job)
+        here = read_done(cfg, stage)
+        if here is not None:  # done here already (a resumed job): with this config, or refused
+            diff = config_mismatch(cfg, stage, here)
+            if diff:
+                raise ConfigError(f"stage '{stage}' in {run_dir(cfg)} (done here already) was made with a different "
+                                  f"config ({'; '.join(diff[:6])}); '{first}' needs it: a resumed job keeps the config "
+                                  f"it was made with.")
             continue
         done = up / stage / "done.json"
         if not done.is_file():
@@ -181,6 +247,50 @@ def adopt_upstream(cfg, first: str) -> list[str]:
     return copied
 
 
+def stage_command() -> str:
+    """The command line of this invocation, as a stage records it (``invocations.json``, ``done.json``)."""
+    return (f"python -m recipes.shoelace.{Path(sys.argv[0]).stem} " + " ".join(sys.argv[1:])).strip()
+
+
+def _read_json(path: Path):
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def paused_by(cfg, stage: str, command: str) -> bool:
+    """Whether an invocation of ``command`` paused ``stage`` (:class:`StagePaused`) and it has not finished since."""
+    if read_done(cfg, stage) is not None:
+        return False
+    earlier = _read_json(run_dir(cfg) / stage / INVOCATIONS) or []
+    return any(i.get("paused") and i.get("command") == command for i in earlier)
+
+
+def _has_outputs(d: Path) -> bool:
+    """Whether the stage folder ``d`` holds any file besides its ``started.json`` (work an unfinished stage resumes)."""
+    return d.is_dir() and any(p.is_file() and p.name != STARTED for p in d.rglob("*"))
+
+
+def _continued(cfg, stage: str, info: dict | None, command: str) -> str | None:
+    """Why ``stage``, which ``cfg.force`` names, is not started over: this same command redid or started it in an
+    invocation that paused (:class:`StagePaused`), and "the same command continues". ``None``: it is redone.
+
+    * ``stage`` itself paused under this command (and started with this config): it resumes;
+    * ``stage`` is done by this command, with this config, and a later stage of ``cfg.stages`` paused under it:
+      it is kept (the command redid it before it paused), and the paused stage continues.
+
+    Once the command has finished every stage, it redoes the forced ones again."""
+    d = run_dir(cfg) / stage
+    if info is None:
+        started = _read_json(d / STARTED)
+        if paused_by(cfg, stage, command) and (started is None or not config_mismatch(cfg, stage, started)):
+            return "resumed: this command paused it"
+        return None
+    stages = list(cfg.stages)
+    later = [s for s in stages[stages.index(stage) + 1:] if paused_by(cfg, s, command)] if stage in stages else []
+    if later and info.get("command") == command and not config_mismatch(cfg, stage, info):
+        return f"kept: this command redid it, then paused in {later[0]}"
+    return None
+
+
 def run_stage(cfg, stage: str, fn: Callable[[DictConfig], dict], *, skip_done: bool = False,
               force: bool = False) -> dict:
     """Run ``fn(cfg) -> summary`` for ``stage`` and mark it done (atomically, after its outputs).
@@ -189,9 +299,19 @@ def run_stage(cfg, stage: str, fn: Callable[[DictConfig], dict], *, skip_done: b
     listed in ``cfg.force``); a finished stage
     whose config sections changed is refused. A stage run on its own always reruns (it resumes from
     its checkpoints when they exist, or starts over when forced).
+
+    Before it runs, every finished upstream stage must have been made with this config (:func:`check_upstream`),
+    and an unfinished one (no ``done.json``) resumes only under the config it started with (its
+    ``started.json``): otherwise it is refused, or started over when forced. A stage that ``cfg.force`` names and
+    that an invocation of the same command paused continues (:func:`_continued`); ``force=True`` (the pipeline,
+    after an upstream stage was redone: its inputs changed) always starts it over.
     """
     info = read_done(cfg, stage)
+    command = stage_command()
     forced = force or stage in forced_stages(cfg)
+    if forced and not force and (why := _continued(cfg, stage, info, command)) is not None:
+        forced = False
+        print(f"[{stage}] forced, but {why}: the same command continues", flush=True)
     if info is not None and not forced:
         diff = config_mismatch(cfg, stage, info)
         if diff:
@@ -202,20 +322,36 @@ def run_stage(cfg, stage: str, fn: Callable[[DictConfig], dict], *, skip_done: b
         if skip_done:
             print(f"[{stage}] skipped: done ({info.get('line', '')})", flush=True)
             return {**info, "skipped": True}
+    check_upstream(cfg, stage)
+    d = run_dir(cfg) / stage
+    started_path = d / STARTED
+    started = _read_json(started_path)
+    if info is None and not forced and started is not None and _has_outputs(d):
+        diff = config_mismatch(cfg, stage, started)
+        if diff:
+            raise ConfigError(
+                f"stage '{stage}' in {run_dir(cfg)} has not finished and was started with a different config "
+                f"({'; '.join(diff[:6])}); run it with the config it started with to continue it, or pass "
+                f"force=[{stage}] to start it over (and the stages after it)."
+            )
     if forced or info is not None:
         # redo from scratch: outputs and checkpoints of this stage go
         import shutil
 
-        d = run_dir(cfg) / stage
         if d.exists():
             shutil.rmtree(d)
+        started = None
+    if started is None or config_mismatch(cfg, stage, started):  # (a mismatch here: nothing was made under it)
+        d.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(started_path, {"stage": stage, "config": fingerprint(cfg, stage),
+                                         "workers": result_workers(cfg, stage), "command": command,
+                                         "started": time.strftime("%Y-%m-%dT%H:%M:%S")})
     torch.set_num_threads(int(cfg.torch_threads))
     torch.manual_seed(int(cfg.seed) + STAGES.index(stage))
     t0 = time.perf_counter()
-    command = (f"python -m recipes.shoelace.{Path(sys.argv[0]).stem} " + " ".join(sys.argv[1:])).strip()
     # the invocations that paused this stage before (their wall time is part of the stage's)
-    earlier_path = run_dir(cfg) / stage / INVOCATIONS
-    earlier = json.loads(earlier_path.read_text()) if earlier_path.is_file() else []
+    earlier_path = d / INVOCATIONS
+    earlier = _read_json(earlier_path) or []
     try:
         summary = fn(cfg)
     except StagePaused as paused:
@@ -229,7 +365,7 @@ def run_stage(cfg, stage: str, fn: Callable[[DictConfig], dict], *, skip_done: b
     total = sum(i["wall_s"] for i in invocations)
     info = {"stage": stage, "line": line, "wall_s": round(total, 1), "summary": summary, "command": command,
             "invocations": invocations, "versions": package_versions(), "config": fingerprint(cfg, stage),
-            "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+            "workers": result_workers(cfg, stage), "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
     write_json_atomic(done_path(cfg, stage), info)
     more = f"; {total:.0f}s over {len(invocations)} invocations" if len(invocations) > 1 else ""
     print(f"[{stage}] {line} ({wall:.0f}s{more})", flush=True)

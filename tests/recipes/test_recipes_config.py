@@ -88,6 +88,40 @@ def test_bad_values_fail_before_any_work_naming_the_field(override, field):
         validate(load_config([override]))
 
 
+@pytest.mark.parametrize("overrides, message", [
+    # 1 == True and 0 == False: validation passed them, then forced_stages raised TypeError mid-pipeline
+    (["force=1"], r"'force' must be true, false, a stage or a list of stages .*, got 1\."),
+    (["force=0"], r"'force' must be true, false, a stage or a list of stages .*, got 0\."),
+    (["force=1.0"], r"'force' must be .*, got 1\.0\."),
+    (["force=[1]"], r"'force' lists unknown stages \[1\]"),
+    # a forced stage that does not run was ignored silently (and the stages after it skipped as done)
+    (["stages=[evaluate,report]", "force=[train_policy]"],
+     r"'force' names \['train_policy'\], not in stages=\['evaluate', 'report'\].*, got \['train_policy'\]\."),
+    (["stages=[report]", "force=filter"], r"'force' names \['filter'\], not in stages=\['report'\].*, got 'filter'\."),
+    # the run dir would be run.root itself, or its parent (next to other runs and sweeps/)
+    (["run.name=."], r"'run.name' must be a non-empty folder name .*, got '\.'\."),
+    (["run.name=.."], r"'run.name' must be a non-empty folder name .*, got '\.\.'\."),
+    (["run.name=a/b"], r"'run.name' must be a non-empty folder name .*, got 'a/b'\."),
+    # every warm-up episode held out: none to re-align on, and the stage died late ('both buffers are empty')
+    (["warmup.heldout_every=1"], r"'warmup.heldout_every' must be 0 \(no held-out check\) or >= 2 .*, got 1\."),
+])
+def test_values_that_failed_late_or_were_ignored_are_refused_naming_key_and_value(overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        validate(load_config(overrides))
+
+
+def test_the_force_and_name_forms_that_mean_something_still_validate():
+    from recipes.shoelace.config import forced_stages
+
+    for overrides, forced in ((["force=true"], set(STAGES)), (["force=false"], set()), (["force=all"], set(STAGES)),
+                              (["force=null"], set()), (["force=report"], {"report"}),
+                              (["stages=[evaluate,report]", "force=[evaluate]"], {"evaluate"}),
+                              (["stages=[filter]", "force=true"], set(STAGES))):
+        assert forced_stages(validate(load_config(overrides))) == forced, overrides
+    for overrides in (["run.name=a.b"], ["run.name=..x"], ["warmup.heldout_every=0"], ["warmup.heldout_every=2"]):
+        validate(load_config(overrides))
+
+
 def test_the_study_preset_has_the_protocols_power_and_quick_stays_small():
     study = validate(load_config(["preset=study"]))
     assert study.run.name == "study" and study.model.kind == "mlp" and study.env.pixels is False
@@ -172,6 +206,152 @@ def test_a_done_stage_with_a_changed_config_is_refused(tmp_path):
     run_stage(validate(load_config(tiny(tmp_path, "steer.rounds=9"))), "collect_demos", fns["collect_demos"],
               skip_done=True)
     assert calls == ["collect_demos"]
+
+
+def test_a_changed_worker_count_is_refused_where_it_sets_the_stages_episodes(tmp_path):
+    """``evaluate.workers`` sets the evaluation layouts' env seeds, ``warmup.workers`` / ``steer.workers`` the envs
+    of each rollout batch: a finished stage is not reused, nor an upstream one built on, with another count."""
+    from recipes.shoelace.rollouts import episode_layouts
+
+    assert episode_layouts(1000, 4, 2) != episode_layouts(1000, 4, 3)  # what makes the count matter
+    calls = []
+    fns = _dummy_stages(calls)
+    cfg = validate(load_config(tiny(tmp_path)))
+    for s in STAGES[: STAGES.index("steer") + 1]:
+        run_stage(cfg, s, fns[s], skip_done=True)
+    for key, stage in (("evaluate.workers", "evaluate"), ("warmup.workers", "warmup"), ("steer.workers", "steer")):
+        with pytest.raises(ConfigError, match=rf"stage '{stage}'.*{key}: 2 -> 3"):
+            run_stage(validate(load_config(tiny(tmp_path, f"{key}=3"))), stage, fns[stage], skip_done=True)
+    # steer's own evaluation runs on evaluate's layouts: its record holds evaluate.workers too
+    with pytest.raises(ConfigError, match=r"stage 'steer'.*evaluate\.workers: 2 -> 3"):
+        run_stage(validate(load_config(tiny(tmp_path, "evaluate.workers=3"))), "steer", fns["steer"], skip_done=True)
+    # the worker counts of stages whose outputs do not depend on them stay neutral, and the fingerprint
+    # (records.json's settings, what collate compares) holds no worker count
+    for extra in ("collect_demos.workers=1", "train_policy.workers=3"):
+        assert run_stage(validate(load_config(tiny(tmp_path, extra))), "steer", fns["steer"], skip_done=True)["skipped"]
+    assert not any(k.endswith(".workers") for k in rundir.flat_keys(rundir.fingerprint(cfg, "report")))
+    # a record made before the counts were recorded has none to compare: it is still reused
+    done = rundir.done_path(cfg, "evaluate")
+    info = json.loads(done.read_text())
+    info.pop("workers", None)
+    done.write_text(json.dumps(info))
+    assert run_stage(validate(load_config(tiny(tmp_path, "evaluate.workers=3"))), "evaluate", fns["evaluate"],
+                     skip_done=True)["skipped"]
+    assert calls == list(STAGES[: STAGES.index("steer") + 1])
+
+
+def _pausing(calls, units=3, stage="evaluate"):
+    """A stage that does one unit of work (a file) per invocation and pauses until ``units`` are done."""
+    from recipes.shoelace.rundir import StagePaused
+
+    def fn(cfg):
+        d = rundir.stage_dir(cfg, stage)
+        done = len(list(d.glob("unit_*.txt")))
+        (d / f"unit_{done}.txt").write_text(str(cfg.executor.execute_steps))
+        calls.append(stage)
+        if done + 1 < units:
+            raise StagePaused(f"{done + 1} of {units} units done")
+        return {"line": f"{stage} ran", "units": done + 1}
+    return fn
+
+
+def test_an_unfinished_stage_is_not_resumed_under_a_changed_config(tmp_path, monkeypatch):
+    calls = []
+    fns = _dummy_stages(calls)
+    fns["evaluate"] = _pausing(calls)
+    monkeypatch.setattr(pipeline, "stage_functions", lambda: fns)
+    base = tiny(tmp_path, "stages=[collect_demos,train_progress,filter,train_policy,evaluate]")
+    out = pipeline.run_pipeline(validate(load_config(base)))
+    assert out["paused"] == "evaluate"
+    # a later part with another executor, episode count or worker count would mix results: refused, nothing lost
+    for extra, key in (("executor.execute_steps=5", "executor.execute_steps: 10 -> 5"),
+                       ("evaluate.workers=1", "evaluate.workers: 2 -> 1")):
+        with pytest.raises(ConfigError, match=rf"stage 'evaluate'.*not finished.*{key}.*force=\[evaluate\]"):
+            pipeline.run_pipeline(validate(load_config(base + [extra])))
+    assert sorted(p.name for p in (tmp_path / "tiny" / "evaluate").glob("unit_*")) == ["unit_0.txt"]
+    started = json.loads((tmp_path / "tiny" / "evaluate" / "started.json").read_text())
+    assert started["config"] == rundir.fingerprint(validate(load_config(base)), "evaluate")
+    # the same config continues it
+    out = pipeline.run_pipeline(validate(load_config(base)))
+    assert out["paused"] == "evaluate" and len(list((tmp_path / "tiny" / "evaluate").glob("unit_*"))) == 2
+    # forced, it starts over under the new config (which its record then holds)
+    changed = validate(load_config(base + ["executor.execute_steps=5", "force=[evaluate]"]))
+    assert pipeline.run_pipeline(changed)["paused"] == "evaluate"
+    assert [p.read_text() for p in (tmp_path / "tiny" / "evaluate").glob("unit_*")] == ["5"]
+    assert json.loads((tmp_path / "tiny" / "evaluate" / "started.json").read_text())["config"] == \
+        rundir.fingerprint(changed, "evaluate")
+    # a stage that stopped before it wrote anything (an upstream stage missing) has nothing to protect
+    def fails(cfg):
+        rundir.stage_dir(cfg, "warmup")
+        raise FileNotFoundError("evaluate has not finished")
+    with pytest.raises(FileNotFoundError):
+        run_stage(validate(load_config(tiny(tmp_path))), "warmup", fails)
+    run_stage(validate(load_config(tiny(tmp_path, "warmup.episodes=3"))), "warmup", fns["warmup"])
+
+
+def test_a_forced_stage_that_paused_is_continued_by_the_same_command(tmp_path, monkeypatch):
+    """``force=[stage]`` with a time limit: the same command continues the forced work (it does not start over
+    at every invocation), as the pause says; once finished, the command redoes it again."""
+    import sys
+
+    calls = []
+    fns = _dummy_stages(calls)
+    fns["evaluate"] = _pausing(calls)
+    monkeypatch.setattr(pipeline, "stage_functions", lambda: fns)
+    base = tiny(tmp_path, "stages=[collect_demos,train_progress,filter,train_policy,evaluate,warmup]")
+    pipeline.run_pipeline(validate(load_config(base)))  # paused in evaluate, unforced
+    pipeline.run_pipeline(validate(load_config(base)))
+    assert pipeline.run_pipeline(validate(load_config(base)))["stages"]["warmup"]["line"] == "warmup ran"
+    ev = tmp_path / "tiny" / "evaluate"
+
+    def command(*extra):
+        monkeypatch.setattr(sys, "argv", ["pipeline.py", *base, *extra])
+        return validate(load_config(base + list(extra)))
+
+    calls.clear()
+    forced = command("force=[evaluate]")
+    outs = [pipeline.run_pipeline(forced) for _ in range(3)]
+    assert [o.get("paused") for o in outs] == ["evaluate", "evaluate", None]
+    assert calls == ["evaluate", "evaluate", "evaluate", "warmup"]
+    done = rundir.read_done(forced, "evaluate")
+    assert done["summary"]["units"] == 3 and [i.get("paused", False) for i in done["invocations"]] == [True, True, False]
+    # finished: the same command redoes it (force), and another command does not continue its pause
+    calls.clear()
+    assert pipeline.run_pipeline(forced)["paused"] == "evaluate" and len(list(ev.glob("unit_*"))) == 1
+    other = command("force=[evaluate]", "evaluate.time_limit_min=30")
+    assert pipeline.run_pipeline(other)["paused"] == "evaluate" and len(list(ev.glob("unit_*"))) == 1
+    # a forced upstream stage the same command redid before it paused downstream is not redone again
+    calls.clear()
+    upstream = command("force=[filter]")
+    outs = [pipeline.run_pipeline(upstream) for _ in range(3)]
+    assert [o.get("paused") for o in outs] == ["evaluate", "evaluate", None]
+    assert calls == ["filter", "train_policy", "evaluate", "evaluate", "evaluate", "warmup"]
+    calls.clear()
+    pipeline.run_pipeline(upstream)  # all finished: force=[filter] redoes filter and what follows again
+    assert calls == ["filter", "train_policy", "evaluate"]
+
+
+def test_finished_upstream_stages_are_checked_against_the_config_before_a_stage_runs(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(pipeline, "stage_functions", lambda: _dummy_stages(calls))
+    pipeline.run_pipeline(validate(load_config(tiny(tmp_path, "stages=[collect_demos,train_progress,filter]"))))
+    cfg = validate(load_config(tiny(tmp_path, "seed=1", "task.difficulty=0.5", "stages=[train_policy,evaluate]")))
+    with pytest.raises(ConfigError, match=r"'train_policy' needs stage 'collect_demos'.*"
+                                          r"seed: 0 -> 1; task\.difficulty: 0\.2 -> 0\.5.*force=\[collect_demos\]"):
+        pipeline.run_pipeline(cfg)
+    # one stage on its own (python -m recipes.shoelace.train_policy ...) is refused the same way
+    with pytest.raises(ConfigError, match=r"'train_policy' needs stage 'collect_demos'.*seed: 0 -> 1"):
+        run_stage(cfg, "train_policy", _dummy_stages(calls)["train_policy"])
+    assert calls == ["collect_demos", "train_progress", "filter"] and rundir.read_done(cfg, "train_policy") is None
+    # an upstream stage redone with another config after its successors finished: they are not built on
+    pipeline.run_pipeline(validate(load_config(tiny(tmp_path, "stages=[train_policy,evaluate]"))))
+    run_stage(validate(load_config(tiny(tmp_path, "filter.delta=0.2"))), "filter", _dummy_stages(calls)["filter"],
+              force=True)
+    with pytest.raises(ConfigError, match=r"'warmup' needs stage 'filter'.*filter\.delta: 0\.2 -> 0\.05"):
+        pipeline.run_pipeline(validate(load_config(tiny(tmp_path, "stages=[warmup]"))))
+    with pytest.raises(ConfigError, match=r"'warmup' needs stage 'train_policy'.*filter\.delta: 0\.05 -> 0\.2"):
+        pipeline.run_pipeline(validate(load_config(tiny(tmp_path, "stages=[warmup]", "filter.delta=0.2"))))
+    assert rundir.read_done(cfg, "warmup") is None
 
 
 def test_train_loop_resumes_after_an_interruption_exactly(tmp_path):

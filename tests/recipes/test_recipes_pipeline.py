@@ -62,12 +62,14 @@ def test_first_stages_produce_their_outputs_and_resume(tmp_path):
                                   "collect_demos.checkpoint_every=1", "task.max_steps=60", "filter.model=regression")))
     with pytest.raises(ValueError, match="filter.model=regression.*no regression progress model"):
         filter_stage.run(d)
-    # BC trainings in worker processes give the weights the sequential stage gives
+    # BC trainings in worker processes give the weights the sequential stage gives (on the filter as it was
+    # last made: a stage is not run on upstream stages made with another config)
     from recipes.shoelace import train_policy
 
     def policies(workers):
         c = validate(load_config(tiny(tmp_path, "collect_demos.num_demos=2", "collect_demos.workers=1",
                                       "collect_demos.checkpoint_every=1", "task.max_steps=60",
+                                      "filter.model=scalar", "filter.window=5", "filter.delta=0.0",
                                       "train_policy.variants=[all,oracle_filtered]", "train_policy.seeds=[0,1]",
                                       "steer.start_from=best", f"train_policy.workers={workers}")))
         run_stage(c, "train_policy", train_policy.run, force=True)

@@ -276,3 +276,46 @@ def test_a_two_seed_sweep_of_bc_and_evaluate_through_the_joblib_launcher(tmp_pat
     out = pipeline.main(shlex.split(command)[3:])
     assert all(info.get("skipped") for info in out["stages"].values()) and list(out["stages"]) == [
         "train_policy", "evaluate"]
+
+
+def test_upstream_stages_done_here_already_are_checked_against_the_config_too(tmp_path):
+    up = _fake_upstream(validate(load_config(tiny(tmp_path, "run.name=base"))))
+    job = [*tiny(tmp_path, "run.name=job0"), f"run.upstream={up}", "stages=[train_policy,evaluate]"]
+    assert adopt_upstream(validate(load_config(job)), "train_policy") == ["collect_demos", "train_progress", "filter"]
+    # a resumed job with another value of a section the copied stages depend on: refused, not built on
+    with pytest.raises(ConfigError, match=r"stage 'filter' in .*job0.*filter\.delta: 0\.05 -> 0\.2"):
+        adopt_upstream(validate(load_config(job + ["filter.delta=0.2"])), "train_policy")
+    assert adopt_upstream(validate(load_config(job + ["train_policy.steps=5"])), "train_policy") == []
+
+
+def test_collation_reads_a_key_an_older_job_lacks_as_the_default_it_was_made_with(tmp_path):
+    """A fingerprint leaves out a later-added key at the value older runs had (rundir._ADDED_AT_DEFAULT): an
+    old job lacks ``train_progress.reading`` (made under ``mean``), a current one records ``given_success``."""
+    now = fingerprint(load_config([]), "evaluate")
+    assert now["train_progress"]["reading"] == "given_success" and now["model"]["goal_features"] is True
+    old = json.loads(json.dumps(now))
+    del old["train_progress"]["reading"], old["model"]["goal_features"]  # what an older run's done.json holds
+    flags = [(1, 1), (0, 1), (0, 0), (1, 1)]
+    sweep = tmp_path / "sweep"
+    _fake_job(sweep / "0", ["stages=[train_policy,evaluate]"], {"all": {0: flags}}, config=old)
+    _fake_job(sweep / "1", ["stages=[train_policy,evaluate]"], {"all": {0: flags[::-1]}}, config=now)
+    with pytest.raises(collate.CollateError, match=r"model\.goal_features: False in job 0, True in job 1; "
+                                                   r"train_progress\.reading: 'mean' in job 0, 'given_success' in job 1"):
+        collate.collate(sweep, n_boot=200)
+    # an old job made at what is the default now (data.source=teleop, left out in both) is the same config
+    same = json.loads(json.dumps(now))
+    same.pop("data.source", None)
+    (sweep / "0").rename(tmp_path / "old_job")
+    _fake_job(sweep / "0", ["stages=[train_policy,evaluate]"], {"all": {0: flags}}, config=same)
+    assert [j["job"] for j in collate.collate(sweep, n_boot=200)["jobs"]] == ["0", "1"]
+    # a job that ran further (steer) holds sections the other has none of: they are not compared
+    steer = sweep / "1" / "steer"
+    steer.mkdir()
+    (steer / "done.json").write_text(json.dumps({"stage": "steer", "config": fingerprint(load_config([]), "steer")}))
+    assert [j["job"] for j in collate.collate(sweep, n_boot=200)["jobs"]] == ["0", "1"]
+    # a recorded data source against an old job's missing one (teleop, its default)
+    lerobot = json.loads(json.dumps(now))
+    lerobot["data.source"] = "lerobot:/somewhere"
+    _fake_job(sweep / "2", ["stages=[train_policy,evaluate]"], {"all": {0: flags}}, config=lerobot)
+    with pytest.raises(collate.CollateError, match=r"data\.source: 'teleop' in job 0, 'lerobot:/somewhere' in job 2"):
+        collate.collate(sweep, n_boot=200)
