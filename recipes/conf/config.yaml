@@ -99,7 +99,7 @@ warmup:
   realign_target: td    # what re-alignment fits the action critic to: td (its temporal-difference target) | return (each warm-up rollout's own discounted return, Monte-Carlo, as train_progress's warm start)
   workers: 2            # collector env workers
   sigma: 0.5            # exploration std in noise space of these rollouts (1: the offline policy's own N(0, I)); why: docs/calibration-2026-12.md
-  heldout_every: 4      # every k-th warm-up episode is held out of re-alignment to check it (0: no check)
+  heldout_every: 4      # every k-th warm-up episode is held out of re-alignment to check it (0: no check; 1, all held out, is refused)
   heldout_batches: 8    # fixed batches of held-out slices the check's loss is averaged over
 
 steer:
