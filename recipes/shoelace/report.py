@@ -427,9 +427,10 @@ def build_report(cfg) -> tuple[str, dict, dict, dict]:
     headline = evaluation["noise"][0]
     fq = read_json(run / "filter" / "filter_quality.json")
     check = read_json(run / "train_progress" / PROGRESS_CHECK)
-    online = read_json(run / "steer" / "online.json")
-    curve = read_json(run / "steer" / "online_curve.json")
-    realign = read_json(run / "warmup" / "realign_check.json")
+    # a stage's files count only once it is done (a steer that crashed in its final evaluation left them)
+    online = read_json(run / "steer" / "online.json") if done["steer"] else None
+    curve = read_json(run / "steer" / "online_curve.json") if done["steer"] else None
+    realign = read_json(run / "warmup" / "realign_check.json") if done["warmup"] else None
     summary = build_summary(cfg, rows, headline, fq, check)
     pooled = {n: summarize_records([r for recs in row["passes"][headline if n != "steered" else "zero"]["records"]
                                     for r in recs]) for n, row in rows.items()}

@@ -123,6 +123,7 @@ def synthetic_run(root, *, optional: bool, outcomes: dict, steered=None):
                {"mae_heldout": 0.042, "threshold": 0.05, "passed": True, "episodes": 5, "gamma": 0.998,
                 "reading": "given_success"})
         # the TD loss fell, but against the rollouts' own return (the fixed target) the critic got worse
+        write_json_file(run / "warmup" / "done.json", {**done, "stage": "warmup", "summary": {}})
         write_json_file(run / "warmup" / "realign_check.json", {"heldout_loss_before": 3.5, "heldout_loss_after": 2.25,
                                                        "heldout_return_loss_before": 2.0, "heldout_return_loss_after": 2.5,
                                                        "heldout_value_mae_before": 0.3, "heldout_value_mae_after": 0.35,

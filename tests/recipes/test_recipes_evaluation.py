@@ -257,12 +257,35 @@ def test_the_situation_key_tells_layouts_apart_as_a_state_only_policy_can():
     assert len({k for k, _ in varied}) == len(varied)  # continuous jitter: every layout its own start
 
 
+def finish_warmup(run):
+    write_json_file(run / "warmup" / "done.json",
+                    {**json.loads((run / "evaluate" / "done.json").read_text()), "stage": "warmup", "summary": {}})
+
+
+def test_the_files_of_unfinished_warmup_and_steer_stages_are_not_reported(tmp_path):
+    """A steer that crashed in its final evaluation (or a warm-up cut short) leaves files but no done.json:
+    the report says not run instead of stating their figures."""
+    from recipes.shoelace import report
+
+    outcomes = {v: {0: {"zero": [1, 0, 0, 1]}} for v in ("all", "filtered", "filtered_mirror")}
+    run = synthetic_run(tmp_path, optional=False, outcomes=outcomes, steered=None)
+    write_json_file(run / "warmup" / "realign_check.json", {"heldout_loss_before": 4.24, "heldout_loss_after": 4.3})
+    write_json_file(run / "steer" / "online_curve.json", {"round": [1], "env_steps": [500], "episodes": [2],
+                                                          "success": [0.5], "eval_success": [None]})
+    write_json_file(run / "steer" / "online.json", {"episodes": [], "evals": [], "episodes_per_round": 2})
+    report.run(validate(load_config(tiny(tmp_path))))
+    text = (run / "report" / "report.md").read_text()
+    assert "4.24" not in text and "`warmup/realign_check.json`): not run" in text
+    assert "`steer/online_curve.json`): not run" in text and not (run / "report" / "online_success.png").exists()
+
+
 def test_a_realignment_record_from_before_the_return_check_is_reported_by_its_td_loss(tmp_path):
     """Runs whose warm-up predates the fixed-target check: the report states their TD loss and verdict."""
     from recipes.shoelace import report
 
     outcomes = {v: {0: {"zero": [1, 0, 0, 1]}} for v in ("all", "filtered", "filtered_mirror")}
     run = synthetic_run(tmp_path, optional=False, outcomes=outcomes, steered=None)
+    finish_warmup(run)
     write_json_file(run / "warmup" / "realign_check.json", {"heldout_loss_before": 4.24, "heldout_loss_after": 4.3})
     report.run(validate(load_config(tiny(tmp_path))))
     text = (run / "report" / "report.md").read_text()
@@ -276,6 +299,7 @@ def test_a_realignment_without_held_out_rollouts_is_reported_unchecked(tmp_path)
 
     outcomes = {v: {0: {"zero": [1, 0, 0, 1]}} for v in ("all", "filtered", "filtered_mirror")}
     run = synthetic_run(tmp_path, optional=False, outcomes=outcomes, steered=None)
+    finish_warmup(run)
     write_json_file(run / "warmup" / "realign_check.json", {
         "heldout_loss_before": None, "heldout_loss_after": None, "heldout_return_loss_before": None,
         "heldout_return_loss_after": None, "improved": None, "heldout_episodes": 0, "updates": 2,
