@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -23,7 +24,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; on a clean exit it is synced and renamed to ``path``.
 
     The temporary name keeps the suffix (``.png`` stays ``.png``: writers that pick the format from
-    the name still work). On an error the temporary file is removed and ``path`` is untouched.
+    the name still work). On an error the temporary file (or folder, if the writer made one) is removed,
+    ``path`` is untouched and the writer's own exception propagates.
 
     Examples:
         >>> import tempfile
@@ -44,8 +46,14 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
             os.close(fd)
         os.replace(tmp, path)
     except BaseException:
-        if tmp.exists():
-            tmp.unlink()
+        # a cleanup failure must not replace the writer's exception
+        if tmp.is_dir() and not tmp.is_symlink():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            try:
+                tmp.unlink(missing_ok=True)
+            except OSError:
+                pass
         raise
 
 
@@ -75,9 +83,8 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
 def savefig_atomic(fig, path: str | Path, **kwargs) -> Path:
     """``fig.savefig(path, **kwargs)``, atomically (the format follows ``path``'s suffix, PNG if none)."""
     path = Path(path)
-    target = path if path.suffix else path.with_suffix(".png")
-    with atomic_path(target) as tmp:
+    if not path.suffix:  # the temporary name has no suffix either: name the format (no detour via <path>.png)
+        kwargs.setdefault("format", "png")
+    with atomic_path(path) as tmp:
         fig.savefig(tmp, **kwargs)
-    if target != path:
-        os.replace(target, path)
     return path
