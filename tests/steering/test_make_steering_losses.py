@@ -89,3 +89,48 @@ def test_the_trust_region_reaches_the_steering_loss():
     assert (steering.trust_region, steering.noise_scale, steering.penalty_coef) == ("box", 0.5, 2.0)
     (_, _, steering), _, _ = build(trained_critic(1), noise_scale=0.5)
     assert steering.noise_beta(torch.zeros(H, A)) == pytest.approx(0.5 * H * A * 0.25)
+
+
+def test_an_encoder_is_frozen_and_run_by_every_loss_on_batches_of_raw_observations():
+    """encoder=: the predictor, the flow and the noise critic read its features; the batches carry only the
+    observations (the distillation and steering losses got the bare modules and raised KeyError)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "objectives"))
+    from loss_fixtures import ACT, OBS, make_slices
+
+    from torchrl_grrl.deploy.steering import SteeredFlowPolicy, SteeringUpdater
+    from torchrl_grrl.modules.mlp_chunk import MLPChunkActor
+
+    class LastHead(nn.Module):
+        def __init__(self, critic):
+            super().__init__()
+            self.critic = critic
+
+        def forward(self, obs, noise):
+            return self.critic(obs, noise)[..., -1, :]
+
+    torch.manual_seed(0)
+    H, F = 3, 6
+    encoder = Mod(nn.Linear(OBS, F), ["observation"], ["feat"])
+    flow = Mod(MLPChunkFlow(F, ACT, H, hidden=(8,)), ["feat", "noise"], [CHUNK])
+    predictor = Mod(MLPChunkActor(F, ACT, H, hidden=(8,), bounded=False), ["feat"], ["noise"])
+    noise_critic = Mod(LastHead(MLPChunkCritic(F, ACT, H, hidden=(8,), num_atoms=11)), ["feat", "noise"],
+                       ["noise_value_logits"])
+    critic = Mod(MLPChunkCritic(OBS, ACT, H, hidden=(8,), num_atoms=11), ["observation", CHUNK],
+                 ["state_action_value_logits"])
+    SteeredFlowPolicy(predictor, flow, horizon=H, action_dim=ACT, encoder=encoder)
+    assert not any(p.requires_grad for p in encoder.parameters())
+    before = [p.clone() for p in encoder.parameters()]
+    losses = make_steering_losses(flow_policy=flow, noise_predictor=predictor, noise_critic=noise_critic,
+                                  qvalue_network=critic, gamma=0.9, support=CategoricalSupport(num_atoms=11),
+                                  encoder=encoder)
+    updater = SteeringUpdater(*losses)
+    trained = [*updater.predictor_params, *updater.noise_critic_params]
+    trained_before = [p.detach().clone() for p in trained]
+    metrics = updater.step(make_slices(batch=4, steps=7, horizon=H))
+    assert torch.isfinite(metrics["loss_noise_qvalue"]) and torch.isfinite(metrics["loss_steering"])
+    assert all(torch.equal(a, b) for a, b in zip(before, encoder.parameters()))  # frozen, in no optimiser
+    assert all(p.shape != q.shape or p is not q for p in trained for q in encoder.parameters())
+    assert not all(torch.equal(a, b) for a, b in zip(trained_before, trained))  # the predictor and critic learn

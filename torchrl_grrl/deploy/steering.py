@@ -61,7 +61,8 @@ class SteeredFlowPolicy(TensorDictSequential):
         annealing_num_steps (int): frames over which sigma anneals (call
             :meth:`step` with the frames collected). Defaults to 10_000.
         encoder (TensorDictModuleBase, optional): run first, e.g. a backbone whose
-            features both the predictor and the flow read (run once per chunk).
+            features both the predictor and the flow read (run once per chunk);
+            part of the pretrained policy, so frozen like the flow.
         noise_key: defaults to ``"noise"``.
 
     Examples:
@@ -90,7 +91,7 @@ class SteeredFlowPolicy(TensorDictSequential):
         encoder: TensorDictModuleBase | None = None,
         noise_key="noise",
     ) -> None:
-        for p in flow_policy.parameters():
+        for p in [*flow_policy.parameters(), *(encoder.parameters() if encoder is not None else ())]:
             p.requires_grad_(False)
         exploration = AdditiveGaussianModule(
             Unbounded((horizon, action_dim)),
@@ -185,11 +186,24 @@ def make_steering_losses(
     (:class:`~torchrl_grrl.objectives.SteeringActorLoss`; pass the exploration
     scale whose rollouts succeed as ``noise_scale``).
 
+    ``encoder`` (as in :class:`SteeredFlowPolicy`: features the predictor, the
+    flow and the noise critic read) is frozen, and every loss runs it first, so
+    that batches carry only what the rollouts recorded (the distillation and
+    the steering terms compute it once per module they call: the price of
+    keeping the three losses independent).
+
     Returns:
         ``(qvalue_loss, distillation_loss, steering_loss)``.
     """
     support = support if support is not None else CategoricalSupport()
     kwargs = dict(v_min=support.v_min, v_max=support.v_max, num_atoms=support.num_atoms)
+    if encoder is not None:
+        for p in encoder.parameters():
+            p.requires_grad_(False)
+
+    def encoded(module: TensorDictModuleBase) -> TensorDictModuleBase:
+        return module if encoder is None else TensorDictSequential(encoder, module)
+
     steered = TensorDictSequential(*([encoder] if encoder is not None else []), noise_predictor, flow_policy)
     qvalue_loss = CategoricalTD3BCLoss(
         steered,
@@ -208,16 +222,17 @@ def make_steering_losses(
     if isinstance(qvalue_network, (list, tuple)):
         num_qvalue_nets = len(qvalue_network)
     distillation = NoiseDistillationLoss(
-        noise_critic,
+        encoded(noise_critic),
         qvalue_network[0] if isinstance(qvalue_network, (list, tuple)) else qvalue_network,
-        flow_policy,
-        noise_predictor,
+        encoded(flow_policy),
+        encoded(noise_predictor),
         qvalue_params=qvalue_loss.qvalue_network_params,
         target_ensemble=target_ensemble,
         gaussian_prob=gaussian_prob,
         **kwargs,
     )
-    steering = SteeringActorLoss(noise_predictor, noise_critic, penalty_coef=penalty_coef, trust_region=trust_region,
+    steering = SteeringActorLoss(encoded(noise_predictor), encoded(noise_critic), penalty_coef=penalty_coef,
+                                 trust_region=trust_region,
                                  noise_scale=noise_scale, beta=beta, **kwargs)
     return qvalue_loss, distillation, steering
 
