@@ -93,6 +93,15 @@ def plot_online_curve(curve: dict, path, *, start_rate: float | None, start_name
     plt.close(fig)
 
 
+def warmup_agent_state(cfg) -> dict:
+    """The warm-up's agent (re-aligned critics, predictor, optimisers) to start steering from, without its
+    exploration frames: the warm-up's sigma is constant, and its frames would anneal steering's schedule
+    before its first round (8000 warm-up frames against the quick preset's 6000 annealing frames)."""
+    sd = torch.load(run_dir(cfg) / "warmup" / "agent.pt", weights_only=False)
+    sd.pop("sigma_steps", None)
+    return sd
+
+
 def run(cfg) -> dict:
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -119,7 +128,7 @@ def run(cfg) -> dict:
         state = ck["state"]
         state.setdefault("steps_by_version", {})
     else:
-        agent.load_state_dict(torch.load(run_dir(cfg) / "warmup" / "agent.pt", weights_only=False))
+        agent.load_state_dict(warmup_agent_state(cfg))
     for i in range(state["batches"]):  # resume: replay the online batches into the buffers
         b = torch.load(rollouts / f"batch_{i:05d}.pt", weights_only=False)
         replay.extend(b["data"], policy_version=b["version"])

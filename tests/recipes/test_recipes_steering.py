@@ -161,3 +161,29 @@ def test_online_curve_per_policy_version_and_its_plot(tmp_path):
     from matplotlib.image import imread
 
     assert imread(tmp_path / "curve.png").ndim == 3
+
+
+def test_steering_starts_from_the_warmup_agent_without_its_exploration_frames(tmp_path):
+    """The warm-up's agent counts its frames (sigma_steps); loaded as is, steering's exploration began annealed
+    by them (to sigma_end before its first round in the quick preset)."""
+    from recipes.shoelace.rundir import run_dir
+    from recipes.shoelace.steer import warmup_agent_state
+    from recipes.shoelace.steering_setup import SteeringAgent
+
+    cfg = validate(load_config(tiny(tmp_path)))
+    (run_dir(cfg) / "warmup").mkdir(parents=True)
+    torch.save({"losses": [], "optim": [], "num_updates": 3, "sigma_steps": 8000}, run_dir(cfg) / "warmup" / "agent.pt")
+    sd = warmup_agent_state(cfg)
+    assert "sigma_steps" not in sd and sd["num_updates"] == 3
+
+    class Recorder(SteeringAgent):
+        def __init__(self):
+            self.steps, self.updater = [], type("U", (), {"load_state_dict": lambda s, sd: None})()
+            self.steered = type("S", (), {"step": lambda s, n: self.steps.append(n)})()
+
+    fresh = Recorder()
+    fresh.load_state_dict(sd)
+    assert fresh.steps == [] and fresh.steered_exploration_step() == 0
+    resumed = Recorder()  # steer's own checkpoint keeps its count
+    resumed.load_state_dict({"sigma_steps": 120})
+    assert resumed.steps == [120]
