@@ -287,8 +287,10 @@ def _one_episode(env_kw: dict, executor_blob, max_steps: int, layout: int, env_s
         executor = executor_blob
     env = _episode_env(env_kw)
     env.set_seed(int(env_seed))
-    torch.manual_seed(int(env_seed))
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
+    # the caller's torch RNG comes back as it was: run in the main process (one worker), the seeding would
+    # otherwise reset it to the same state after every evaluation (steer's exploration and replay draws)
+    with torch.random.fork_rng(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        torch.manual_seed(int(env_seed))
         ro = env.rollout(int(max_steps), executor, break_when_any_done=True).unsqueeze(0)
     rec = episode_records(ro)[0]
     rec.update(layout=int(layout), env_seed=int(env_seed), situation=situation_key(env.base_env.sim.layout))

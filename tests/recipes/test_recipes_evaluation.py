@@ -221,9 +221,14 @@ def test_episodes_in_the_process_pool_are_the_episodes_run_here_on_the_same_layo
     records, _ = run_episodes(cfg, executor, episodes=3, seed=1000, workers=2, desc="pool", actions_out=actions)
     assert [r["layout"] for r in records] == [0, 1, 2] and [r["env_seed"] for r in records] == seeds
     for k, s in enumerate(seeds):  # the same episode run in this process: same record, same actions
+        torch.manual_seed(100 + k)
         rec, act, _ = _one_episode(env_kwargs(cfg), executor, 15, k, s, None)
         assert rec == records[k]
         torch.testing.assert_close(act, actions[k], rtol=0, atol=0)
+        # ... and this process's torch RNG is where it was (it was reset to the layout's seed after each one)
+        after = torch.rand(3)
+        torch.manual_seed(100 + k)
+        assert torch.equal(after, torch.rand(3))
     assert not torch.equal(actions[0], actions[1])  # the layouts (and their noise) differ
 
 
