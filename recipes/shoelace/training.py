@@ -42,7 +42,7 @@ def train_loop(*, desc: str, steps: int, step_fn: Callable[[int], dict], state: 
     """Run ``step_fn(step)`` for ``steps`` steps with resumable checkpoints, logging and a progress bar.
 
     ``state`` maps names to objects with ``state_dict`` / ``load_state_dict`` (modules, losses,
-    optimisers); they are saved together with the step counter and the RNG state every
+    optimisers); they are saved together with the step counter and the RNG states (CPU, and CUDA once used) every
     ``checkpoint_every`` steps (atomically) and restored from ``ckpt_path`` when it exists.
     """
     start, last = 0, {}
@@ -52,6 +52,8 @@ def train_loop(*, desc: str, steps: int, step_fn: Callable[[int], dict], state: 
             load_loss_state(obj, ck[k])
         start, last = int(ck["step"]), ck.get("metrics", {})
         torch.set_rng_state(ck["rng"])
+        if ck.get("cuda_rng") and torch.cuda.is_available():  # the noise of batches on the GPU is drawn there
+            torch.cuda.set_rng_state_all(ck["cuda_rng"])
     bar = progress_bar(steps, desc, initial=start)
     try:
         for step in range(start, steps):
@@ -62,7 +64,9 @@ def train_loop(*, desc: str, steps: int, step_fn: Callable[[int], dict], state: 
                 bar.set_postfix({k: f"{v:.3g}" for k, v in list(last.items())[:3]}, refresh=False)
             if (step + 1) % checkpoint_every == 0 or step + 1 == steps:
                 save_atomic({**{k: obj.state_dict() for k, obj in state.items()}, "step": step + 1,
-                             "metrics": last, "rng": torch.get_rng_state()}, ckpt_path)
+                             "metrics": last, "rng": torch.get_rng_state(),
+                             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else []},
+                            ckpt_path)
             bar.update(1)
     finally:
         bar.close()

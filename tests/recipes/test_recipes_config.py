@@ -354,10 +354,12 @@ def test_finished_upstream_stages_are_checked_against_the_config_before_a_stage_
     assert rundir.read_done(cfg, "warmup") is None
 
 
-def test_train_loop_resumes_after_an_interruption_exactly(tmp_path):
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs a GPU: the batches' noise is drawn from the CUDA RNG"))])
+def test_train_loop_resumes_after_an_interruption_exactly(tmp_path, device):
     def make():
         torch.manual_seed(0)
-        net = torch.nn.Linear(3, 1)
+        net = torch.nn.Linear(3, 1).to(device)
         return net, torch.optim.Adam(net.parameters(), lr=0.1)
 
     class Logger:
@@ -369,7 +371,7 @@ def test_train_loop_resumes_after_an_interruption_exactly(tmp_path):
             if stop_at is not None and i == stop_at:
                 raise KeyboardInterrupt
             calls.append(i)
-            x = torch.randn(8, 3)
+            x = torch.randn(8, 3, device=device)
             loss = (net(x) - x.sum(-1, keepdim=True)).pow(2).mean()
             opt.zero_grad()
             loss.backward()
