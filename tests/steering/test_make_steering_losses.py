@@ -101,15 +101,8 @@ def test_an_encoder_is_frozen_and_run_by_every_loss_on_batches_of_raw_observatio
     from loss_fixtures import ACT, OBS, make_slices
 
     from torchrl_grrl.deploy.steering import SteeredFlowPolicy, SteeringUpdater
+    from steering_helpers import LastHead
     from torchrl_grrl.modules.mlp_chunk import MLPChunkActor
-
-    class LastHead(nn.Module):
-        def __init__(self, critic):
-            super().__init__()
-            self.critic = critic
-
-        def forward(self, obs, noise):
-            return self.critic(obs, noise)[..., -1, :]
 
     torch.manual_seed(0)
     H, F = 3, 6

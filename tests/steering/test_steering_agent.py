@@ -25,6 +25,8 @@ from torchrl_grrl.modules.mlp_chunk import MLPChunkCritic, MLPChunkFlow
 from torchrl_grrl.objectives import FlowMatchingChunkLoss
 from torchrl_grrl.value import CategoricalSupport
 
+from steering_helpers import LastHead
+
 STEPS, H, A, OBS = 8, 4, 1, 3
 CHUNK = ("vla_action", "chunk")
 
@@ -202,17 +204,6 @@ def test_steering_raises_success_over_the_frozen_policy(seed):
     assert (half_sq <= beta + 0.5).float().mean() > 0.95
 
 
-class _LastHead(nn.Module):
-    """A chunk critic read at its full-chunk head: ``(obs, noise) -> [*B, atoms]`` (a tiny noise critic)."""
-
-    def __init__(self, critic):
-        super().__init__()
-        self.critic = critic
-
-    def forward(self, obs, noise):
-        return self.critic(obs, noise)[..., -1, :]
-
-
 def test_updater_state_round_trips_for_a_resume():
     """SteeringUpdater.state_dict / load_state_dict carry the losses (weights, targets), the optimisers and the
     update count: a fresh updater that loads them continues where the first one stopped."""
@@ -222,7 +213,7 @@ def test_updater_state_round_trips_for_a_resume():
         torch.manual_seed(seed)
         flow = Mod(MLPChunkFlow(OBS, A, H, hidden=(8,)), ["observation", "noise"], [CHUNK])
         predictor = Mod(MLPChunkActor(OBS, A, H, hidden=(8,), bounded=False), ["observation"], ["noise"])
-        noise_critic = Mod(_LastHead(MLPChunkCritic(OBS, A, H, hidden=(8,))), ["observation", "noise"],
+        noise_critic = Mod(LastHead(MLPChunkCritic(OBS, A, H, hidden=(8,))), ["observation", "noise"],
                            ["noise_value_logits"])
         critic = Mod(MLPChunkCritic(OBS, A, H, hidden=(8,)), ["observation", CHUNK], ["state_action_value_logits"])
         losses = make_steering_losses(flow_policy=flow, noise_predictor=predictor, noise_critic=noise_critic,
