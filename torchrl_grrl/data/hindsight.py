@@ -25,7 +25,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_grrl.data.dataset import TrajectoryDataset, TrajectoryMetadata
-from torchrl_grrl.data.mirror import _mirror_twins
+from torchrl_grrl.data.mirror import _hindsight_failures, _mirror_twins
 
 __all__ = [
     "terminal_success_reward",
@@ -162,7 +162,7 @@ def add_hindsight_failures(dataset: TrajectoryDataset, *, drop_annotations: bool
     meta = dataset.metadata
     expanded = {m.parent for m in meta if m.source == "hindsight"}
     twins = _mirror_twins(meta)
-    failures = {(m.parent, m.extra.get("retry_keyframe")): j for j, m in enumerate(meta) if m.source == "hindsight"}
+    failures = _hindsight_failures(meta)
     new_trajs, new_meta = [], []
     for i, m in enumerate(meta):
         if not m.success or not m.retry_keyframes or i in expanded or m.source == "hindsight":

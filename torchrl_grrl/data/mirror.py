@@ -229,6 +229,11 @@ class MirrorTransform(Transform):
                 f"camera_pairs={self.symmetry.camera_pairs}, sample_dims={self.sample_dims})")
 
 
+def _hindsight_failures(metadata) -> dict[tuple, int]:
+    """``(parent, retry keyframe) -> index`` of the dataset's hindsight failures."""
+    return {(m.parent, m.extra.get("retry_keyframe")): j for j, m in enumerate(metadata) if m.source == "hindsight"}
+
+
 def _mirror_twins(metadata) -> dict[int, int]:
     """Trajectory index -> the index of its mirror image, for the images the dataset holds.
 
@@ -240,8 +245,7 @@ def _mirror_twins(metadata) -> dict[int, int]:
     for j, m in enumerate(metadata):
         if m.source == "mirror" and m.parent is not None:
             twin[j], twin[m.parent] = m.parent, j
-    failures = {(m.parent, m.extra.get("retry_keyframe")): j
-                for j, m in enumerate(metadata) if m.source == "hindsight"}
+    failures = _hindsight_failures(metadata)
     for (p, k), j in failures.items():
         if j not in twin and p in twin and (twin[p], k) in failures:
             twin[j] = failures[twin[p], k]
