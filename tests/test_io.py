@@ -29,3 +29,22 @@ def test_a_figure_saved_without_suffix_is_a_png_and_leaves_a_neighbouring_png_al
     assert (tmp_path / "fig").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (tmp_path / "fig.png").read_text() == "another file"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fig", "fig.png"]
+
+
+def test_json_keeps_numpy_and_tensor_scalars_types_and_refuses_arrays(tmp_path):
+    import json
+
+    import numpy as np
+    import torch
+
+    from torchrl_grrl.io import write_json_atomic
+
+    payload = {"ok": np.bool_(True), "n": np.int64(3), "x": np.float32(0.5), "t": torch.tensor(0.25),
+               "flag": torch.tensor(False), "k": torch.tensor([7]), "plain": [1, 2.5, None]}
+    back = json.loads(write_json_atomic(tmp_path / "a.json", payload).read_text())
+    assert back == {"ok": True, "n": 3, "x": 0.5, "t": 0.25, "flag": False, "k": 7, "plain": [1, 2.5, None]}
+    assert type(back["ok"]) is bool and type(back["n"]) is int and type(back["k"]) is int
+    for bad in (torch.zeros(2, 3), np.zeros(4), object()):
+        with pytest.raises(TypeError, match="not JSON serializable"):
+            write_json_atomic(tmp_path / "b.json", {"v": bad})
+    assert not (tmp_path / "b.json").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]

@@ -45,6 +45,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         finally:
             os.close(fd)
         os.replace(tmp, path)
+        _fsync_dir(path.parent)  # the rename itself survives a power loss only once its folder is synced
     except BaseException:
         # a cleanup failure must not replace the writer's exception
         if tmp.is_dir() and not tmp.is_symlink():
@@ -57,6 +58,31 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise
 
 
+def _fsync_dir(folder: Path) -> None:
+    if os.name != "posix":  # Windows cannot open a folder for fsync; its renames are journaled
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _json_value(obj: Any) -> Any:
+    """JSON's ``default``: a numpy scalar or one-element tensor / array as the Python number it holds
+    (a bool stays a bool, an int an int); anything else is refused, naming its type."""
+    item = getattr(obj, "item", None)
+    size = getattr(obj, "size", None)
+    numel = obj.numel() if callable(getattr(obj, "numel", None)) else size if isinstance(size, int) else None
+    if callable(item) and numel == 1:
+        return item()
+    shape = getattr(obj, "shape", None)
+    raise TypeError(
+        f"write_json_atomic: a {type(obj).__name__}" + (f" of shape {list(shape)}" if shape is not None else "")
+        + " is not JSON serializable (convert it with .tolist() or pass default=...)."
+    )
+
+
 def save_atomic(obj: Any, path: str | Path) -> Path:
     """``torch.save(obj, path)``, atomically."""
     import torch
@@ -66,8 +92,13 @@ def save_atomic(obj: Any, path: str | Path) -> Path:
     return Path(path)
 
 
-def write_json_atomic(path: str | Path, payload: Any, *, indent: int = 1, default=float) -> Path:
-    """``json.dump`` to ``path``, atomically (``default=float``: tensors and numpy scalars become numbers)."""
+def write_json_atomic(path: str | Path, payload: Any, *, indent: int = 1, default=_json_value) -> Path:
+    """``json.dump`` to ``path``, atomically.
+
+    By default numpy scalars and one-element tensors / arrays become the Python value they hold
+    (``np.bool_(True)`` -> ``true``, ``np.int64(3)`` -> ``3``, ``torch.tensor(0.5)`` -> ``0.5``); larger
+    arrays and other objects raise ``TypeError`` (``default=None`` refuses every non-JSON type).
+    """
     with atomic_path(path) as tmp, open(tmp, "w") as f:
         json.dump(payload, f, indent=indent, default=default)
     return Path(path)
