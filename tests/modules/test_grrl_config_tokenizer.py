@@ -28,6 +28,13 @@ class TestConfig:
             ("min_std", 0.0, "min_std must be finite and > 0, got 0.0"),
             ("max_instruction_len", -1, "max_instruction_len"),
             ("flow_space", "latent", "flow_space"),
+            # silently truncated or misread before: 2.5 atoms, an infinite support, a camera string split in letters
+            ("num_atoms", 2.5, r"num_atoms must be an integer >= 2, got 2.5"),
+            ("num_atoms", True, "num_atoms must be an integer"),
+            ("v_min", -math.inf, "v_min must be a finite number, got -inf"),
+            ("v_max", math.nan, "v_max must be a finite number"),
+            ("cameras", "head", "cameras must be a sequence of names, got the string 'head'"),
+            ("image_size", (64.5, 64), r"image_size must be two integers \(height, width\)"),
         ],
     )
     def test_invalid_values_name_the_field(self, field, value, match):

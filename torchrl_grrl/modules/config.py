@@ -85,7 +85,12 @@ class GRRLConfig:
     min_std: float = 1e-3
 
     def __post_init__(self):
+        if isinstance(self.cameras, str):  # tuple("head") would be four cameras h, e, a, d
+            raise ValueError(f"GRRLConfig: cameras must be a sequence of names, got the string {self.cameras!r}.")
         object.__setattr__(self, "cameras", tuple(str(c) for c in self.cameras))
+        if isinstance(self.image_size, (str, bytes)) or any(
+                isinstance(s, bool) or not float(s).is_integer() for s in self.image_size):
+            raise ValueError(f"GRRLConfig: image_size must be two integers (height, width), got {self.image_size!r}.")
         object.__setattr__(self, "image_size", tuple(int(s) for s in self.image_size))
         positive = {
             "state_dim": self.state_dim,
@@ -114,8 +119,12 @@ class GRRLConfig:
             raise ValueError(f"GRRLConfig: camera names must be unique, got {self.cameras}.")
         if len(self.image_size) != 2 or min(self.image_size) < 8:
             raise ValueError(f"GRRLConfig: image_size must be (height, width) with both >= 8, got {self.image_size}.")
-        if self.num_atoms < 2:
-            raise ValueError(f"GRRLConfig: num_atoms must be >= 2, got {self.num_atoms}.")
+        if not isinstance(self.num_atoms, int) or isinstance(self.num_atoms, bool) or self.num_atoms < 2:
+            raise ValueError(f"GRRLConfig: num_atoms must be an integer >= 2, got {self.num_atoms!r}.")
+        for name in ("v_min", "v_max"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"GRRLConfig: {name} must be a finite number, got {value!r}.")
         if not self.v_min < self.v_max:
             raise ValueError(f"GRRLConfig: v_min ({self.v_min}) must be < v_max ({self.v_max}).")
         if self.flow_space not in ("raw", "normalized"):
