@@ -265,7 +265,8 @@ def run(cfg) -> dict:
     from recipes.shoelace.rollouts import STAGE_FLAG_NAMES
 
     stage_counts = {k: sum(bool(r.get(k)) for r in records) for k in STAGE_FLAG_NAMES}
-    of = f"{variant} (seed {seed})" if len(sources) == 1 else f"{len(sources)} offline policies"
+    # the policies that rolled out (fewer episodes than sources leave the last ones without a quota)
+    of = f"{variant} (seed {seed})" if len(per_source) == 1 else f"{len(per_source)} offline policies"
     return {
         "line": f"{len(records)} episodes of {of} at σ={sigma:g} ({success:.0%} successful, "
                 f"{sum(r['success'] for r in records)} successes, threaded {stage_counts['threaded']}, pulled tight "
