@@ -24,6 +24,11 @@ or ``null``) and its plot ``online_curve.png`` (the paper's Fig. 6 right: succes
 env steps, the starting policy's evaluated success dashed), ``final.json`` (the final evaluation),
 ``rollouts/batch_*.pt`` and ``checkpoint.pt`` (after every collector batch: a crash loses at most
 one batch of collection).
+
+A resumed stage replays the saved batches into the buffers and goes on from the checkpoint's agent, but
+it is not bitwise the uninterrupted run: its new collector is seeded by the batch count (other episodes
+than the interrupted collector would have gone on to) and the updates draw from the fresh process's
+torch RNG (the checkpoint holds no RNG state).
 """
 from __future__ import annotations
 
