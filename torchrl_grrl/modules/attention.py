@@ -33,6 +33,9 @@ def _merge(x: Tensor) -> Tensor:
 def attend(q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> Tensor:
     """Softmax attention; ``mask`` (True = may attend) broadcasts to ``[B, heads, T, S]``.
 
+    Every query needs at least one key it may attend to: a row of ``mask`` with no ``True`` gives NaN
+    (the blocks here always keep one: the state token for the backbone, each expert token's own key).
+
     Written out rather than ``F.scaled_dot_product_attention`` because the latter
     has no vmap batching rule on CPU, and the TorchRL losses vmap the critics
     over their stacked ensemble weights.
