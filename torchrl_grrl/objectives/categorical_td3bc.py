@@ -171,8 +171,11 @@ class CategoricalTD3BCLoss(LossModule):
             ``"mean"`` (mixture of the members) for the bootstrap. Defaults to
             ``"min"``.
         policy_noise (float): std of the target-policy smoothing noise
-            (``"actor"`` bootstrap only). Defaults to 0.2.
-        noise_clip (float): clip of that noise. Defaults to 0.5.
+            (``"actor"`` bootstrap only), in the chunk's raw action units, as
+            TD3 has it for actions in ``[-1, 1]`` (``action_scale`` does not
+            scale it: with raw units, pass e.g. ``0.2 * scale`` if all
+            dimensions share one scale). Defaults to 0.2.
+        noise_clip (float): clip of that noise, in the same units. Defaults to 0.5.
         alpha (float or None): TD3+BC's α; ``None`` gives plain TD3. Defaults to 2.5.
         bc_coef (float): weight of the BC term. Defaults to 1.0.
         max_lmbd (float): upper clamp of ``λ``. Defaults to 100.
