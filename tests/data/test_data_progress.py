@@ -318,6 +318,43 @@ def test_sampler_follows_overwrites_of_a_full_ring_storage():
     assert s["vla_action", "chunk"][0].flatten().tolist() == [0.0, 1.0]
 
 
+def test_sampler_keeps_an_episode_written_across_a_ring_storages_wrap_point_whole():
+    """A full ring storage that wrapped holds an episode's first steps at its end and the rest at its
+    start: its chunks run on across the wrap point (checked against ActionChunkTransform on the episodes
+    in write order), as TorchRL's SliceSampler reads such a storage."""
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    def episode(actions, ep):
+        t = len(actions)
+        return TensorDict({"action": torch.tensor(actions, dtype=torch.float32).unsqueeze(-1),
+                           "episode": torch.full((t,), ep), "suboptimal": torch.zeros(t, dtype=torch.bool),
+                           ("next", "done"): torch.arange(t).eq(t - 1).unsqueeze(-1)}, [t])
+
+    first, second = episode([0, 1, 2, 3], 0), episode([10, 11, 12, 13], 1)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(6), sampler=FilteredChunkSampler(chunk_size=3),
+                                batch_size=4096)
+    rb.extend(first)
+    rb.extend(second)  # rows 4, 5, 0, 1: storage actions [12, 13, 2, 3, 10, 11]
+    assert rb.storage[:6]["action"].flatten().tolist() == [12, 13, 2, 3, 10, 11]
+    torch.manual_seed(0)
+    s = rb.sample()
+    idx = s["index"]
+    assert set(idx.tolist()) == set(range(6))
+    # the reference: ActionChunkTransform over what is left of each episode, in write order
+    chunker = ActionChunkTransform(3)
+    left = {2: first[2:], 4: second}  # storage row of each episode's first remaining step
+    want = {}
+    for row0, ep in left.items():
+        ref = chunker(ep.unsqueeze(0))[0]
+        for j in range(ep.shape[0]):
+            want[(row0 + j) % 6] = (ref["vla_action", "chunk"][j], ref["action_is_pad"][j])
+    for k, t in enumerate(idx.tolist()):
+        assert torch.equal(s["vla_action", "chunk"][k], want[t][0]), t
+        assert torch.equal(s["action_is_pad"][k], want[t][1]), t
+    from_10 = s["vla_action", "chunk"][idx == 4]
+    assert from_10.numel() and from_10[0].flatten().tolist() == [10.0, 11.0, 12.0]  # across the wrap point
+
+
 def test_metrics_against_references():
     g = torch.Generator().manual_seed(0)
     label = torch.rand(300, generator=g) < 0.3

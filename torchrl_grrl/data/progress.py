@@ -469,7 +469,11 @@ class FilteredChunkSampler(Sampler):
     action column, cut at the episode end and padded by repeating the last
     action (the :class:`~torchrl.envs.transforms.ActionChunkTransform`
     convention), and returned with its pad mask. Nothing is copied but the
-    sampled rows.
+    sampled rows. Episodes are contiguous runs of rows in write order: in a
+    full ring storage whose writer has wrapped, that order starts after the
+    last written row (TorchRL's ``_last_cursor_index``, as
+    :class:`~torchrl.data.SliceSampler` reads it), so an episode written
+    across the wrap point keeps its chunks whole.
 
     The chunk and the pad mask are sampler outputs, which
     :class:`~torchrl.data.TensorDictReplayBuffer` attaches to the batch *after*
@@ -562,6 +566,9 @@ class FilteredChunkSampler(Sampler):
             excluded = excluded.reshape(n).bool().clone()
         else:
             excluded = torch.zeros(n, dtype=torch.bool)
+        order = self._write_order(storage, n)
+        if order is not None:  # work in write order; map the rows back at the end
+            episode, excluded = episode[order], excluded[order]
         valid = (~excluded).nonzero().flatten()
         # last row of each row's episode (episodes are contiguous runs)
         change = torch.ones(n, dtype=torch.bool)
@@ -574,19 +581,32 @@ class FilteredChunkSampler(Sampler):
             at = torch.where(excluded, torch.arange(n), torch.full((n,), n))
             first_excluded = torch.flip(torch.cummin(torch.flip(at, [0]), 0).values, [0])
             end = torch.minimum(end, first_excluded - 1)
-        self._cache = {"storage": storage, "mask": self.mask, "stamp": stamp, "valid": valid, "end": end}
+        self._cache = {"storage": storage, "mask": self.mask, "stamp": stamp, "valid": valid, "end": end,
+                       "order": order}
         return valid, end
+
+    @staticmethod
+    def _write_order(storage: Storage, n: int) -> torch.Tensor | None:
+        """Storage rows in write order (oldest first) where a full ring has wrapped; ``None``: storage order."""
+        cursor = getattr(storage, "_last_cursor_index", None) if getattr(storage, "_is_full", False) else None
+        if cursor is None or int(cursor) == n - 1:
+            return None
+        return (torch.arange(n) + int(cursor) + 1) % n
 
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
         valid, end = self._index(storage)
+        order = self._cache["order"]
         if valid.numel() == 0:
             raise RuntimeError("FilteredChunkSampler: every step is masked out; nothing to sample.")
         t = valid[torch.randint(valid.numel(), (batch_size,), generator=self._rng)]
         offsets = t.unsqueeze(-1) + torch.arange(self.chunk_size)
         stop = end[t].unsqueeze(-1)
         pad = offsets > stop
+        rows = torch.minimum(offsets, stop)
+        if order is not None:  # positions in write order -> storage rows
+            t, rows = order[t], order[rows]
         actions = storage[:len(storage)].get(self.action_key)
-        chunk = actions[torch.minimum(offsets, stop)]
+        chunk = actions[rows]
         return t, {self.chunk_key: chunk, self.pad_key: pad}
 
     def _sampleable_count(self, storage: Storage, batch_size: int) -> int:
