@@ -3,10 +3,13 @@ import copy
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
 from torchrl.envs.transforms import ActionChunkTransform
 from torchrl.objectives import SoftUpdate
 
 from loss_fixtures import ACT, OBS, make_actor, make_critic, make_slices
+from torchrl_grrl.modules.mlp_chunk import MLPChunkActor, MLPChunkCritic
 from torchrl_grrl.objectives import CategoricalTD3BCLoss, load_loss_state, load_trained_qvalue
 from torchrl_grrl.value import CategoricalSupport
 
@@ -255,6 +258,50 @@ def test_load_loss_state_rejects_entries_of_another_shape():
         load_loss_state(two, one.state_dict())
     assert all(torch.equal(v, before[k]) for k, v in two.state_dict().items())  # nothing was copied
     load_loss_state(two, before)
+
+
+def test_load_loss_state_restores_a_buffer_the_ensemble_members_share():
+    """Critics that share one buffer (a fitted observation shift) are kept by the loss as an expanded
+    (stride-0) view of it, its only entry: loading the loss's state must restore it (it was skipped,
+    leaving a fresh critic's buffer unfitted); members that disagree on it cannot load into one buffer."""
+
+    class Shift(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.register_buffer("mean", torch.zeros(OBS))
+
+    class ShiftedCritic(nn.Module):
+        def __init__(self, shift):
+            super().__init__()
+            self.shift, self.inner = shift, MLPChunkCritic(OBS, ACT, H, num_atoms=11, hidden=(8,))
+
+        def forward(self, observation, chunk):
+            return self.inner(observation - self.shift.mean, chunk)
+
+    def make():
+        shift = Shift()
+        critics = [TensorDictModule(ShiftedCritic(shift), ["observation", ("vla_action", "chunk")],
+                                    ["state_action_value_logits"]) for _ in range(2)]
+        actor = TensorDictModule(MLPChunkActor(OBS, ACT, H, hidden=(8,)), ["observation"], [("vla_action", "chunk")])
+        return shift, CategoricalTD3BCLoss(actor, critics, num_atoms=11)
+
+    key = "qvalue_network_params.module.shift.mean"
+    shift, trained = make()
+    assert trained.state_dict(keep_vars=True)[key].stride()[0] == 0
+    shift.mean.copy_(torch.linspace(-1.0, 1.0, OBS))  # fitted after the loss was built
+    saved = copy.deepcopy(trained.state_dict())
+    fresh_shift, fresh = make()
+    load_loss_state(fresh, saved)
+    assert torch.equal(fresh_shift.mean, torch.linspace(-1.0, 1.0, OBS))
+    for k, v in saved.items():
+        assert torch.equal(fresh.state_dict()[k], v), k
+    disagree = copy.deepcopy(saved)
+    disagree[key] = disagree[key].clone()
+    disagree[key][1] += 1.0
+    before = copy.deepcopy(fresh.state_dict())
+    with pytest.raises(ValueError, match=r"shift\.mean.*differs along dimension\(s\) \[0\]"):
+        load_loss_state(fresh, disagree)
+    assert all(torch.equal(v, before[k]) for k, v in fresh.state_dict().items())
 
 
 def test_load_trained_qvalue_target_needs_target_params():

@@ -77,14 +77,16 @@ def load_trained_qvalue(loss, into: TensorDictModuleBase | Sequence[TensorDictMo
 
 @torch.no_grad()
 def load_loss_state(obj, state_dict: dict) -> None:
-    """``obj.load_state_dict(state_dict)``, tolerating the expanded (stride-0) views TorchRL losses keep
-    of shared buffers (e.g. a normaliser shared by every member of a critic ensemble: constant, so
-    skipped). Objects that are not modules (optimisers, schedulers) load as usual.
+    """``obj.load_state_dict(state_dict)``, including the expanded (stride-0) views TorchRL losses keep
+    of shared buffers (e.g. a normaliser shared by every member of a critic ensemble): such an entry is
+    written once, into the buffer it views (the shared module's own), so it loads whether or not that
+    module was restored first. Objects that are not modules (optimisers, schedulers) load as usual.
 
     Raises:
         KeyError: ``state_dict`` lacks an entry of ``obj`` (saved by a different model config?).
         ValueError: an entry of ``state_dict`` has another shape than ``obj``'s (e.g. another
-            ensemble size); nothing is loaded.
+            ensemble size), or differs along a dimension that ``obj`` shares (its members would
+            need different values of one buffer); nothing is loaded.
     """
     if not isinstance(obj, torch.nn.Module):
         obj.load_state_dict(state_dict)
@@ -100,7 +102,26 @@ def load_loss_state(obj, state_dict: dict) -> None:
                 f"checkpoint entry {k!r} has shape {list(state_dict[k].shape)}, expected {list(t.shape)} "
                 "(saved by a different model config?)"
             )
+    shared = {}
     for k, t in own.items():
-        if any(st == 0 for st in t.stride()) and t.numel() > 1:
-            continue  # a shared buffer (e.g. a normaliser) expanded over the ensemble: constant
-        t.data.copy_(state_dict[k])
+        dims = [d for d, (st, size) in enumerate(zip(t.stride(), t.shape)) if st == 0 and size > 1]
+        if dims:  # one buffer seen along `dims`: the saved entry must be one value along them too
+            saved = state_dict[k]
+            one = saved
+            for d in dims:
+                one = one.narrow(d, 0, 1)
+            if not torch.equal(saved, one.expand_as(saved)):
+                raise ValueError(
+                    f"checkpoint entry {k!r} differs along dimension(s) {dims}, which share one buffer here "
+                    "(saved by a model whose ensemble members had their own?)"
+                )
+            shared[k] = (dims, one)
+    for k, t in own.items():
+        if k in shared:
+            dims, one = shared[k]
+            view = t.data
+            for d in dims:
+                view = view.narrow(d, 0, 1)
+            view.copy_(one)  # into the buffer the expanded entry views
+        else:
+            t.data.copy_(state_dict[k])
