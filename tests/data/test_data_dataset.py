@@ -111,6 +111,67 @@ def test_a_growing_append_after_one_that_crashed_before_its_commit(tmp_path, mon
     assert torch.equal(ds.trajectory(1)["action"], make_traj(6, 2)["action"])
 
 
+def test_a_writer_that_read_the_dataset_before_another_wrote_is_refused(tmp_path):
+    """Two objects on one dataset: after one appends, the other's append would have written its rows over
+    the new ones (the same rows past its stale length) and committed a manifest without them; its
+    annotation would have covered the old row count. Both are refused, and nothing is lost."""
+    TrajectoryDataset.create(tmp_path / "d", [make_traj(4)], [TrajectoryMetadata("a", True)], capacity=40)
+    first, stale = TrajectoryDataset(tmp_path / "d"), TrajectoryDataset(tmp_path / "d")
+    first.append([make_traj(5, 1)], [TrajectoryMetadata("b", True)])
+    with pytest.raises(RuntimeError, match=r"changed on disk since this object read it .*9 rows / 2 trajectories"):
+        stale.append([make_traj(6, 2)], [TrajectoryMetadata("c", True)])
+    with pytest.raises(RuntimeError, match="changed on disk"):
+        stale.write_annotation("progress", torch.zeros(4))
+    ds = TrajectoryDataset(tmp_path / "d")
+    assert len(ds) == 9 and [m.instruction for m in ds.metadata] == ["a", "b"] and not ds.annotation_keys
+    assert torch.equal(ds.trajectory(1)[STATE], make_traj(5, 1)[STATE])
+    ds.append([make_traj(6, 2)], [TrajectoryMetadata("c", True)])  # a fresh object writes
+    assert TrajectoryDataset(tmp_path / "d").num_trajectories == 3
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="flock is POSIX")
+def test_a_writer_waits_for_another_process_holding_the_lock(tmp_path, monkeypatch):
+    import time
+
+    import torchrl_grrl.data.dataset as dataset_module
+
+    TrajectoryDataset.create(tmp_path / "d", [make_traj(4)], [TrajectoryMetadata("a", True)], capacity=40)
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import fcntl, os, sys, time
+        fd = os.open({str(tmp_path / "d" / ".lock")!r}, os.O_RDWR | os.O_CREAT)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        print("held", flush=True)
+        time.sleep(float(sys.argv[1]))
+    """), "1.0"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        ds = TrajectoryDataset(tmp_path / "d")
+        start = time.monotonic()
+        ds.append([make_traj(5, 1)], [TrajectoryMetadata("b", True)])  # waits for the holder to exit
+        assert time.monotonic() - start > 0.3 and holder.poll() is not None
+    finally:
+        holder.kill()
+        holder.wait()
+    assert TrajectoryDataset(tmp_path / "d").num_trajectories == 2
+    # a holder that keeps it: the writer gives up with a clear error and writes nothing
+    keeper = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import fcntl, os, time
+        fd = os.open({str(tmp_path / "d" / ".lock")!r}, os.O_RDWR | os.O_CREAT)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        print("held", flush=True)
+        time.sleep(60)
+    """)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert keeper.stdout.readline().strip() == "held"
+        monkeypatch.setattr(dataset_module, "LOCK_TIMEOUT_S", 0.3)
+        with pytest.raises(TimeoutError, match=r"another writer has held .*\.lock' for over 0.3 s"):
+            TrajectoryDataset(tmp_path / "d").write_annotation("progress", torch.zeros(9))
+    finally:
+        keeper.kill()
+        keeper.wait()
+    assert not TrajectoryDataset(tmp_path / "d").annotation_keys
+
+
 def test_appending_nothing_changes_nothing(tmp_path):
     ds = TrajectoryDataset.create(tmp_path / "d", [make_traj(4)], [TrajectoryMetadata("a", True)])
     ds.write_annotation("progress", torch.arange(4.0))

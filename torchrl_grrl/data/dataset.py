@@ -24,6 +24,12 @@ directory for a new dataset):
 * an annotation is filled in a temporary file and renamed, then the manifest
   is replaced.
 
+Writers take an exclusive lock (``root/.lock``, ``fcntl.flock``; POSIX only,
+and only where the file system supports it) and, holding it, check that the
+manifest on disk is still the one the object read: a second writer, or an
+object opened before another one wrote, raises instead of overwriting rows or
+dropping the other's trajectories.
+
 Per-trajectory metadata (instruction, success flag, retry keyframes, source,
 whether ground-truth labels of suboptimal steps are known) lives in the
 manifest; per-step ground-truth labels live in the ``"suboptimal_label"``
@@ -33,10 +39,13 @@ column. The language instruction is per trajectory (as in
 """
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
+import time
 import uuid
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
@@ -66,6 +75,8 @@ EPISODE_KEY = "episode"
 #: per-step ground-truth "this step is suboptimal" (False where unknown)
 LABEL_KEY = "suboptimal_label"
 _SOURCES = ("teleop", "rollout", "hindsight", "mirror", "synthetic")
+#: how long a writer waits for another one's lock before it gives up (seconds)
+LOCK_TIMEOUT_S = 60.0
 
 
 class DatasetSpecError(ValueError):
@@ -194,6 +205,38 @@ def _write_json_atomic(path: Path, payload: Any) -> None:
     write_json_atomic(path, payload, indent=1, default=None)
 
 
+@contextmanager
+def _exclusive_lock(path: Path, owner: str) -> Iterator[None]:
+    """Hold ``flock(LOCK_EX)`` on ``path`` (waiting up to ``LOCK_TIMEOUT_S``); a no-op without ``fcntl`` or
+    where the file system has no locks (the manifest check still guards the stale writer)."""
+    timeout = LOCK_TIMEOUT_S
+    try:
+        import fcntl
+    except ImportError:  # Windows
+        yield
+        return
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise TimeoutError(
+                        f"{owner}: another writer has held {str(path)!r} for over {timeout:g} s; nothing was written."
+                    ) from None
+                time.sleep(0.05)
+            except OSError as err:
+                if err.errno in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS):
+                    break  # no locks on this file system
+                raise
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
 def _flush_memmaps(td: TensorDictBase) -> None:
     # The data are written through shared mmaps: the page cache survives a
     # killed process; fsync makes them survive a power loss too.
@@ -293,6 +336,23 @@ class TrajectoryDataset:
                 shape=torch.Size([manifest["num_steps"], *info["shape"]]),
             )
         self._metadata = [TrajectoryMetadata.from_json(m) for m in manifest["trajectories"]]
+
+    @contextmanager
+    def _writing(self, owner: str) -> Iterator[None]:
+        """The writer's lock, and the check that the committed dataset is still the one this object read."""
+        with _exclusive_lock(self.root / ".lock", owner):
+            with open(self.root / "manifest.json") as f:
+                on_disk = json.load(f)
+            if on_disk != self._manifest:
+                raise RuntimeError(
+                    f"{owner}: {str(self.root)!r} changed on disk since this object read it (another "
+                    f"writer committed {on_disk.get('num_steps')} rows / {len(on_disk.get('trajectories', []))} "
+                    f"trajectories / annotations {sorted(on_disk.get('annotations', {}))}; this object has "
+                    f"{self._manifest['num_steps']} / {len(self._manifest['trajectories'])} / "
+                    f"{sorted(self._manifest['annotations'])}): open it again with TrajectoryDataset(root) and "
+                    "retry; nothing was written."
+                )
+            yield
 
     # ------------------------------------------------------------------ create
     @classmethod
@@ -479,51 +539,52 @@ class TrajectoryDataset:
                 f"{sorted(self._annotations)} that would not cover the new rows; pass "
                 "drop_annotations=True (and recompute them)."
             )
-        first = self.num_trajectories
-        rows, metas = self._prepare(trajectories, metadata, first_episode=first)
-        issues = _diff(self._manifest["schema"], _schema(rows, 1), "appended data")
-        if issues:
-            raise DatasetSpecError(
-                f"TrajectoryDataset.append: schema mismatch with {str(self.root)!r}:\n  - "
-                + "\n  - ".join(issues)
-            )
-        manifest = json.loads(json.dumps(self._manifest))
-        n0, n = manifest["num_steps"], rows.shape[0]
-        data = self._data
-        if n0 + n <= data.shape[0]:
-            # rows past the committed length: invisible until the manifest says so
-            data[n0 : n0 + n] = rows
-            _flush_memmaps(data[n0 : n0 + n])
-        else:
-            gen = manifest["generation"] + 1
-            name = f"data-{gen}"
-            tmp = self.root / f"{name}.tmp-{uuid.uuid4().hex}"
-            try:
-                new = rows[:1].expand(max(2 * (n0 + n), 16)).memmap_like(tmp)
-                new[:n0] = data[:n0]
-                new[n0 : n0 + n] = rows
-                _flush_memmaps(new)
-                if (self.root / name).exists():
-                    # left by an append that crashed before its commit: never the committed data_dir
-                    # (whose generation is lower), and renaming onto it would fail (ENOTEMPTY)
-                    shutil.rmtree(self.root / name)
-                os.rename(tmp, self.root / name)
-            except BaseException:
-                shutil.rmtree(tmp, ignore_errors=True)
-                raise
-            manifest["data_dir"], manifest["generation"] = name, gen
-        manifest["num_steps"] = n0 + n
-        manifest["trajectories"] += [m.to_json() for m in metas]
-        self._add_offsets(manifest, trajectories, n0)
-        old_annotations = manifest["annotations"]
-        manifest["annotations"] = {}
-        _write_json_atomic(self.root / "manifest.json", manifest)
-        # garbage after the commit: a crash here only leaves unreferenced files
-        if manifest["data_dir"] != self._manifest["data_dir"]:
-            shutil.rmtree(self.root / self._manifest["data_dir"], ignore_errors=True)
-        for info in old_annotations.values():
-            (self.root / "annotations" / info["file"]).unlink(missing_ok=True)
-        self.__init__(self.root)
+        with self._writing("TrajectoryDataset.append"):
+            first = self.num_trajectories
+            rows, metas = self._prepare(trajectories, metadata, first_episode=first)
+            issues = _diff(self._manifest["schema"], _schema(rows, 1), "appended data")
+            if issues:
+                raise DatasetSpecError(
+                    f"TrajectoryDataset.append: schema mismatch with {str(self.root)!r}:\n  - "
+                    + "\n  - ".join(issues)
+                )
+            manifest = json.loads(json.dumps(self._manifest))
+            n0, n = manifest["num_steps"], rows.shape[0]
+            data = self._data
+            if n0 + n <= data.shape[0]:
+                # rows past the committed length: invisible until the manifest says so
+                data[n0 : n0 + n] = rows
+                _flush_memmaps(data[n0 : n0 + n])
+            else:
+                gen = manifest["generation"] + 1
+                name = f"data-{gen}"
+                tmp = self.root / f"{name}.tmp-{uuid.uuid4().hex}"
+                try:
+                    new = rows[:1].expand(max(2 * (n0 + n), 16)).memmap_like(tmp)
+                    new[:n0] = data[:n0]
+                    new[n0 : n0 + n] = rows
+                    _flush_memmaps(new)
+                    if (self.root / name).exists():
+                        # left by an append that crashed before its commit: never the committed data_dir
+                        # (whose generation is lower), and renaming onto it would fail (ENOTEMPTY)
+                        shutil.rmtree(self.root / name)
+                    os.rename(tmp, self.root / name)
+                except BaseException:
+                    shutil.rmtree(tmp, ignore_errors=True)
+                    raise
+                manifest["data_dir"], manifest["generation"] = name, gen
+            manifest["num_steps"] = n0 + n
+            manifest["trajectories"] += [m.to_json() for m in metas]
+            self._add_offsets(manifest, trajectories, n0)
+            old_annotations = manifest["annotations"]
+            manifest["annotations"] = {}
+            _write_json_atomic(self.root / "manifest.json", manifest)
+            # garbage after the commit: a crash here only leaves unreferenced files
+            if manifest["data_dir"] != self._manifest["data_dir"]:
+                shutil.rmtree(self.root / self._manifest["data_dir"], ignore_errors=True)
+            for info in old_annotations.values():
+                (self.root / "annotations" / info["file"]).unlink(missing_ok=True)
+            self.__init__(self.root)
         return range(first, self.num_trajectories)
 
     # ------------------------------------------------------------- annotations
@@ -566,49 +627,50 @@ class TrajectoryDataset:
             values = iter([(0, values)])
         elif dtype is None:
             raise ValueError("TrajectoryDataset.write_annotation: pass dtype= with an iterator.")
-        fname = f"{name.replace('/', '.')}-{uuid.uuid4().hex[:8]}.memmap"
-        final = self.root / "annotations" / fname
-        tmp = final.with_name(fname + ".tmp")
-        try:
-            mm = MemoryMappedTensor.empty((n, *shape), dtype=dtype, filename=tmp)
-            covered = torch.zeros(n, dtype=torch.bool)
-            for start, block in values:
-                stop = start + block.shape[0]
-                if start < 0 or stop > n or tuple(block.shape[1:]) != tuple(shape):
+        with self._writing("TrajectoryDataset.write_annotation"):
+            fname = f"{name.replace('/', '.')}-{uuid.uuid4().hex[:8]}.memmap"
+            final = self.root / "annotations" / fname
+            tmp = final.with_name(fname + ".tmp")
+            try:
+                mm = MemoryMappedTensor.empty((n, *shape), dtype=dtype, filename=tmp)
+                covered = torch.zeros(n, dtype=torch.bool)
+                for start, block in values:
+                    stop = start + block.shape[0]
+                    if start < 0 or stop > n or tuple(block.shape[1:]) != tuple(shape):
+                        raise ValueError(
+                            f"TrajectoryDataset.write_annotation({key!r}): block rows "
+                            f"{start}:{stop} / shape {tuple(block.shape)} do not fit "
+                            f"{n} rows of shape {tuple(shape)}."
+                        )
+                    if bool(covered[start:stop].any()):
+                        twice = start + int(covered[start:stop].nonzero()[0])
+                        raise ValueError(
+                            f"TrajectoryDataset.write_annotation({key!r}): block rows {start}:{stop} overlap rows "
+                            f"written before (from row {twice}); each row is written once."
+                        )
+                    mm[start:stop] = block.to(dtype)
+                    covered[start:stop] = True
+                if not bool(covered.all()):
+                    missing = (~covered).nonzero().flatten()
                     raise ValueError(
-                        f"TrajectoryDataset.write_annotation({key!r}): block rows "
-                        f"{start}:{stop} / shape {tuple(block.shape)} do not fit "
-                        f"{n} rows of shape {tuple(shape)}."
+                        f"TrajectoryDataset.write_annotation({key!r}): rows "
+                        f"{missing[:5].tolist()}... were never written."
                     )
-                if bool(covered[start:stop].any()):
-                    twice = start + int(covered[start:stop].nonzero()[0])
-                    raise ValueError(
-                        f"TrajectoryDataset.write_annotation({key!r}): block rows {start}:{stop} overlap rows "
-                        f"written before (from row {twice}); each row is written once."
-                    )
-                mm[start:stop] = block.to(dtype)
-                covered[start:stop] = True
-            if not bool(covered.all()):
-                missing = (~covered).nonzero().flatten()
-                raise ValueError(
-                    f"TrajectoryDataset.write_annotation({key!r}): rows "
-                    f"{missing[:5].tolist()}... were never written."
-                )
-            fd = os.open(tmp, os.O_RDONLY)
-            os.fsync(fd)
-            os.close(fd)
-            del mm
-            os.rename(tmp, final)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        manifest = json.loads(json.dumps(self._manifest))
-        old = manifest["annotations"].get(name)
-        manifest["annotations"][name] = {"file": fname, "dtype": str(dtype), "shape": list(shape)}
-        _write_json_atomic(self.root / "manifest.json", manifest)
-        if old is not None:
-            (self.root / "annotations" / old["file"]).unlink(missing_ok=True)
-        self.__init__(self.root)
+                fd = os.open(tmp, os.O_RDONLY)
+                os.fsync(fd)
+                os.close(fd)
+                del mm
+                os.rename(tmp, final)
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                raise
+            manifest = json.loads(json.dumps(self._manifest))
+            old = manifest["annotations"].get(name)
+            manifest["annotations"][name] = {"file": fname, "dtype": str(dtype), "shape": list(shape)}
+            _write_json_atomic(self.root / "manifest.json", manifest)
+            if old is not None:
+                (self.root / "annotations" / old["file"]).unlink(missing_ok=True)
+            self.__init__(self.root)
         return self._annotations[name]
 
     def annotation(self, key: NestedKey) -> MemoryMappedTensor:
