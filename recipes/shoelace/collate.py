@@ -167,21 +167,29 @@ def _compared_keys(a: dict, b: dict) -> list[str]:
 
 
 def check_configs(jobs: list[dict], swept: list[str], sweep: Path) -> None:
-    """Refuse jobs whose configs differ in a key that no swept override explains."""
+    """Refuse jobs whose configs differ in a key that no swept override explains.
+
+    Every pair is compared (on the stages both finished): against the first job alone, two later jobs
+    that ran a stage the first did not would never have been compared on its keys."""
     if any(k in _groups() for k in swept):
         return  # a config group may set any key
-    ref = jobs[0]
-    for job in jobs[1:]:
-        old, new = ref["config"], job["config"]
-        bad = [k for k in _compared_keys(ref, job) if _recorded(old, k) != _recorded(new, k)
-               and not any(k == s or k.startswith(s + ".") for s in swept)]
-        if bad:
-            diff = "; ".join(f"{k}: {_recorded(old, k)!r} in job {ref['job']}, {_recorded(new, k)!r} in job "
-                             f"{job['job']}" for k in bad[:6])
-            raise CollateError(
-                f"collate: the jobs of {sweep} differ in config keys that no swept override explains ({diff}); "
-                f"swept: {swept or 'nothing'}. Job {job['job']} ({job['dir']}) was made by another command or "
-                f"config: collate it apart, or move it out of the sweep folder.")
+    for i, ref in enumerate(jobs):
+        for job in jobs[i + 1:]:
+            _check_pair(ref, job, swept, sweep)
+
+
+def _check_pair(ref: dict, job: dict, swept: list[str], sweep: Path) -> None:
+    """Refuse ``job`` where its config and ``ref``'s differ in an unswept key of the stages both finished."""
+    old, new = ref["config"], job["config"]
+    bad = [k for k in _compared_keys(ref, job) if _recorded(old, k) != _recorded(new, k)
+           and not any(k == s or k.startswith(s + ".") for s in swept)]
+    if bad:
+        diff = "; ".join(f"{k}: {_recorded(old, k)!r} in job {ref['job']}, {_recorded(new, k)!r} in job "
+                         f"{job['job']}" for k in bad[:6])
+        raise CollateError(
+            f"collate: the jobs of {sweep} differ in config keys that no swept override explains ({diff}); "
+            f"swept: {swept or 'nothing'}. Job {job['job']} ({job['dir']}) was made by another command or "
+            f"config: collate it apart, or move it out of the sweep folder.")
 
 
 def aggregate(jobs: list[dict], noise: str, variant: str, *, n_boot: int, seed: int) -> dict | None:

@@ -204,6 +204,20 @@ def test_collation_adds_the_steered_policy_where_a_job_steered_and_checks_its_se
     assert "| 1 | (default) | `[1]` | 25 / 50 | 50 / 100 | — |" in collate.markdown(c)
 
 
+def test_collation_compares_two_later_jobs_on_a_stage_the_first_did_not_run(tmp_path):
+    """Jobs 1 and 2 steered with other σ, job 0 did not steer: compared only against job 0, the difference
+    went unseen and their steered rows were pooled as one setting."""
+    sweep, _ = _sweep(tmp_path)
+    for k, sigma in ((1, 0.5), (2, 0.25)):
+        steer = sweep / str(k) / "steer"
+        steer.mkdir()
+        (steer / "final.json").write_text(json.dumps({"episodes": _episodes([(1, 1), (0, 1), (0, 1), (0, 0)])}))
+        config = {"filter": {"delta": 0.05}, "train_policy": {"seeds": [k], "steps": 20}, "steer": {"sigma_init": sigma}}
+        (steer / "done.json").write_text(json.dumps({"stage": "steer", "config": config}))
+    with pytest.raises(collate.CollateError, match=r"steer\.sigma_init: 0\.5 in job 1, 0\.25 in job 2"):
+        collate.collate(sweep, n_boot=200)
+
+
 def test_collation_of_runs_made_without_hydra_reads_their_commands_and_other_layouts(tmp_path):
     sweep = tmp_path / "runs"
     for k, seed0 in ((0, 1000), (1, 2000)):  # evaluate.seed swept: other layouts per job
