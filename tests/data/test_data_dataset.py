@@ -131,24 +131,26 @@ def test_a_writer_that_read_the_dataset_before_another_wrote_is_refused(tmp_path
 
 @pytest.mark.skipif(sys.platform == "win32", reason="flock is POSIX")
 def test_a_writer_waits_for_another_process_holding_the_lock(tmp_path, monkeypatch):
-    import time
-
     import torchrl_grrl.data.dataset as dataset_module
 
     TrajectoryDataset.create(tmp_path / "d", [make_traj(4)], [TrajectoryMetadata("a", True)], capacity=40)
+    # the holder reads the committed row count at the end of its hold, then releases: a writer that did not
+    # wait would have committed its rows by then (the holder gives it a second to)
+    seen = tmp_path / "seen_by_holder"
     holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
-        import fcntl, os, sys, time
+        import fcntl, json, os, time
         fd = os.open({str(tmp_path / "d" / ".lock")!r}, os.O_RDWR | os.O_CREAT)
         fcntl.flock(fd, fcntl.LOCK_EX)
         print("held", flush=True)
-        time.sleep(float(sys.argv[1]))
-    """), "1.0"], stdout=subprocess.PIPE, text=True)
+        time.sleep(1.0)
+        steps = json.load(open({str(tmp_path / "d" / "manifest.json")!r}))["num_steps"]
+        open({str(seen)!r}, "w").write(str(steps))
+        fcntl.flock(fd, fcntl.LOCK_UN)
+    """)], stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
-        ds = TrajectoryDataset(tmp_path / "d")
-        start = time.monotonic()
-        ds.append([make_traj(5, 1)], [TrajectoryMetadata("b", True)])  # waits for the holder to exit
-        assert time.monotonic() - start > 0.3 and holder.poll() is not None
+        TrajectoryDataset(tmp_path / "d").append([make_traj(5, 1)], [TrajectoryMetadata("b", True)])
+        assert seen.read_text() == "4"  # the holder saw the dataset unchanged, and the append came after it
     finally:
         holder.kill()
         holder.wait()
