@@ -39,13 +39,10 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     tmp = path.with_name(f".{path.stem}.tmp-{uuid.uuid4().hex[:8]}{path.suffix}")
     try:
         yield tmp
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        _fsync(tmp)
         os.replace(tmp, path)
-        _fsync_dir(path.parent)  # the rename itself survives a power loss only once its folder is synced
+        if os.name == "posix":  # Windows cannot open a folder for fsync; its renames are journaled
+            _fsync(path.parent)  # the rename itself survives a power loss only once its folder is synced
     except BaseException:
         # a cleanup failure must not replace the writer's exception
         if tmp.is_dir() and not tmp.is_symlink():
@@ -58,10 +55,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise
 
 
-def _fsync_dir(folder: Path) -> None:
-    if os.name != "posix":  # Windows cannot open a folder for fsync; its renames are journaled
-        return
-    fd = os.open(folder, os.O_RDONLY)
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
     finally:
